@@ -1,0 +1,264 @@
+"""Neighbour search: which agents lie within a radius of each other.
+
+Two exact methods that return bit-identical edge sets:
+
+* ``"dense"`` -- all pairwise distances per scenario, ``O(B n^2)`` time, chunked memory.
+* ``"grid"``  -- a uniform cell grid (cell side ~ radius), fully vectorized in torch,
+  ``O(N log N + candidates)`` time and memory linear in ``N + candidates``, ``N = B n``.
+
+Both compute the squared distance with the same float64 operations
+(``sum_d (y_i[d] - y_j[d])**2`` accumulated over ``d`` in order) and compare it with
+``radius * radius``, so they agree exactly, including at distance == radius.
+"""
+from __future__ import annotations
+
+import difflib
+import itertools
+import math
+
+import torch
+
+from .edges import EdgeIndex
+
+__all__ = ["radius_edges", "fixed_edges_from_digraph"]
+
+_METHODS = ("auto", "dense", "grid")
+_DENSE_MAX_N = 256  # "auto" uses dense up to this many agents per scenario
+_CHUNK = 1 << 21  # elements (dense) / candidate pairs (grid) handled at once
+_EPS = torch.finfo(torch.float64).eps
+
+
+def _check_radius(radius) -> float:
+    try:
+        if isinstance(radius, (bool, str)):
+            raise TypeError
+        r = float(radius)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"radius must be a positive finite number, got radius={radius!r}") from None
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"radius must be positive and finite, got radius={r!r}")
+    r2 = r * r
+    if not (math.isfinite(r2) and r2 >= torch.finfo(torch.float64).tiny):
+        raise ValueError(f"radius**2 must be a normal float64 (about 1.5e-154 <= radius <= 1.3e154), got radius={r!r}")
+    return r
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``sum_d (a[..., d] - b[..., d])**2``, accumulated in a fixed order (shared by both methods)."""
+    out = torch.zeros(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=a.dtype, device=a.device)
+    for d in range(a.shape[-1]):
+        diff = a[..., d] - b[..., d]
+        out = out + diff * diff
+    return out
+
+
+def _keep(d2: torch.Tensor, r2: float, strict: bool) -> torch.Tensor:
+    return d2 < r2 if strict else d2 <= r2
+
+
+def radius_edges(
+    y: torch.Tensor,
+    radius: float,
+    *,
+    strict: bool = False,
+    method: str = "auto",
+    include_self: bool = False,
+) -> EdgeIndex:
+    """All ordered pairs ``j -> i`` of agents of one scenario within ``radius`` of each other.
+
+    Parameters
+    ----------
+    y : (B, n, p) tensor
+        Positions of ``n`` agents in ``B`` scenarios (computed in float64; any ``p``).
+    radius : float
+        Interaction radius, ``> 0``, finite, with ``radius**2`` a normal float64.
+    strict : bool
+        Use ``|y_i - y_j| < radius`` instead of ``<= radius``.
+    method : {"auto", "dense", "grid"}
+        ``"auto"`` is dense when ``n <= 256``, else grid.  Both give identical results.
+    include_self : bool
+        Also return the self-pairs ``i -> i``.
+
+    Returns
+    -------
+    EdgeIndex
+        Both directions of every neighbouring pair (``i != j`` unless ``include_self``),
+        sorted by (batch, dst, src).  Identical positions are neighbours (distance 0).
+
+    Raises
+    ------
+    ValueError
+        Bad radius, ``y`` not 3-D, non-finite positions, or unknown method.
+
+    Notes
+    -----
+    The grid cell side is ``radius * (1 + 1e-9) + 16 * eps * span`` per scenario and
+    dimension (``span`` = extent of the positions), which guarantees that no pair that
+    passes the float64 distance test is missed.  Cell coordinates are taken relative to
+    the per-scenario minimum, compressed per dimension and combined level by level into
+    dense int64 ids, so no coordinate range can overflow.  No gradients are tracked.
+    """
+    r = _check_radius(radius)
+    if method not in _METHODS:
+        close = difflib.get_close_matches(str(method), _METHODS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown method={method!r}, expected one of {_METHODS}{hint}")
+    if not torch.is_tensor(y):
+        y = torch.as_tensor(y)
+    if y.dim() != 3:
+        raise ValueError(f"y must have shape (B, n, p), got y.shape={tuple(y.shape)}")
+    with torch.no_grad():
+        y = y.detach().to(torch.float64)
+        bad = ~torch.isfinite(y).all(dim=-1)
+        if bad.any():
+            b, i = (int(v) for v in bad.nonzero()[0])
+            raise ValueError(f"y has non-finite position in scenario {b}, agent {i}: y[{b}, {i}] = {y[b, i].tolist()}")
+        B, n, _ = y.shape
+        if B == 0 or n == 0:
+            return EdgeIndex.empty(B, n, device=y.device)
+        if method == "auto":
+            method = "dense" if n <= _DENSE_MAX_N else "grid"
+        fn = _dense if method == "dense" else _grid
+        batch, dst, src = fn(y, r * r, strict, include_self)
+        return EdgeIndex(batch, src, dst, B, n).sorted()
+
+
+def _dense(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
+    B, n, _ = y.shape
+    out = []
+    if n * n <= _CHUNK:  # whole scenarios at a time
+        step = max(1, _CHUNK // (n * n))
+        blocks = [(b0, min(B, b0 + step), 0, n) for b0 in range(0, B, step)]
+    else:  # rows of one scenario at a time
+        step = max(1, _CHUNK // n)
+        blocks = [(b, b + 1, i0, min(n, i0 + step)) for b in range(B) for i0 in range(0, n, step)]
+    for b0, b1, i0, i1 in blocks:
+        mask = _keep(_sq_dist(y[b0:b1, i0:i1, None, :], y[b0:b1, None, :, :]), r2, strict)
+        if not include_self:
+            rows = torch.arange(i0, i1, device=y.device)
+            mask[:, rows - i0, rows] = False
+        b, i, j = mask.nonzero(as_tuple=True)
+        out.append((b + b0, i + i0, j))
+    return tuple(torch.cat(t) for t in zip(*out))
+
+
+def _compress(c: torch.Tensor) -> torch.Tensor:
+    """Map integer values to ``[0, 2N)`` keeping "differ by exactly 1" and order."""
+    uniq, inv = torch.unique(c, sorted=True, return_inverse=True)
+    step = torch.where(uniq.diff() == 1, 1, 2)
+    rank = torch.cat([step.new_zeros(1), step.cumsum(0)])
+    return rank[inv]
+
+
+def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
+    B, n, p = y.shape
+    N = B * n
+    dev = y.device
+    r = math.sqrt(r2)
+    # Cell coordinates relative to the per-scenario minimum.  Halving first keeps every
+    # difference finite even for positions near +-1.8e308 (exact except for subnormals).
+    lo, hi = y.amin(dim=1, keepdim=True), y.amax(dim=1, keepdim=True)
+    t = y * 0.5 - lo * 0.5  # (B, n, p), >= 0
+    half_span = hi * 0.5 - lo * 0.5  # (B, 1, p)
+    h = 0.5 * r * (1.0 + 1e-9) + 16.0 * _EPS * half_span  # (B, 1, p); cells per dim <= 2**48
+    cells = torch.floor(t / h).to(torch.int64).reshape(N, p)
+    comp = torch.stack([_compress(cells[:, d]) for d in range(p)], dim=1) + 1 if p else cells
+    batch = torch.arange(B, device=dev).repeat_interleave(n)
+    # Level-by-level dense ids: key_d = id of (key_{d-1}, comp_d); key_0 = batch.
+    levels, key = [], batch
+    for d in range(p):
+        m = int(comp[:, d].max()) + 2
+        uniq, key = torch.unique(key * m + comp[:, d], sorted=True, return_inverse=True)
+        levels.append((m, uniq))
+    num_cells = int(key.max()) + 1
+    order = torch.argsort(key, stable=True)
+    cell_count = torch.bincount(key, minlength=num_cells)
+    cell_start = cell_count.cumsum(0) - cell_count
+    yf = y.reshape(N, p)
+    agents = torch.arange(N, device=dev)
+    out = []
+    for offset in itertools.product((-1, 0, 1), repeat=p):
+        q, valid = batch, torch.ones(N, dtype=torch.bool, device=dev)
+        for d, (m, uniq) in enumerate(levels):
+            code = q * m + (comp[:, d] + offset[d])
+            pos = torch.searchsorted(uniq, code).clamp_(max=uniq.numel() - 1)
+            valid &= uniq[pos] == code
+            q = pos
+        cnt = torch.where(valid, cell_count[q], 0)
+        start = cell_start[q]
+        csum = cnt.cumsum(0)
+        total = int(csum[-1])
+        if total == 0:
+            continue
+        # Split the query agents into chunks of about _CHUNK candidate pairs.
+        cuts = torch.searchsorted(csum, torch.arange(1, -(-total // _CHUNK), device=dev) * _CHUNK)
+        bounds = [0, *sorted(set(int(c) + 1 for c in cuts)), N]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if a >= b:
+                continue
+            c = cnt[a:b]
+            dst = agents[a:b].repeat_interleave(c)
+            first = torch.cumsum(c, 0) - c
+            rank = torch.arange(dst.numel(), device=dev) - first.repeat_interleave(c)
+            src = order[start[a:b].repeat_interleave(c) + rank]
+            ok = _keep(_sq_dist(yf[dst], yf[src]), r2, strict)
+            if not include_self:
+                ok &= src != dst
+            dst, src = dst[ok], src[ok]
+            out.append((dst // n, dst % n, src % n))
+    if not out:
+        z = torch.zeros(0, dtype=torch.int64, device=dev)
+        return z, z.clone(), z.clone()
+    return tuple(torch.cat(t) for t in zip(*out))
+
+
+def fixed_edges_from_digraph(graph, nodelist: list, num_batch: int) -> EdgeIndex:
+    """Convert a networkx ``DiGraph`` into an :class:`EdgeIndex` replicated over a batch.
+
+    Parameters
+    ----------
+    graph : networkx.DiGraph
+        Edge ``(u, v)`` means ``u`` affects ``v``.  Parallel edges of a multigraph are merged.
+    nodelist : list
+        Agent order: node ``nodelist[k]`` is agent ``k`` (graph insertion order is ignored).
+        Nodes of ``nodelist`` absent from the graph are isolated agents.
+    num_batch : int
+        Number of scenarios ``B`` to replicate the edges over.
+
+    Returns
+    -------
+    EdgeIndex
+        ``B * E0`` edges over ``n = len(nodelist)`` agents, sorted by (batch, dst, src).
+
+    Raises
+    ------
+    TypeError
+        ``graph`` is undirected.
+    ValueError
+        Duplicated ``nodelist`` entries, graph nodes missing from ``nodelist``, self-loops,
+        or a negative ``num_batch``.
+    """
+    if not graph.is_directed():
+        raise TypeError("graph must be a networkx.DiGraph (use graph.to_directed() for both directions)")
+    if isinstance(num_batch, bool) or int(num_batch) != num_batch or num_batch < 0:
+        raise ValueError(f"num_batch must be a non-negative integer, got num_batch={num_batch!r}")
+    nodelist = list(nodelist)
+    index: dict = {}
+    dups = []
+    for k, node in enumerate(nodelist):
+        if node in index:
+            dups.append(node)
+        index.setdefault(node, k)
+    if dups:
+        raise ValueError(f"nodelist has duplicated entries: {dups!r}")
+    missing = [v for v in graph.nodes if v not in index]
+    if missing:
+        raise ValueError(f"graph nodes not in nodelist: {missing!r}")
+    loops = sorted({u for u, v in graph.edges() if u == v}, key=index.__getitem__)
+    if loops:
+        raise ValueError(f"graph has self-loops at nodes: {loops!r}")
+    n = len(nodelist)
+    pairs = sorted({(index[u], index[v]) for u, v in graph.edges()})
+    src = torch.tensor([s for s, _ in pairs], dtype=torch.int64)
+    dst = torch.tensor([d for _, d in pairs], dtype=torch.int64)
+    return EdgeIndex.from_pairs(src, dst, int(num_batch), n).sorted()
