@@ -1,0 +1,115 @@
+"""The :class:`Agent` abstraction: one agent *type*, vectorized over many agents."""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+
+__all__ = ["Agent"]
+
+
+class Agent(ABC):
+    """Control-affine dynamics ``x' = f(x) + g(x) u`` of one agent type.
+
+    Subclass it and set :attr:`state_dim` and :attr:`input_dim`, then write :meth:`f` and
+    :meth:`g`.  Every method works on a batch of ``N`` agents of this type at once (batch
+    first).  Write them with torch operations only (``torch.stack``, not ``torch.tensor([...])``,
+    which would cut the autograd graph netalt differentiates through).
+
+    The coupling between agents (repulsion, formation springs, drafting) is *not* part of
+    ``f``: it lives in a :class:`~netalt.couplings.Coupling`, so that netalt knows which
+    neighbour enters which agent's dynamics.
+
+    Attributes
+    ----------
+    state_dim : int
+        ``d``, the size of one agent's state.
+    input_dim : int
+        ``m``, the size of one agent's input.
+    output_dim : int
+        ``p``, the size of :meth:`output` (the point that goals, certificates and couplings
+        use; by default the first ``p`` state coordinates). Default 2.
+    """
+
+    state_dim: int
+    input_dim: int
+    output_dim: int = 2
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    @abstractmethod
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift. ``x: (N, d) -> (N, d)``."""
+
+    @abstractmethod
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input matrix. ``x: (N, d) -> (N, d, m)``."""
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """The agent's position-like output. ``x: (N, d) -> (N, p)``; default ``x[:, :p]``."""
+        return x[:, : self.output_dim]
+
+    def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The input that moves :meth:`output` with velocity ``v`` (induced couplings use it).
+
+        ``x: (N, d), v: (N, p) -> (N, m)``.  The default is ``v`` itself, right when the input
+        *is* the output velocity (single integrators); override it otherwise.
+        """
+        if self.input_dim != self.output_dim:
+            raise NotImplementedError(
+                f"{self.name}.velocity_to_input: input_dim={self.input_dim} differs from "
+                f"output_dim={self.output_dim}; override velocity_to_input to use induced couplings"
+            )
+        return v
+
+    # ------------------------------------------------------------------ validation
+    def check(self, *, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> None:
+        """Probe ``f``, ``g``, ``output`` and ``velocity_to_input`` on random states.
+
+        Raises ``ValueError`` with the offending function, the shape or dtype it returned and
+        the one expected, e.g. ``Invalid shape for g(x) of Unicycle: got (5, 3), expected
+        (N, d, m) = (5, 3, 2)``.
+        """
+        for attr in ("state_dim", "input_dim", "output_dim"):
+            val = getattr(self, attr, None)
+            if not isinstance(val, int) or isinstance(val, bool) or val < 1:
+                raise ValueError(f"{self.name}.{attr} must be a positive int, got {val!r}")
+        n, d, m, p = 5, self.state_dim, self.input_dim, self.output_dim
+        gen = torch.Generator(device="cpu").manual_seed(0)
+        x = torch.randn(n, d, generator=gen, dtype=dtype).to(device)
+        v = torch.randn(n, p, generator=gen, dtype=dtype).to(device)
+        probes = [
+            ("f(x)", lambda: self.f(x), (n, d), "(N, d)"),
+            ("g(x)", lambda: self.g(x), (n, d, m), "(N, d, m)"),
+            ("output(x)", lambda: self.output(x), (n, p), "(N, p)"),
+        ]
+        if m == p or type(self).velocity_to_input is not Agent.velocity_to_input:
+            probes.append(("velocity_to_input(x, v)", lambda: self.velocity_to_input(x, v), (n, m), "(N, m)"))
+        for label, call, shape, sym in probes:
+            out = call()
+            if not isinstance(out, torch.Tensor):
+                raise ValueError(f"{label} of {self.name} must return a torch.Tensor, got {type(out).__name__}")
+            if tuple(out.shape) != shape:
+                raise ValueError(
+                    f"Invalid shape for {label} of {self.name}: got {tuple(out.shape)}, "
+                    f"expected {sym} = {shape}"
+                )
+            if out.dtype != dtype:
+                raise ValueError(f"Invalid dtype for {label} of {self.name}: got {out.dtype}, expected {dtype}")
+        # A graph-breaking g (built with torch.tensor([...])) would silently zero the dg/dx terms.
+        xr = x.clone().requires_grad_(True)
+        gx = self.g(xr)
+        if not gx.requires_grad and not _is_constant(self, x):
+            raise ValueError(
+                f"g(x) of {self.name} does not depend on x through autograd but changes with x: "
+                "build it with torch.stack/torch.cat, not torch.tensor([...])"
+            )
+
+    def __repr__(self) -> str:
+        return f"{self.name}(d={self.state_dim}, m={self.input_dim}, p={self.output_dim})"
+
+
+def _is_constant(agent: Agent, x: torch.Tensor) -> bool:
+    return bool(torch.allclose(agent.g(x), agent.g(x + 0.37)))

@@ -1,0 +1,43 @@
+"""Unicycle steered through a look-ahead point."""
+from __future__ import annotations
+
+import torch
+
+from .base import Agent
+
+__all__ = ["Unicycle"]
+
+
+class Unicycle(Agent):
+    """Unicycle ``(px, py, theta)' = (v cos theta, v sin theta, omega)``, input ``u = (v, omega)``.
+
+    The output is the look-ahead point ``y = (px + l cos theta, py + l sin theta)``, whose
+    velocity ``y' = T(theta) u`` with ``T = [[cos, -l sin], [sin, l cos]]`` is invertible for
+    ``l > 0``: a certificate on ``y`` has relative degree one.  ``g`` depends on the state,
+    so ``L_g^2 V`` has a ``dg/dx`` part.
+    """
+
+    state_dim = 3
+    input_dim = 2
+    output_dim = 2
+
+    def __init__(self, lookahead: float = 0.1):
+        if not (isinstance(lookahead, (int, float)) and lookahead > 0):
+            raise ValueError(f"Unicycle: lookahead must be a number > 0, got {lookahead!r}")
+        self.lookahead = float(lookahead)
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(x)
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
+        z, o = torch.zeros_like(c), torch.ones_like(c)
+        return torch.stack([torch.stack([c, z], -1), torch.stack([s, z], -1), torch.stack([z, o], -1)], -2)
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        l = self.lookahead
+        return torch.stack([x[:, 0] + l * torch.cos(x[:, 2]), x[:, 1] + l * torch.sin(x[:, 2])], -1)
+
+    def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        c, s, l = torch.cos(x[:, 2]), torch.sin(x[:, 2]), self.lookahead
+        return torch.stack([c * v[:, 0] + s * v[:, 1], (-s * v[:, 0] + c * v[:, 1]) / l], -1)

@@ -1,0 +1,70 @@
+"""Displacement-based formation springs on a fixed directed graph."""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import networkx as nx
+import torch
+
+from ..edges import EdgeIndex
+from .base import Coupling
+
+__all__ = ["Formation"]
+
+
+class Formation(Coupling):
+    """Induced spring ``u_{N_i} = k sum_{j in N_i^+} ((y_j - y_i) - (o_j - o_i))``.
+
+    Agent ``i`` is pulled so that its displacement from each in-neighbour ``j`` matches the
+    formation offsets ``o``.  The graph is fixed; pass an undirected ``nx.Graph`` for mutual
+    springs or a ``nx.DiGraph`` for leader-follower chains (edge ``(j, i)``: ``j`` pulls ``i``).
+
+    Parameters
+    ----------
+    graph : networkx.Graph or networkx.DiGraph
+        Who pulls whom. Undirected graphs give both directions.
+    offsets : (n, p) array
+        Formation shape ``o_i`` (only differences matter).
+    nodelist : sequence
+        The graph node of agent ``0, 1, ..., n-1`` (networkx insertion order is never used).
+        Default ``range(n)``.
+    gain : float
+        Spring constant ``k > 0``.
+    """
+
+    kind = "induced"
+
+    def __init__(self, graph, offsets, *, nodelist: Sequence | None = None, gain: float = 1.0):
+        if not (isinstance(gain, (int, float)) and math.isfinite(gain) and gain > 0):
+            raise ValueError(f"Formation: gain must be a finite number > 0, got {gain!r}")
+        off = torch.as_tensor(offsets, dtype=torch.float64)
+        if off.ndim != 2:
+            raise ValueError(f"Formation: offsets must have shape (n, p), got {tuple(off.shape)}")
+        if not torch.isfinite(off).all():
+            raise ValueError("Formation: offsets must be finite")
+        n = off.shape[0]
+        nodelist = list(range(n)) if nodelist is None else list(nodelist)
+        if len(nodelist) != n:
+            raise ValueError(f"Formation: nodelist has {len(nodelist)} nodes but offsets has {n} rows")
+        self.symmetric = not graph.is_directed()
+        dg = graph.to_directed() if self.symmetric else graph
+        from ..neighbors import fixed_edges_from_digraph
+
+        one = fixed_edges_from_digraph(dg, nodelist, 1)
+        self._src, self._dst = one.src, one.dst
+        self.offsets, self.gain, self.n = off, float(gain), n
+
+    def is_symmetric(self) -> bool:
+        return self.symmetric
+
+    def edges(self, x: torch.Tensor, y: torch.Tensor) -> EdgeIndex:
+        B, n = x.shape[:2]
+        if n != self.n:
+            raise ValueError(f"Formation was built for n = {self.n} agents, the network has {n}")
+        return EdgeIndex.from_pairs(self._src.to(x.device), self._dst.to(x.device), B, n)
+
+    def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
+        off = self.offsets.to(dtype=y_dst.dtype, device=y_dst.device)
+        target = off[edges.src] - off[edges.dst]
+        return self.gain * ((y_src - y_dst) - target)

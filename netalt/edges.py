@@ -1,0 +1,87 @@
+"""Edge lists: who interacts with whom, for a batch of scenarios.
+
+Convention (used everywhere in netalt): an edge ``(src, dst)`` means *src affects dst*,
+i.e. ``x_src`` enters the dynamics of ``dst``.  In the paper's notation
+``src in N_dst^+`` (the in-neighbours, graph predecessors) and ``dst in N_src^-``
+(the out-neighbours, graph successors).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["EdgeIndex"]
+
+
+@dataclass(frozen=True)
+class EdgeIndex:
+    """A flat list of directed edges over a batch of ``B`` scenarios of ``n`` agents.
+
+    Attributes
+    ----------
+    batch : (E,) int64
+        Scenario of each edge, in ``[0, B)``.
+    src : (E,) int64
+        Agent that affects, in ``[0, n)``.
+    dst : (E,) int64
+        Agent that is affected, in ``[0, n)``.
+    num_batch, num_agents : int
+        ``B`` and ``n``.
+    """
+
+    batch: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
+    num_batch: int
+    num_agents: int
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.src.shape[0])
+
+    @property
+    def src_flat(self) -> torch.Tensor:
+        """(E,) index of the source into a ``(B * n)`` flattened node axis."""
+        return self.batch * self.num_agents + self.src
+
+    @property
+    def dst_flat(self) -> torch.Tensor:
+        """(E,) index of the destination into a ``(B * n)`` flattened node axis."""
+        return self.batch * self.num_agents + self.dst
+
+    @staticmethod
+    def empty(num_batch: int, num_agents: int, *, device=None) -> "EdgeIndex":
+        z = torch.zeros(0, dtype=torch.int64, device=device)
+        return EdgeIndex(z, z.clone(), z.clone(), num_batch, num_agents)
+
+    @staticmethod
+    def from_pairs(src: torch.Tensor, dst: torch.Tensor, num_batch: int, num_agents: int) -> "EdgeIndex":
+        """Replicate one scenario's edge list ``src -> dst`` (each (E0,)) over ``num_batch`` scenarios."""
+        src = torch.as_tensor(src, dtype=torch.int64)
+        dst = torch.as_tensor(dst, dtype=torch.int64)
+        e0 = src.shape[0]
+        batch = torch.arange(num_batch, dtype=torch.int64, device=src.device).repeat_interleave(e0)
+        return EdgeIndex(batch, src.repeat(num_batch), dst.repeat(num_batch), num_batch, num_agents)
+
+    def cat(self, other: "EdgeIndex") -> "EdgeIndex":
+        """Union (concatenation, duplicates kept) of two edge lists over the same batch."""
+        if (self.num_batch, self.num_agents) != (other.num_batch, other.num_agents):
+            raise ValueError(
+                f"cannot join edge lists over (B, n) = {(self.num_batch, self.num_agents)} "
+                f"and {(other.num_batch, other.num_agents)}"
+            )
+        return EdgeIndex(
+            torch.cat([self.batch, other.batch]),
+            torch.cat([self.src, other.src]),
+            torch.cat([self.dst, other.dst]),
+            self.num_batch,
+            self.num_agents,
+        )
+
+    def sorted(self) -> "EdgeIndex":
+        """The same edges ordered by (batch, dst, src): a deterministic order."""
+        n = self.num_agents
+        key = (self.batch * n + self.dst) * n + self.src
+        order = torch.argsort(key, stable=True)
+        return EdgeIndex(self.batch[order], self.src[order], self.dst[order], self.num_batch, n)

@@ -1,0 +1,254 @@
+"""A team of agents, their couplings and certificates: the stacked ``fbar(X)``, ``g(X)``."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .agents.base import Agent
+from .certificates import Certificate
+from .couplings.base import Coupling
+from .edges import EdgeIndex
+
+__all__ = ["Network"]
+
+
+class Network:
+    """Agents + couplings + a certificate, evaluated for a batch of scenarios.
+
+    States are stored batch first as ``x: (B, n, d)``.  A heterogeneous team (say single
+    integrators and unicycles) is padded to the largest state size ``d`` and input size ``m``;
+    an agent's padding coordinates have zero drift and zero input columns, so they stay put
+    and carry no input.  All agents share the output size ``p`` (the space couplings and
+    goals live in).
+
+    Parameters
+    ----------
+    agents : Agent, or sequence of Agent, or sequence of (Agent, count)
+        One agent type for all ``n`` agents (then give ``n``), one entry per agent, or
+        groups of ``count`` consecutive agents.
+    couplings : sequence of Coupling
+        Interactions; their effects add up.
+    certificate : Certificate
+        Goal certificates ``V_i`` and gains ``sigma1, sigma2``.
+    n : int, optional
+        Team size when ``agents`` is a single type.
+    dtype, device :
+        Of every tensor netalt makes (float64 on the CPU by default).
+    """
+
+    def __init__(
+        self,
+        agents: Agent | Sequence[Agent] | Sequence[tuple[Agent, int]],
+        *,
+        couplings: Sequence[Coupling] = (),
+        certificate: Certificate,
+        n: int | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ):
+        per_agent = _expand_agents(agents, n)
+        if not per_agent:
+            raise ValueError("Network needs at least one agent, got an empty team")
+        types: list[Agent] = []
+        type_of: list[int] = []
+        for a in per_agent:
+            for k, t in enumerate(types):
+                if t is a:
+                    type_of.append(k)
+                    break
+            else:
+                types.append(a)
+                type_of.append(len(types) - 1)
+        for t in types:
+            t.check(dtype=dtype)
+        ps = {t.output_dim for t in types}
+        if len(ps) != 1:
+            raise ValueError(f"all agent types must share output_dim, got {sorted(ps)} from {types}")
+        if not isinstance(certificate, Certificate):
+            raise TypeError(f"certificate must be a netalt Certificate, got {type(certificate).__name__}")
+        for c in couplings:
+            if not isinstance(c, Coupling):
+                raise TypeError(f"couplings must be netalt Coupling objects, got {type(c).__name__}")
+            if c.kind not in ("induced", "natural"):
+                raise ValueError(f"{c!r}.kind must be 'induced' or 'natural', got {c.kind!r}")
+        self.agent_types = types
+        self.type_index = torch.tensor(type_of, dtype=torch.int64, device=device)
+        self.groups = [torch.nonzero(self.type_index == k).flatten() for k in range(len(types))]
+        self.n = len(per_agent)
+        self.d = max(t.state_dim for t in types)
+        self.m = max(t.input_dim for t in types)
+        self.p = ps.pop()
+        self.couplings = list(couplings)
+        self.certificate = certificate
+        self.dtype, self.device = dtype, torch.device(device)
+        goals = certificate.goal_output()
+        if goals is not None:
+            if goals.shape[-2:] != (self.n, self.p):
+                raise ValueError(
+                    f"certificate goals have shape {tuple(goals.shape)}, expected (n, p) = ({self.n}, {self.p}) "
+                    "or (B, n, p)"
+                )
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def homogeneous(self) -> bool:
+        return len(self.agent_types) == 1
+
+    def input_mask(self) -> torch.Tensor:
+        """(n, m) bool: which padded input slots are real inputs of each agent."""
+        mask = torch.zeros(self.n, self.m, dtype=torch.bool, device=self.device)
+        for t, idx in zip(self.agent_types, self.groups):
+            mask[idx, : t.input_dim] = True
+        return mask
+
+    def _rows(self, fn_name: str, x: torch.Tensor, agent: torch.Tensor, out_shape, *extra) -> torch.Tensor:
+        """Apply each agent type's ``fn_name`` to the rows of ``x: (R, d)`` belonging to it.
+
+        ``agent: (R,)`` gives the agent index of each row; the result is padded to
+        ``out_shape`` (a function of the type) and stacked back in row order.
+        """
+        if self.homogeneous:
+            t = self.agent_types[0]
+            return getattr(t, fn_name)(x[:, : t.state_dim], *extra)
+        tid = self.type_index[agent]
+        out = None
+        for k, t in enumerate(self.agent_types):
+            sel = torch.nonzero(tid == k).flatten()
+            if sel.numel() == 0:
+                continue
+            args = [e[sel] for e in extra]
+            val = getattr(t, fn_name)(x[sel, : t.state_dim], *args)
+            pad = out_shape(t)
+            if val.shape[1:] != pad:
+                val = _pad_to(val, pad)
+            if out is None:
+                out = x.new_zeros((x.shape[0], *pad))
+            out = out.index_put((sel,), val)
+        return out
+
+    def _nodes(self, fn_name: str, x: torch.Tensor, out_shape, *extra) -> torch.Tensor:
+        B, n = x.shape[:2]
+        agent = torch.arange(n, device=x.device).repeat(B)
+        flat = self._rows(fn_name, x.reshape(B * n, -1), agent, out_shape, *[e.reshape(B * n, *e.shape[2:]) for e in extra])
+        return flat.reshape(B, n, *flat.shape[1:])
+
+    # ------------------------------------------------------------------ pieces of the dynamics
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """Agent outputs. ``x: (B, n, d) -> (B, n, p)``."""
+        return self._nodes("output", x, lambda t: (self.p,))
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Uncoupled drift. ``x: (B, n, d) -> (B, n, d)``."""
+        return self._nodes("f", x, lambda t: (self.d,))
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input matrices. ``x: (B, n, d) -> (B, n, d, m)``."""
+        return self._nodes("g", x, lambda t: (self.d, self.m))
+
+    def V(self, x: torch.Tensor) -> torch.Tensor:
+        """Certificates. ``x: (B, n, d) -> (B, n)``."""
+        return self.certificate.V(x, self.output(x))
+
+    def edges(self, x: torch.Tensor) -> list[EdgeIndex]:
+        """Who interacts, one :class:`EdgeIndex` per coupling. ``x: (B, n, d)``."""
+        with torch.no_grad():
+            xd = x.detach()
+            y = self.output(xd)
+            return [c.edges(xd, y) for c in self.couplings]
+
+    def drift(
+        self,
+        x: torch.Tensor,
+        edges: Sequence[EdgeIndex],
+        *,
+        src_states: Sequence[torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """The coupled drift ``fbar(X)`` of ``eq:induced_coupled_dynamics``.
+
+        Parameters
+        ----------
+        x : (B, n, d)
+        edges : one EdgeIndex per coupling
+        src_states : one (E_c, d) tensor per coupling, optional
+            The source states of each edge. By default gathered from ``x``; the term
+            computation passes separate leaves here to read off per-edge derivatives.
+
+        Returns
+        -------
+        (B, n, d)
+        """
+        B, n, d = x.shape
+        fbar = self.f(x)
+        induced = None
+        for k, (c, e) in enumerate(zip(self.couplings, edges)):
+            if e.num_edges == 0:
+                continue
+            x_dst = x[e.batch, e.dst]
+            x_src = x[e.batch, e.src] if src_states is None else src_states[k]
+            y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
+            y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
+            val = c.pair(x_dst, x_src, y_dst, y_src, e)
+            width = self.p if c.kind == "induced" else d
+            if tuple(val.shape) != (e.num_edges, width):
+                sym = "(E, p)" if c.kind == "induced" else "(E, d)"
+                raise ValueError(
+                    f"Invalid shape for pair() of {c!r}: got {tuple(val.shape)}, expected {sym} = {(e.num_edges, width)}"
+                )
+            agg = val.new_zeros(B * n, width).index_add(0, e.dst_flat, val).reshape(B, n, width)
+            if c.kind == "induced":
+                induced = agg if induced is None else induced + agg
+            else:
+                fbar = fbar + agg
+        if induced is not None:
+            u_n = self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
+            fbar = fbar + torch.einsum("bndm,bnm->bnd", self.g(x), u_n)
+        return fbar
+
+    def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:
+        """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``."""
+        edges = self.edges(x) if edges is None else edges
+        return self.drift(x, edges) + torch.einsum("bndm,bnm->bnd", self.g(x), u)
+
+    def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
+        """Validate a state tensor and return it as ``(B, n, d)`` in the network's dtype."""
+        x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
+        if x.ndim == 2:
+            x = x.unsqueeze(0)
+        if x.ndim != 3 or x.shape[1:] != (self.n, self.d):
+            raise ValueError(f"Invalid shape for {name}: got {tuple(x.shape)}, expected (B, n, d) with (n, d) = ({self.n}, {self.d})")
+        if not torch.isfinite(x).all():
+            b, i, k = torch.nonzero(~torch.isfinite(x))[0].tolist()
+            raise ValueError(f"{name} must be finite, got {x[b, i, k].item()} at scenario {b}, agent {i}, coordinate {k}")
+        return x
+
+    def __repr__(self) -> str:
+        team = ", ".join(f"{t.name} x{len(g)}" for t, g in zip(self.agent_types, self.groups))
+        return f"Network(n={self.n}, d={self.d}, m={self.m}, p={self.p}; {team}; couplings={self.couplings})"
+
+
+def _expand_agents(agents, n):
+    if isinstance(agents, Agent):
+        if n is None or not isinstance(n, int) or n < 1:
+            raise ValueError(f"give the team size n (a positive int) with a single agent type, got n={n!r}")
+        return [agents] * n
+    out = []
+    for item in agents:
+        if isinstance(item, Agent):
+            out.append(item)
+        elif isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], Agent):
+            if not isinstance(item[1], int) or item[1] < 0:
+                raise ValueError(f"agent count must be an int >= 0, got {item[1]!r} for {item[0]!r}")
+            out.extend([item[0]] * item[1])
+        else:
+            raise TypeError(f"agents entries must be Agent or (Agent, count), got {item!r}")
+    if n is not None and n != len(out):
+        raise ValueError(f"n={n} but the agents list describes {len(out)} agents")
+    return out
+
+
+def _pad_to(val: torch.Tensor, shape) -> torch.Tensor:
+    pads = []
+    for have, want in zip(reversed(val.shape[1:]), reversed(shape)):
+        pads += [0, want - have]
+    return torch.nn.functional.pad(val, pads)

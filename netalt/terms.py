@@ -1,0 +1,160 @@
+"""Second-order CCLF terms by autograd, edge-local (never a dense n x n Jacobian).
+
+For agent ``i`` with ``F_i = L_f V_i = dV_i/dx_i . fbar_i(x_i, x_{N_i^+})`` and
+``G_i = L_g V_i = dV_i/dx_i g_i(x_i)`` (``(1, m)``), differentiating along the flow gives
+(``eq:ddot_Vi``)::
+
+    L_f^2 V_i       = dF_i/dx_i . fbar_i          L_gi L_fi V_i = dF_i/dx_i g_i
+    L_fj L_fi V_i   = dF_i/dx_j . fbar_j          L_gj L_fi V_i = dF_i/dx_j g_j      (edge j -> i)
+    L_fi L_gi V_i   = dG_i/dx_i fbar_i            L_gi^2 V_i[k, l] = dG_ik/dx_i . g_i[:, l]
+
+``dF_i/dx_j`` is read off per edge: every edge gets its own copy of the source state as a
+leaf tensor, so one backward pass over ``sum_i F_i`` yields all of them at a cost linear in
+the number of edges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from .edges import EdgeIndex
+from .network import Network
+
+__all__ = ["LieTerms", "lie_terms"]
+
+
+@dataclass
+class LieTerms:
+    """Every Lie derivative the CCLF needs, at one state of a batch of scenarios.
+
+    Node terms have shape ``(B, n, ...)``; edge terms ``(E, ...)`` follow ``edges`` (the
+    union of all couplings' edge lists; edge ``e`` is ``src -> dst``, so the
+    ``cross_*`` terms are those of the *destination's* certificate along the *source's* flow).
+
+    Attributes
+    ----------
+    V : (B, n)
+    LfV : (B, n)               ``L_f V_i`` (``f`` is the coupled drift ``fbar``)
+    LgV : (B, n, m)
+    Lf2V : (B, n)
+    LgLfV : (B, n, m)          ``L_gi L_fi V_i``
+    LfLgV : (B, n, m)          ``L_fi L_gi V_i``
+    Lg2V : (B, n, m, m)        ``L_gi^2 V_i`` (not zero: NOTES.md point 1)
+    cross_f : (E,)             ``L_{f_src} L_{f_dst} V_dst``
+    cross_g : (E, m)           ``L_{g_src} L_{f_dst} V_dst``
+    edges : EdgeIndex
+    fbar : (B, n, d)
+    g : (B, n, d, m)
+    """
+
+    V: torch.Tensor
+    LfV: torch.Tensor
+    LgV: torch.Tensor
+    Lf2V: torch.Tensor
+    LgLfV: torch.Tensor
+    LfLgV: torch.Tensor
+    Lg2V: torch.Tensor
+    cross_f: torch.Tensor
+    cross_g: torch.Tensor
+    edges: EdgeIndex
+    fbar: torch.Tensor
+    g: torch.Tensor
+
+    def detach(self) -> "LieTerms":
+        vals = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            vals[f.name] = v.detach() if isinstance(v, torch.Tensor) else v
+        return LieTerms(**vals)
+
+
+def _join(edge_lists: list[EdgeIndex], B: int, n: int, device) -> EdgeIndex:
+    if not edge_lists:
+        return EdgeIndex.empty(B, n, device=device)
+    out = edge_lists[0]
+    for e in edge_lists[1:]:
+        out = out.cat(e)
+    return out
+
+
+def lie_terms(
+    net: Network,
+    x: torch.Tensor,
+    *,
+    edges: list[EdgeIndex] | None = None,
+    create_graph: bool = False,
+) -> LieTerms:
+    """All first- and second-order Lie derivatives of the certificates at ``x``.
+
+    Parameters
+    ----------
+    net : Network
+    x : (B, n, d)
+        States.
+    edges : list of EdgeIndex, optional
+        One per coupling, as from :meth:`Network.edges`; computed from ``x`` if omitted.
+    create_graph : bool
+        Keep the graph so the terms can be differentiated further (for gradients of a run
+        with respect to parameters). Default False.
+
+    Returns
+    -------
+    LieTerms
+    """
+    B, n, d = x.shape
+    edges = net.edges(x) if edges is None else edges
+    with torch.enable_grad():
+        X = x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)
+        V = net.V(X)
+        (gradV,) = torch.autograd.grad(V.sum(), X, create_graph=True)
+        G = net.g(X)
+        LgV = torch.einsum("bnd,bndm->bnm", gradV, G)
+        src_leaves = [X.detach()[e.batch, e.src].requires_grad_(True) for e in edges]
+        fbar = net.drift(X, edges, src_states=src_leaves)
+        LfV = (gradV * fbar).sum(-1)
+
+        live = [leaf for leaf, e in zip(src_leaves, edges) if e.num_edges > 0]
+        grads = torch.autograd.grad(
+            LfV.sum(), [X] + live, create_graph=create_graph, retain_graph=True, allow_unused=True
+        )
+        dF_dxi = _zero_if_none(grads[0], X)
+        fb = fbar if create_graph else fbar.detach()
+        Gd = G if create_graph else G.detach()
+        Lf2V = (dF_dxi * fb).sum(-1)
+        LgLfV = torch.einsum("bnd,bndm->bnm", dF_dxi, Gd)
+
+        cross_f, cross_g = [], []
+        k = 1
+        for leaf, e in zip(src_leaves, edges):
+            if e.num_edges == 0:
+                continue
+            dF_dxj = _zero_if_none(grads[k], leaf)
+            k += 1
+            cross_f.append((dF_dxj * fb[e.batch, e.src]).sum(-1))
+            cross_g.append(torch.einsum("ed,edm->em", dF_dxj, Gd[e.batch, e.src]))
+        m = G.shape[-1]
+        cf = torch.cat(cross_f) if cross_f else X.new_zeros(0)
+        cg = torch.cat(cross_g) if cross_g else X.new_zeros(0, m)
+
+        LfLgV, Lg2V_rows = [], []
+        for col in range(m):
+            (dGk,) = torch.autograd.grad(
+                LgV[..., col].sum(), X, create_graph=create_graph, retain_graph=True, allow_unused=True
+            ) or (None,)
+            dGk = _zero_if_none(dGk, X)
+            LfLgV.append((dGk * fb).sum(-1))
+            Lg2V_rows.append(torch.einsum("bnd,bndm->bnm", dGk, Gd))
+        LfLgV_t = torch.stack(LfLgV, -1)
+        Lg2V = torch.stack(Lg2V_rows, -2)
+
+    terms = LieTerms(
+        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV_t, Lg2V=Lg2V,
+        cross_f=cf, cross_g=cg, edges=_join([e for e in edges if e.num_edges > 0], B, n, x.device),
+        fbar=fbar, g=G,
+    )
+    return terms if create_graph else terms.detach()
+
+
+def _zero_if_none(t, like):
+    return torch.zeros_like(like) if t is None else t
