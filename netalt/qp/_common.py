@@ -1,0 +1,242 @@
+"""Validation, convexification and shared helpers of the QP filter (internal)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from .types import InputBounds
+
+DTYPE = torch.float64
+
+
+def _shape(t) -> tuple:
+    return tuple(t.shape)
+
+
+def _as_tensor(name: str, x, device=None) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(x, device=device)
+    except Exception as exc:  # pragma: no cover - exotic inputs
+        raise TypeError(f"Invalid value for {name}: cannot convert {type(x).__name__} to a tensor ({exc})")
+    if t.is_complex():
+        raise TypeError(f"Invalid dtype for {name}: got {t.dtype}, expected a real floating dtype")
+    if t.dtype == torch.bool:
+        raise TypeError(f"Invalid dtype for {name}: got {t.dtype}, expected a real floating dtype")
+    t = t.to(DTYPE)
+    return t
+
+
+def _check_finite(name: str, t: torch.Tensor) -> None:
+    if not bool(torch.isfinite(t).all()):
+        bad = (~torch.isfinite(t)).nonzero()
+        idx = tuple(int(i) for i in bad[0])
+        raise ValueError(
+            f"Invalid value for {name}: non-finite entry {t[idx].item()} at index {idx} "
+            f"({bad.shape[0]} non-finite entries in total)"
+        )
+
+
+def _check_shape(name: str, t: torch.Tensor, expected: tuple, symbolic: str) -> None:
+    if _shape(t) != expected:
+        raise ValueError(f"Invalid shape for {name}: got {_shape(t)}, expected {symbolic} = {expected}")
+
+
+def _broadcast(name: str, t: torch.Tensor, shape: tuple, symbolic: str) -> torch.Tensor:
+    try:
+        return torch.broadcast_to(t, shape).clone()
+    except RuntimeError:
+        raise ValueError(
+            f"Invalid shape for {name}: got {_shape(t)}, not broadcastable to {symbolic} = {shape}"
+        ) from None
+
+
+@dataclass
+class Problem:
+    """Validated, float64 problem data (internal)."""
+
+    H: torch.Tensor  # (N,m,m) original (symmetric)
+    Hc: torch.Tensor  # (N,m,m) convexified (PSD part)
+    p: torch.Tensor
+    s: torch.Tensor
+    u_nom: torch.Tensor
+    kind: str
+    lo: Optional[torch.Tensor]
+    hi: Optional[torch.Tensor]
+    r: Optional[torch.Tensor]
+    A: Optional[torch.Tensor]
+    b: Optional[torch.Tensor]
+    convexified: torch.Tensor  # (N,) bool
+    h_scalar: torch.Tensor  # (N,) h with Hc ≈ h I (valid where is_scalar)
+    is_scalar: torch.Tensor  # (N,) bool
+
+    @property
+    def N(self) -> int:
+        return self.u_nom.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.u_nom.shape[1]
+
+    @property
+    def k(self) -> int:
+        return 0 if self.A is None else self.A.shape[1]
+
+    def exact_mask(self) -> torch.Tensor:
+        """Agents for which the exact solver applies (Hc = h I, no extra rows)."""
+        if self.k > 0:
+            return torch.zeros(self.N, dtype=torch.bool, device=self.u_nom.device)
+        return self.is_scalar.clone()
+
+    def subset(self, idx: torch.Tensor) -> "Problem":
+        def sel(t):
+            return None if t is None else t[idx]
+
+        return Problem(
+            H=self.H[idx], Hc=self.Hc[idx], p=self.p[idx], s=self.s[idx], u_nom=self.u_nom[idx],
+            kind=self.kind, lo=sel(self.lo), hi=sel(self.hi), r=sel(self.r), A=sel(self.A),
+            b=sel(self.b), convexified=self.convexified[idx], h_scalar=self.h_scalar[idx],
+            is_scalar=self.is_scalar[idx],
+        )
+
+    # ---- shared numerics -------------------------------------------------
+    def project_U(self, x: torch.Tensor) -> torch.Tensor:
+        """Euclidean projection onto U (closed form), shape (N, m)."""
+        if self.kind == "box":
+            return torch.minimum(torch.maximum(x, self.lo), self.hi)
+        if self.kind == "norm":
+            n = torch.linalg.vector_norm(x, dim=-1)
+            scale = torch.where(n > self.r, self.r / torch.clamp(n, min=1e-300), torch.ones_like(n))
+            return x * scale.unsqueeze(-1)
+        return x.clone()
+
+    def rule(self, u: torch.Tensor, convex: bool = True) -> torch.Tensor:
+        H = self.Hc if convex else self.H
+        return torch.einsum("ni,nij,nj->n", u, H, u) + (self.p * u).sum(-1) + self.s
+
+    def bounds_residual(self, u: torch.Tensor) -> torch.Tensor:
+        """Max positive violation of U and of the extra rows, shape (N,)."""
+        res = torch.zeros(u.shape[0], dtype=u.dtype, device=u.device)
+        if self.kind == "box":
+            res = torch.maximum(res, (self.lo - u).amax(-1))
+            res = torch.maximum(res, (u - self.hi).amax(-1))
+        elif self.kind == "norm":
+            res = torch.maximum(res, torch.linalg.vector_norm(u, dim=-1) - self.r)
+        if self.k > 0:
+            res = torch.maximum(res, (torch.einsum("nkm,nm->nk", self.A, u) - self.b).amax(-1))
+        return res.clamp(min=0)
+
+
+def convexify(H: torch.Tensor):
+    """PSD part of symmetric H: eigenvalues clipped at 0.
+
+    Returns (Hc, convexified_mask). Agents without a negative eigenvalue keep H bit-for-bit.
+    """
+    N, m, _ = H.shape
+    if N == 0:
+        return H.clone(), torch.zeros(0, dtype=torch.bool, device=H.device)
+    evals, evecs = torch.linalg.eigh(H)
+    scale = H.abs().flatten(1).amax(-1)
+    neg = evals.amin(-1) < -1e-13 * (1.0 + scale)
+    Hc = H.clone()
+    if bool(neg.any()):
+        e = evals[neg].clamp(min=0)
+        V = evecs[neg]
+        Hn = V @ torch.diag_embed(e) @ V.transpose(-1, -2)
+        Hc[neg] = 0.5 * (Hn + Hn.transpose(-1, -2))
+    return Hc, neg
+
+
+def scalar_part(Hc: torch.Tensor):
+    """(h, is_scalar): Hc ≈ h I with h >= 0, checked as |Hc - h I| <= 1e-12 (1 + |h|)."""
+    N, m, _ = Hc.shape
+    h = torch.diagonal(Hc, dim1=-2, dim2=-1).mean(-1)
+    eye = torch.eye(m, dtype=Hc.dtype, device=Hc.device)
+    dev = (Hc - h[:, None, None] * eye).abs().flatten(1).amax(-1) if N else h
+    ok = (dev <= 1e-12 * (1.0 + h.abs())) & (h >= -1e-12 * (1.0 + h.abs()))
+    return h.clamp(min=0), ok
+
+
+def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
+    """Convert to float64 tensors and validate; raise errors naming the field."""
+    if not isinstance(bounds, InputBounds):
+        raise TypeError(f"Invalid type for bounds: got {type(bounds).__name__}, expected InputBounds")
+    u_nom = _as_tensor("u_nom", u_nom)
+    dev = u_nom.device
+    if u_nom.dim() != 2:
+        raise ValueError(f"Invalid shape for u_nom: got {_shape(u_nom)}, expected (N, m)")
+    N, m = u_nom.shape
+    if m < 1:
+        raise ValueError(f"Invalid shape for u_nom: got {_shape(u_nom)}, expected m >= 1")
+    H = _as_tensor("H", H, dev)
+    p = _as_tensor("p", p, dev)
+    s = _as_tensor("s", s, dev)
+    _check_shape("H", H, (N, m, m), "(N, m, m)")
+    _check_shape("p", p, (N, m), "(N, m)")
+    _check_shape("s", s, (N,), "(N,)")
+    for name, t in (("H", H), ("p", p), ("s", s), ("u_nom", u_nom)):
+        _check_finite(name, t)
+    asym = (H - H.transpose(-1, -2)).abs().flatten(1).amax(-1) if N else torch.zeros(0)
+    hs = H.abs().flatten(1).amax(-1) if N else torch.zeros(0)
+    bad = asym > 1e-10 * (1.0 + hs)
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0])
+        raise ValueError(
+            f"Invalid value for H: H[{i}] is not symmetric (max |H - H^T| = {asym[i].item():.3g})"
+        )
+    H = 0.5 * (H + H.transpose(-1, -2))
+
+    lo = hi = r = None
+    if bounds.kind == "box":
+        lo = _broadcast("bounds.lower", _as_tensor("bounds.lower", bounds.lower, dev), (N, m), "(N, m)")
+        hi = _broadcast("bounds.upper", _as_tensor("bounds.upper", bounds.upper, dev), (N, m), "(N, m)")
+        _check_finite("bounds.lower", lo)
+        _check_finite("bounds.upper", hi)
+        badb = lo > hi
+        if bool(badb.any()):
+            i, j = (int(x) for x in badb.nonzero()[0])
+            raise ValueError(
+                f"Invalid value for bounds.lower/bounds.upper: lower[{i}, {j}] = {lo[i, j].item()} "
+                f"> upper[{i}, {j}] = {hi[i, j].item()}"
+            )
+    elif bounds.kind == "norm":
+        r = _broadcast("bounds.radius", _as_tensor("bounds.radius", bounds.radius, dev), (N,), "(N,)")
+        _check_finite("bounds.radius", r)
+        badr = r <= 0
+        if bool(badr.any()):
+            i = int(badr.nonzero()[0])
+            raise ValueError(f"Invalid value for bounds.radius: radius[{i}] = {r[i].item()}, expected > 0")
+
+    if (A is None) != (b is None):
+        raise ValueError("A and b must be given together (got only " + ("A" if b is None else "b") + ")")
+    if A is not None:
+        A = _as_tensor("A", A, dev)
+        b = _as_tensor("b", b, dev)
+        if A.dim() != 3:
+            raise ValueError(f"Invalid shape for A: got {_shape(A)}, expected (N, k, m)")
+        k = A.shape[1]
+        _check_shape("A", A, (N, k, m), "(N, k, m)")
+        _check_shape("b", b, (N, k), "(N, k)")
+        _check_finite("A", A)
+        _check_finite("b", b)
+        if k == 0:
+            A = b = None
+        else:
+            # normalise rows (scale-invariant feasibility/KKT tolerances)
+            nrm = torch.linalg.vector_norm(A, dim=-1)
+            if bool((nrm == 0).any()):
+                i, j = (int(x) for x in (nrm == 0).nonzero()[0])
+                raise ValueError(f"Invalid value for A: row A[{i}, {j}] is zero")
+            A = A / nrm.unsqueeze(-1)
+            b = b / nrm
+
+    if not (isinstance(tol, (int, float)) and tol > 0 and tol == tol and tol != float("inf")):
+        raise ValueError(f"Invalid value for tol: got {tol!r}, expected a finite float > 0")
+    if not (isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter >= 1):
+        raise ValueError(f"Invalid value for max_iter: got {max_iter!r}, expected an int >= 1")
+
+    Hc, conv = convexify(H)
+    h, is_scalar = scalar_part(Hc)
+    return Problem(H=H, Hc=Hc, p=p, s=s, u_nom=u_nom, kind=bounds.kind, lo=lo, hi=hi, r=r,
+                   A=A, b=b, convexified=conv, h_scalar=h, is_scalar=is_scalar)

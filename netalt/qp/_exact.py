@@ -1,0 +1,126 @@
+"""Exact, fully vectorised solver for scalar rules ``H = h I`` (internal).
+
+For ``H = h I`` (``h >= 0``) and ``U`` in {R^m, box, ball}, the Lagrangian minimiser
+``u(lam) = argmin_{u in U} |u - u_nom|^2 + lam (h |u|^2 + p.u + s)``
+is ``Proj_U((u_nom - lam p / 2) / (1 + lam h))`` in closed form, the rule value at
+``u(lam)`` is nonincreasing in ``lam``, and the optimum is ``u(lam*)`` with ``lam*`` the
+smallest multiplier for which the rule holds. ``lam*`` is found by bisection for all
+agents at once; the unbounded cases (half-space, ball) are solved in closed form.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._common import Problem
+
+__all__ = ["solve_exact_problem", "violation_minimiser", "BISECTION_ITERS"]
+
+BISECTION_ITERS = 200
+_MAX_DOUBLINGS = 2100  # lam up to 2**2100 would overflow: stop at ~1e300 anyway
+
+
+def violation_minimiser(P: Problem):
+    """Closed-form minimiser over U of the rule ``h|u|^2 + p.u + s`` (closest to u_nom).
+
+    Returns
+    -------
+    u : torch.Tensor, shape (N, m)
+    f_star : torch.Tensor, shape (N,)
+        Minimum rule value (``-inf`` when unbounded below: half-space without bounds).
+    """
+    h, p, u0 = P.h_scalar, P.p, P.u_nom
+    pos = h > 0
+    c = -p / torch.where(pos, 2 * h, torch.ones_like(h)).unsqueeze(-1)  # centre for h > 0
+    pn = torch.linalg.vector_norm(p, dim=-1)
+    if P.kind == "none":
+        u_lin = u0.clone()  # p = 0: constant rule, nothing changes it -> u_nom
+    elif P.kind == "box":
+        u_lin = torch.where(p > 0, P.lo, torch.where(p < 0, P.hi, P.project_U(u0)))
+    else:
+        u_lin = torch.where((pn > 0).unsqueeze(-1),
+                            -P.r.unsqueeze(-1) * p / torch.clamp(pn, min=1e-300).unsqueeze(-1),
+                            P.project_U(u0))
+    u = torch.where(pos.unsqueeze(-1), P.project_U(c), u_lin)
+    f = h * (u * u).sum(-1) + (p * u).sum(-1) + P.s
+    if P.kind == "none":
+        f = torch.where(~pos & (pn > 0), torch.full_like(f, -float("inf")), f)
+    return u, f
+
+
+def _u_of_lam(P: Problem, lam: torch.Tensor) -> torch.Tensor:
+    x = (P.u_nom - 0.5 * lam.unsqueeze(-1) * P.p) / (1 + lam * P.h_scalar).unsqueeze(-1)
+    return P.project_U(x)
+
+
+def _g(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    return P.h_scalar * (u * u).sum(-1) + (P.p * u).sum(-1) + P.s
+
+
+def solve_exact_problem(P: Problem, tol: float):
+    """Solve all agents of ``P`` (which must satisfy ``P.exact_mask()``).
+
+    Returns
+    -------
+    u : (N, m) tensor; feasible : (N,) bool; infeasible_fallback : (N,) bool;
+    n_bisect : int (bisection iterations run)
+    """
+    N, m = P.N, P.m
+    h, p, s, u0 = P.h_scalar, P.p, P.s, P.u_nom
+    u = P.project_U(u0)
+    g0 = _g(P, u)
+    u_v, f_star = violation_minimiser(P)
+    feasible = f_star <= tol
+    todo = (g0 > 0) & feasible
+    infeas = ~feasible
+    # infeasible -> violation minimiser (fallback 1)
+    u = torch.where(infeas.unsqueeze(-1), u_v, u)
+    n_bisect = 0
+    if P.kind == "none" and bool(todo.any()):
+        # closed forms: half-space (h = 0) and ball (h > 0)
+        pn2 = (p * p).sum(-1)
+        hs = todo & (h == 0)
+        u_hs = u0 - (g0 / torch.clamp(pn2, min=1e-300)).unsqueeze(-1) * p
+        ball = todo & (h > 0)
+        hh = torch.where(h > 0, h, torch.ones_like(h))
+        c = -p / (2 * hh).unsqueeze(-1)
+        rho2 = (c * c).sum(-1) - s / hh
+        rho = torch.sqrt(torch.clamp(rho2, min=0))
+        d = u0 - c
+        dn = torch.linalg.vector_norm(d, dim=-1)
+        u_b = c + d * (rho / torch.clamp(dn, min=1e-300)).unsqueeze(-1)
+        u = torch.where(hs.unsqueeze(-1), u_hs, u)
+        u = torch.where(ball.unsqueeze(-1), u_b, u)
+        # guard rounding: if the closed form misses the rule by more than tol, bisect those
+        miss = todo & (_g(P, u) > tol)
+        todo = miss
+        if not bool(todo.any()):
+            return u, feasible, infeas, 0
+    if bool(todo.any()):
+        idx = todo.nonzero().squeeze(-1)
+        Q = P.subset(idx)
+        lo = torch.zeros(idx.numel(), dtype=u.dtype, device=u.device)
+        hi = torch.ones_like(lo)
+        ok = _g(Q, _u_of_lam(Q, hi)) <= 0
+        it = 0
+        while not bool(ok.all()) and it < _MAX_DOUBLINGS:
+            lo = torch.where(ok, lo, hi)
+            hi = torch.where(ok, hi, hi * 2)
+            ok = ok | (_g(Q, _u_of_lam(Q, hi)) <= 0) | (hi > 1e300)
+            it += 1
+        for _ in range(BISECTION_ITERS):
+            mid = 0.5 * (lo + hi)
+            okm = _g(Q, _u_of_lam(Q, mid)) <= 0
+            hi = torch.where(okm, mid, hi)
+            lo = torch.where(okm, lo, mid)
+            n_bisect += 1
+            if bool(((hi - lo) <= 1e-15 * hi).all()):
+                break
+        ub = _u_of_lam(Q, hi)
+        # touching case (min of rule over U is in (0, tol]): u(lam) only reaches it in the
+        # limit; use the violation minimiser if it is better.
+        gb = _g(Q, ub)
+        use_v = gb > 0
+        ub = torch.where(use_v.unsqueeze(-1), u_v[idx], ub)
+        u = u.clone()
+        u[idx] = ub
+    return u, feasible, infeas, n_bisect
