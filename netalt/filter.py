@@ -1,0 +1,135 @@
+"""The one class a user needs: :class:`HamiltonFilter` turns states into filtered inputs.
+
+One call is the pipeline ``states -> edges -> fbar, g -> Lie terms -> rule rows -> QP -> u``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .edges import EdgeIndex
+from .importance import Importance
+from .network import Network
+from .nominal import MinNormCLF, NominalController
+from .qp import InputBounds, QPResult, solve
+from .rule import RuleOptions, RuleRows, input_rate, rule_rows
+from .terms import LieTerms, lie_terms
+
+__all__ = ["HamiltonFilter", "FilterOutput"]
+
+
+@dataclass
+class FilterOutput:
+    """What one filter call computed (all batch first).
+
+    Attributes
+    ----------
+    u : (B, n, m) the filtered inputs
+    u_nom : (B, n, m) the nominal inputs
+    udot : (B, n, m) the rule's estimate of the input rate at ``u``
+    terms : LieTerms at the state
+    rows : RuleRows (built for the baseline too: what the rule would have said)
+    qp : QPResult over the ``B * n`` agents, or None for the baseline
+    weights : (B, n)
+    edges : list of EdgeIndex, one per coupling
+    """
+
+    u: torch.Tensor
+    u_nom: torch.Tensor
+    udot: torch.Tensor
+    terms: LieTerms
+    rows: RuleRows | None
+    qp: QPResult | None
+    weights: torch.Tensor
+    edges: list[EdgeIndex]
+
+
+class HamiltonFilter:
+    """Filter nominal inputs through Hamilton's rule, for a batch of scenarios at once.
+
+    Parameters
+    ----------
+    net : Network
+    weights : Importance, array or callable
+        Task importance ``w_i(t) > 0``.
+    dt : float
+        Control period; the input-rate estimate divides by it.
+    rule : RuleOptions
+    nominal : NominalController
+        Default :class:`~netalt.nominal.MinNormCLF`.
+    bounds : InputBounds
+        The input set ``U`` (default none).
+    solver : {"auto", "exact", "qpth"}
+    objective : {"track", "min_norm"}
+        ``min |u - u_nom|^2`` (default) or the problem statement's ``min |u|^2``.
+    """
+
+    def __init__(
+        self,
+        net: Network,
+        *,
+        weights,
+        dt: float,
+        rule: RuleOptions = RuleOptions(),
+        nominal: NominalController | None = None,
+        bounds: InputBounds = InputBounds(),
+        solver: str = "auto",
+        objective: str = "track",
+    ):
+        if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
+            raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+        if objective not in ("track", "min_norm"):
+            raise ValueError(f"objective must be 'track' or 'min_norm', got {objective!r}")
+        self.net = net
+        self.weights = weights if isinstance(weights, Importance) else Importance(weights)
+        self.dt = float(dt)
+        self.rule = rule
+        self.nominal = nominal if nominal is not None else MinNormCLF()
+        self.bounds = bounds
+        self.solver = solver
+        self.objective = objective
+
+    def __call__(self, x: torch.Tensor, u_prev: torch.Tensor, t: float = 0.0, *, create_graph: bool = False) -> FilterOutput:
+        """Filtered inputs at state ``x: (B, n, d)`` given the previous inputs ``u_prev: (B, n, m)``."""
+        net = self.net
+        B, n, _ = x.shape
+        edges = net.edges(x)
+        terms = lie_terms(net, x, edges=edges, create_graph=create_graph)
+        u_nom = self.nominal(net, x, terms, t)
+        mask = net.input_mask().to(u_nom.dtype)
+        u_nom = u_nom * mask
+        w = self.weights(t, B, n, dtype=x.dtype, device=x.device)
+        s1, s2 = net.certificate.gains(B, n, dtype=x.dtype, device=x.device)
+        m = net.m
+        # The rows are built for the baseline too, to record what the rule would have said.
+        rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
+        if not self.rule.enabled:
+            u = _project_bounds(u_nom, self.bounds)
+            udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
+            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges)
+        target = u_nom if self.objective == "track" else torch.zeros_like(u_nom)
+        res = solve(
+            rows.H.reshape(B * n, m, m),
+            rows.p.reshape(B * n, m),
+            rows.s.reshape(B * n),
+            target.reshape(B * n, m),
+            bounds=self.bounds,
+            solver=self.solver,
+        )
+        u = res.u.reshape(B, n, m) * mask
+        udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges)
+
+
+def _project_bounds(u: torch.Tensor, bounds: InputBounds) -> torch.Tensor:
+    if bounds.kind == "none":
+        return u
+    if bounds.kind == "box":
+        lo = torch.as_tensor(bounds.lower, dtype=u.dtype, device=u.device)
+        hi = torch.as_tensor(bounds.upper, dtype=u.dtype, device=u.device)
+        return torch.maximum(torch.minimum(u, hi), lo)
+    r = torch.as_tensor(bounds.radius, dtype=u.dtype, device=u.device).reshape(-1)
+    r = r.reshape(1, -1, 1) if r.numel() > 1 else r.reshape(1, 1, 1)
+    norm = u.norm(dim=-1, keepdim=True)
+    return u * torch.clamp(r / torch.clamp(norm, min=1e-300), max=1.0)

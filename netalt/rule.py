@@ -1,0 +1,169 @@
+"""Hamilton's rule as a per-agent constraint ``u^T H u + p.u + s <= 0``.
+
+Agent ``i``'s rule (``eq:hamiltons_rule_CCLF``)::
+
+    b_i(u_i, u_i') + sum_{j in N_i^-} r_ij a_ji(u_i) <= 0,        r_ij = w_j / w_i
+
+involves only ``u_i`` once the input rate ``u_i'`` is estimated from ``u_i`` (Assumption 3),
+so the ``n`` rules are independent given the state and are solved in one batched call.
+"""
+from __future__ import annotations
+
+import difflib
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import torch
+
+from .cclf import q_c, scatter_nodes
+from .terms import LieTerms
+
+__all__ = ["RuleOptions", "RuleRows", "rule_rows", "input_rate", "rule_lhs"]
+
+_CHOICES = {
+    "order": ("second", "first"),
+    "rate": ("backward", "nominal"),
+    "accounting": ("out", "in_out"),
+}
+
+
+@dataclass(frozen=True)
+class RuleOptions:
+    """How the rule is built.
+
+    Parameters
+    ----------
+    enabled : bool
+        False gives the no-rule baseline: the nominal input (within bounds) is applied.
+    order : {"second", "first"}
+        ``"second"``: the CCLF rule ``eq:hamiltons_rule_CCLF`` (default).  ``"first"``: the
+        Section II rule ``eq:alt_cond_example`` generalised with ``r_ij`` and all
+        out-neighbours: ``L_g V_i u_i + sum_{j in N_i^-} r_ij a_ji(u_i) <= 0`` (cost
+        ``C_i = -P_i``, benefit ``B_j = -a_ji``).
+    quadratic : bool
+        Keep ``u^T L_g^2 V u`` in ``b_i`` (default, NOTES.md point 1).  False drops it as the
+        paper's simulation section does; the recorded ``phi2`` always keeps it, because it is
+        part of the true ``V''``.
+    rate : {"backward", "nominal"}
+        The estimate of ``u_i'`` (NOTES.md point 3): ``"backward"`` ``(u_i - u_i^prev)/dt``
+        (default); ``"nominal"`` ``(u_nom_i - u_i)/dt``, the printed ``(u_0 - u_i)/dt`` with
+        ``u_0`` the nominal input.
+    accounting : {"out", "in_out"}
+        ``"out"``: agent ``i`` weighs its effect on ``N_i^-`` (the paper).  ``"in_out"``: it
+        also adds ``r_ij a_ij`` for its in-neighbours ``j in N_i^+`` at their previous inputs,
+        a variant studied for directed graphs (see docs/experiments.md).
+    """
+
+    enabled: bool = True
+    order: Literal["second", "first"] = "second"
+    quadratic: bool = True
+    rate: Literal["backward", "nominal"] = "backward"
+    accounting: Literal["out", "in_out"] = "out"
+
+    def __post_init__(self):
+        for key, allowed in _CHOICES.items():
+            val = getattr(self, key)
+            if val not in allowed:
+                close = difflib.get_close_matches(str(val), allowed, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"rule.{key} must be one of {allowed}, got {val!r}{hint}")
+        for key in ("enabled", "quadratic"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"rule.{key} must be true or false, got {getattr(self, key)!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RuleRows:
+    """Every agent's rule as ``u^T H u + p.u + s <= 0``.
+
+    Attributes
+    ----------
+    H : (B, n, m, m) symmetric
+    p : (B, n, m)
+    s : (B, n)
+    r : (E,)  ``r = w_dst / w_src`` of every edge (the relatedness of ``src`` to ``dst``)
+    """
+
+    H: torch.Tensor
+    p: torch.Tensor
+    s: torch.Tensor
+    r: torch.Tensor
+
+    def value(self, u: torch.Tensor) -> torch.Tensor:
+        """``u^T H u + p.u + s``. ``u: (B, n, m) -> (B, n)``."""
+        return torch.einsum("bnk,bnkl,bnl->bn", u, self.H, u) + (self.p * u).sum(-1) + self.s
+
+
+def relatedness(terms: LieTerms, weights: torch.Tensor) -> torch.Tensor:
+    """``r_{src,dst} = w_dst / w_src`` per edge. ``weights: (B, n) -> (E,)``."""
+    e = terms.edges
+    return weights[e.batch, e.dst] / weights[e.batch, e.src]
+
+
+def rule_rows(
+    terms: LieTerms,
+    weights: torch.Tensor,
+    sigma1: torch.Tensor,
+    sigma2: torch.Tensor,
+    *,
+    u_prev: torch.Tensor,
+    u_nom: torch.Tensor,
+    dt: float,
+    options: RuleOptions = RuleOptions(),
+) -> RuleRows:
+    """Build every agent's rule.
+
+    Parameters
+    ----------
+    terms : LieTerms at the current state
+    weights : (B, n) importance ``w_i > 0``
+    sigma1, sigma2 : (B, n)
+    u_prev : (B, n, m) the inputs applied at the previous step
+    u_nom : (B, n, m) the nominal inputs now
+    dt : float, the step the rate estimate uses
+    options : RuleOptions
+
+    Returns
+    -------
+    RuleRows
+    """
+    B, n, m = terms.LgV.shape
+    e = terms.edges
+    r = relatedness(terms, weights)
+    # Out-neighbour effects, collected at the source: sum_{j in N_i^-} r_ij a_ji(u_i).
+    p_out = scatter_nodes(r.unsqueeze(-1) * terms.cross_g, e.src_flat, B, n)
+    s_out = scatter_nodes(r * terms.cross_f, e.src_flat, B, n)
+    if options.accounting == "in_out":
+        # In-neighbour effects on i, a_ij(u_j^prev), weighted like the out-terms by w_j / w_i.
+        a_in = terms.cross_f + (terms.cross_g * u_prev[e.batch, e.src]).sum(-1)
+        r_in = weights[e.batch, e.src] / weights[e.batch, e.dst]
+        s_out = s_out + scatter_nodes(r_in * a_in, e.dst_flat, B, n)
+    if options.order == "first":
+        H = terms.LgV.new_zeros(B, n, m, m)
+        return RuleRows(H=H, p=terms.LgV + p_out, s=s_out, r=r)
+    q, c = q_c(terms, sigma1, sigma2)
+    inv_dt = 1.0 / dt
+    if options.rate == "backward":
+        p_rate, s_rate = inv_dt * terms.LgV, -inv_dt * (terms.LgV * u_prev).sum(-1)
+    else:
+        p_rate, s_rate = -inv_dt * terms.LgV, inv_dt * (terms.LgV * u_nom).sum(-1)
+    if options.quadratic:
+        H = 0.5 * (terms.Lg2V + terms.Lg2V.transpose(-1, -2))
+    else:
+        H = terms.Lg2V.new_zeros(B, n, m, m)
+    return RuleRows(H=H, p=q + p_out + p_rate, s=c + s_out + s_rate, r=r)
+
+
+def input_rate(u: torch.Tensor, *, u_prev: torch.Tensor, u_nom: torch.Tensor, dt: float, options: RuleOptions) -> torch.Tensor:
+    """The rule's estimate of ``u'`` at the chosen ``u``. All ``(B, n, m)``."""
+    if options.rate == "backward":
+        return (u - u_prev) / dt
+    return (u_nom - u) / dt
+
+
+def rule_lhs(rows: RuleRows, u: torch.Tensor) -> torch.Tensor:
+    """The rule's left-hand side at ``u`` (``<= 0`` means the rule holds). ``(B, n, m) -> (B, n)``."""
+    return rows.value(u)

@@ -1,0 +1,108 @@
+"""The record of a run and its file format, ``trajectory.npz``."""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Trajectory", "load_trajectory", "STEP_FIELDS"]
+
+#: Per-step arrays, each with leading axis T (steps) then B (scenarios).
+STEP_FIELDS = (
+    "u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
+    "solver", "fallback", "sum_w_phi2", "theorem1_checked", "theorem1_violation", "num_edges",
+    "min_separation",
+)
+
+
+@dataclass
+class Trajectory:
+    """Everything recorded in a (batched) run.
+
+    Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, per-step
+    fields ``(T, B, n[, m])`` (see :data:`STEP_FIELDS`), ``goals (B, n, p)``.  ``meta`` holds
+    every parameter needed to recompute ``phi2``.  ``cut`` is True when the run stopped early
+    (interrupt, error, or non-finite state) and ``cut_reason`` says why.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    steps: dict = field(default_factory=dict)
+    goals: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+    edges: list = field(default_factory=list)
+    cut: bool = False
+    cut_reason: str = ""
+
+    @property
+    def T(self) -> int:
+        return int(self.x.shape[0] - 1)
+
+    def __getattr__(self, name):
+        steps = self.__dict__.get("steps", {})
+        if name in steps:
+            return steps[name]
+        raise AttributeError(name)
+
+    def scenario(self, b: int) -> dict:
+        """Arrays of scenario ``b`` in the file layout (time first, no scenario axis)."""
+        out = {"t": self.t, "x": self.x[:, b]}
+        for k, v in self.steps.items():
+            out[k] = v[:, b]
+        if self.goals is not None:
+            out["goals"] = self.goals[b]
+        return out
+
+    def save(self, path: str | os.PathLike, *, scenario: int = 0) -> str:
+        """Write ``trajectory.npz`` for one scenario (atomically: a temp file then a rename).
+
+        Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``u, u_nom, udot (T, n, m)``,
+        ``phi0, phi1, phi2, rule_lhs, weights, feasible, active, solver, fallback (T, n)``,
+        ``sum_w_phi2, theorem1_checked, theorem1_violation, num_edges, min_separation (T,)``,
+        ``goals (n, p)``, ``edges_t, edges_src, edges_dst (E_total,)`` (the interaction graph of
+        every step), ``cut ()``, and ``meta`` (JSON text).
+        """
+        path = os.fspath(path)
+        arrays = self.scenario(scenario)
+        e_t, e_s, e_d = [], [], []
+        for k, per_step in enumerate(self.edges):
+            b, s, d = per_step
+            sel = b == scenario
+            e_t.append(np.full(int(sel.sum()), k, dtype=np.int64))
+            e_s.append(s[sel])
+            e_d.append(d[sel])
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, dtype=np.int64)
+        meta = dict(self.meta, cut=self.cut, cut_reason=self.cut_reason, scenario_index=scenario)
+        tmp = path + ".tmp.npz"
+        np.savez_compressed(
+            tmp, **arrays, edges_t=cat(e_t), edges_src=cat(e_s), edges_dst=cat(e_d),
+            cut=np.array(self.cut), meta=np.array(json.dumps(meta, default=_json_default)),
+        )
+        os.replace(tmp, path)
+        return path
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    try:
+        import torch
+
+        if isinstance(o, torch.Tensor):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    return repr(o)
+
+
+def load_trajectory(path: str | os.PathLike) -> dict:
+    """Read a ``trajectory.npz`` into a dict of arrays, with ``meta`` parsed from JSON."""
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in z.files}
+    out["meta"] = json.loads(str(out["meta"]))
+    out["cut"] = bool(out["cut"])
+    return out
