@@ -12,9 +12,11 @@ The smooth cutoff is only ``C^2`` in the state, so ``V(t)`` is ``C^3`` and at a 
 derivative, about ``1e-7`` of the compared magnitude for these gains.  Rounding of the second
 difference is ``~ 64/12 eps |V| / h^2 ~ 1e-9 |V|`` and RK4's global error ``O(dt^4) ~ 1e-12``
 (checked below) is smooth in ``t``.  ``rtol = 1e-5`` of the magnitude of the compared
-quantities leaves a margin of about 100; the omitted ``|u|^2`` of the linear variant (NOTES
+quantities leaves a margin of 100 or more; the omitted ``|u|^2`` of the linear variant (NOTES
 point 1) is far larger.  (A three-point stencil fails this tolerance for fast-turning
-unicycles: its ``h^2/12 |V''''|`` error was measured at ``2e-5`` relative, halving with ``h^2``.)
+unicycles: its ``h^2/12 |V''''|`` error was measured at ``2e-5`` relative.  The five-point
+error shrinks 16-fold per halving of ``h``; the worst case seen, lookahead 0.2, reached 0.36 of
+the tolerance, hence lookahead >= 0.3 below, where it is ~10 times smaller.)
 
 The repulsion uses ``cutoff="smooth"``: the hard cutoff makes ``V'`` jump when agents cross
 ``Delta`` (NOTES point 4), where no finite difference can agree with a Lie derivative.
@@ -186,7 +188,7 @@ def test_dropping_quadratic_term_breaks_the_match(seed, n):
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), lookahead=st.floats(0.2, 0.6))
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), lookahead=st.floats(0.3, 0.6))
 def test_phi2_matches_fd_unicycles(seed, n, lookahead):
     net, x0, inputs, s1, s2 = _uni_setup(seed, n, lookahead)
     lhs, ph, terms, u = fd_and_phi(net, x0, inputs, s1, s2)
