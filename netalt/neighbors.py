@@ -171,21 +171,38 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
         uniq, key = torch.unique(key * m + comp[:, d], sorted=True, return_inverse=True)
         levels.append((m, uniq))
     num_cells = int(key.max()) + 1
-    order = torch.argsort(key, stable=True)
+    order = torch.argsort(key, stable=True)  # agents sorted by cell; work in sorted positions
+    skey = key[order]
     cell_count = torch.bincount(key, minlength=num_cells)
     cell_start = cell_count.cumsum(0) - cell_count
-    yf = y.reshape(N, p)
-    agents = torch.arange(N, device=dev)
-    out = []
-    for offset in itertools.product((-1, 0, 1), repeat=p):
-        q, valid = batch, torch.ones(N, dtype=torch.bool, device=dev)
-        for d, (m, uniq) in enumerate(levels):
-            code = q * m + (comp[:, d] + offset[d])
+    rep = order[cell_start]  # one agent per cell
+    ccomp, cbatch = comp[rep], batch[rep]
+    ys = y.reshape(N, p)[order]
+    positions = torch.arange(N, device=dev)
+
+    cache = {(): (cbatch, torch.ones(num_cells, dtype=torch.bool, device=dev))}
+
+    def neighbour_cell(offset):
+        """(K,) id of cell ``c + offset`` for every occupied cell ``c``, and whether it exists."""
+        if offset not in cache:
+            q, valid = neighbour_cell(offset[:-1])
+            d = len(offset) - 1
+            m, uniq = levels[d]
+            code = q * m + (ccomp[:, d] + offset[d])
             pos = torch.searchsorted(uniq, code).clamp_(max=uniq.numel() - 1)
-            valid &= uniq[pos] == code
-            q = pos
-        cnt = torch.where(valid, cell_count[q], 0)
-        start = cell_start[q]
+            cache[offset] = (pos, valid & (uniq[pos] == code))
+        return cache[offset]
+
+    out = []
+    # Half of the offsets (zero, and those whose first non-zero entry is +1): the pairs
+    # found through offset -o are the mirror images of those found through o.
+    for offset in itertools.product((-1, 0, 1), repeat=p):
+        if next((o for o in offset if o), 1) < 0:
+            continue
+        mirror = any(offset)
+        q, valid = neighbour_cell(offset)
+        cnt = torch.where(valid, cell_count[q], 0)[skey]  # (N,) candidates per agent
+        start = cell_start[q][skey]
         csum = cnt.cumsum(0)
         total = int(csum[-1])
         if total == 0:
@@ -197,19 +214,21 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
             if a >= b:
                 continue
             c = cnt[a:b]
-            dst = agents[a:b].repeat_interleave(c)
+            dst = positions[a:b].repeat_interleave(c)
             first = torch.cumsum(c, 0) - c
-            rank = torch.arange(dst.numel(), device=dev) - first.repeat_interleave(c)
-            src = order[start[a:b].repeat_interleave(c) + rank]
-            ok = _keep(_sq_dist(yf[dst], yf[src]), r2, strict)
-            if not include_self:
+            src = (start[a:b] - first).repeat_interleave(c) + torch.arange(dst.numel(), device=dev)
+            ok = _keep(_sq_dist(ys[dst], ys[src]), r2, strict)
+            if not (include_self or mirror):
                 ok &= src != dst
-            dst, src = dst[ok], src[ok]
-            out.append((dst // n, dst % n, src % n))
+            dst, src = order[dst[ok]], order[src[ok]]
+            out.append((dst, src))
+            if mirror:
+                out.append((src, dst))
     if not out:
         z = torch.zeros(0, dtype=torch.int64, device=dev)
         return z, z.clone(), z.clone()
-    return tuple(torch.cat(t) for t in zip(*out))
+    dst, src = (torch.cat(t) for t in zip(*out))
+    return dst // n, dst % n, src % n
 
 
 def fixed_edges_from_digraph(graph, nodelist: list, num_batch: int) -> EdgeIndex:

@@ -107,8 +107,10 @@ def simulate(
     t0 : float
         Time of the first step (for time-varying weights, and for resumed runs).
     theorem_tol : float
-        A Theorem 1 violation is ``sum_i w_i phi2_i > theorem_tol * scale`` with ``scale`` from
-        :func:`theorem1_scale`.
+        A Theorem 1 violation is ``sum_i w_i phi2_i > sum_i w_i max(lhs_i, 0) + theorem_tol * scale``
+        (``lhs_i`` the rule's left-hand side at the applied input, i.e. the solver's residual;
+        ``scale`` from :func:`theorem1_scale`), checked on steps where the graph is undirected
+        and every agent's rule was feasible and solved without fallback.
     record_edges : bool
         Keep every step's interaction graph (memory grows with the number of edges).
     progress : bool, optional
@@ -197,7 +199,10 @@ def simulate(
             und = _undirected(out.terms.edges)
             obeyed = feas.all(-1) & (fb == FALLBACK_NONE).all(-1)
             checked = und & obeyed & monitor
-            viol = checked & (sum_w > theorem_tol * theorem1_scale(out, parts, s1, s2))
+            # The solver meets each rule to its tolerance, not exactly: Theorem 1 then bounds the
+            # sum by the weighted residuals, which are tiny but can be multiplied by w = 1e6.
+            slack = (w * torch.clamp(lhs, min=0.0)).sum(-1)
+            viol = checked & (sum_w > slack + theorem_tol * theorem1_scale(out, parts, s1, s2))
             y = net.output(x)
             x_new = step_fn(net, x, out.u, dt)
             bad_u = not bool(torch.isfinite(out.u).all())

@@ -53,6 +53,8 @@ __all__ = [
 DEFAULT_MAX_ITER = 50
 #: tolerance for accepting a qpth answer against the exact one (where exact applies)
 EXACT_AGREE_TOL = 1e-7
+#: SQP polishing iterations (batched qpth calls) after the cutting planes
+POLISH_ITERS = 3
 
 
 class _Acc:
@@ -114,6 +116,7 @@ def _run_qpth(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float, max_iter: in
     acc.cut_iters = max(acc.cut_iters, it)
     if Pq.kind == "box":  # qpth is accurate to ~1e-12: snap into the box
         x = torch.where(torch.isfinite(x), torch.minimum(torch.maximum(x, Pq.lo), Pq.hi), x)
+    x = Q_.sqp_polish(Pq, x, conv & torch.isfinite(x).all(-1), tol, POLISH_ITERS, stats)
     # ---- verification ---------------------------------------------------
     finite = torch.isfinite(x).all(-1)
     xs = torch.where(finite.unsqueeze(-1), x, torch.zeros_like(x))

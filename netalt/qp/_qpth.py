@@ -166,13 +166,11 @@ def _subsets(C: int, m: int):
     return out
 
 
-def kkt_ok(P: Problem, u: torch.Tensor, *, act_tol: float = 1e-7, kkt_tol: float = 1e-7):
-    """KKT check of ``u`` for min |u - u_nom|^2 over rule(Hc) ∩ U ∩ rows.
+def _kkt(P: Problem, u: torch.Tensor, act_tol: float):
+    """Best KKT residual and multipliers (w.r.t. unit normals) at u.
 
-    ``u_nom - u`` must be a nonnegative combination of the (unit) outward normals of the
-    constraints active at ``u`` (value >= -act_tol). Checked exactly by enumerating the
-    linearly independent subsets of at most m active normals (Caratheodory) with a batched
-    least-squares solve. Returns a (N,) bool mask.
+    Constraint order: rule, then box coordinates (nearer side) or ball, then extra rows.
+    Returns (best_residual (N,), mu (N, C), |u_nom - u| (N,), rule gradient norm (N,)).
     """
     N, m = u.shape
     dt, dev = u.dtype, u.device
@@ -203,6 +201,7 @@ def kkt_ok(P: Problem, u: torch.Tensor, *, act_tol: float = 1e-7, kkt_tol: float
     rn = torch.linalg.vector_norm(r, dim=-1)
     best = rn.clone()
     C = Nr.shape[1]
+    mu_best = torch.zeros(N, C, dtype=dt, device=dev)
     for comb in _subsets(C, m):
         S, t = comb.shape
         M = Nr[:, comb].transpose(-1, -2)  # (N, S, m, t)
@@ -212,9 +211,80 @@ def kkt_ok(P: Problem, u: torch.Tensor, *, act_tol: float = 1e-7, kkt_tol: float
         res = torch.linalg.vector_norm(torch.einsum("nsmt,nst->nsm", M, mu) - r[:, None, :], dim=-1)
         valid = act[:, comb].all(-1) & (mu >= -1e-9 * (1 + rn[:, None, None])).all(-1)
         res = torch.where(valid, res, torch.full_like(res, float("inf")))
-        best = torch.minimum(best, res.amin(-1))
+        rmin, smin = res.min(-1)
+        better = rmin < best
+        if bool(better.any()):
+            full = torch.zeros(N, C, dtype=dt, device=dev)
+            full.scatter_(1, comb[smin], mu[torch.arange(N), smin].clamp(min=0))
+            mu_best = torch.where(better.unsqueeze(-1), full, mu_best)
+            best = torch.where(better, rmin, best)
+    return best, mu_best, rn, gn
+
+
+def kkt_ok(P: Problem, u: torch.Tensor, *, act_tol: float = 1e-7, kkt_tol: float = 1e-8):
+    """KKT check of ``u`` for min |u - u_nom|^2 over rule(Hc) ∩ U ∩ rows.
+
+    ``u_nom - u`` must be a nonnegative combination of the (unit) outward normals of the
+    constraints active at ``u`` (value >= -act_tol), up to ``kkt_tol (1 + |u_nom - u|)``.
+    Checked exactly by enumerating the subsets of at most m active normals (Caratheodory)
+    with a batched least-squares solve. Returns a (N,) bool mask.
+    """
+    best, _, rn, _ = _kkt(P, u, act_tol)
     ok = best <= kkt_tol * (1 + rn)
     return ok & torch.isfinite(u).all(-1)
+
+
+def sqp_polish(P: Problem, x: torch.Tensor, mask: torch.Tensor, tol: float, iters: int,
+               stats: QpthStats):
+    """Newton/SQP refinement of Kelley iterates (Kelley stalls at ~1e-7 along curved faces).
+
+    Each iteration is ONE batched qpth call on the agents in ``mask``: the QP uses the
+    Hessian of the Lagrangian (multipliers from the KKT least squares) and the
+    linearisations of the rule and of the ball at the current point. A step is kept only
+    if it stays feasible (rule <= tol * 1e-3, bounds <= 1e-12).
+    """
+    if not bool(mask.any()):
+        return x
+    idx = mask.nonzero().squeeze(-1)
+    Pq = P.subset(idx)
+    n, m = Pq.N, Pq.m
+    dt, dev = x.dtype, x.device
+    eye = torch.eye(m, dtype=dt, device=dev)
+    Glin, hlin = linear_rows(Pq)
+    y = x[idx].clone()
+    far = _FAR * (1 + torch.linalg.vector_norm(y, dim=-1) + torch.linalg.vector_norm(Pq.u_nom, dim=-1))
+    e1 = torch.zeros(m, dtype=dt, device=dev)
+    e1[0] = 1.0
+    ctol = tol * _CUT_TOL_FACTOR
+    for _ in range(iters):
+        _, mu, _, gn = _kkt(Pq, y, 1e-6)
+        lam = 2 * mu[:, 0] / torch.clamp(gn, min=1e-300)
+        Hs = 2 * eye + 2 * lam[:, None, None] * Pq.Hc
+        qv = -2 * Pq.u_nom - 2 * lam[:, None] * torch.einsum("nij,nj->ni", Pq.Hc, y)
+        g, grad = _quad_value_grad(Pq.Hc, Pq.p, Pq.s, y)
+        gnn = torch.clamp(gn, min=1e-300)
+        rows_G = [torch.where((gn > 0)[:, None], grad / gnn[:, None], e1.expand(n, m)).unsqueeze(1)]
+        rows_h = [torch.where(gn > 0, ((grad * y).sum(-1) - g) / gnn, far).unsqueeze(1)]
+        if Pq.kind == "norm":
+            yn = torch.linalg.vector_norm(y, dim=-1)
+            lam_b = mu[:, 1] / torch.clamp(yn, min=1e-300)
+            Hs = Hs + 2 * lam_b[:, None, None] * eye
+            qv = qv - 2 * lam_b[:, None] * y
+            d = y / torch.clamp(yn, min=1e-300)[:, None]
+            # linearisation of |u|^2 <= r^2 at y: 2y.u <= |y|^2 + r^2
+            rows_G.append(d.unsqueeze(1))
+            rows_h.append(((yn * yn + Pq.r * Pq.r) / (2 * torch.clamp(yn, min=1e-300))).unsqueeze(1))
+        G = torch.cat([Glin] + rows_G + [e1.expand(n, 1, m)], 1)
+        h = torch.cat([hlin] + rows_h + [far.unsqueeze(-1)], 1)
+        z = qp_call(Hs, qv, G, h, stats)
+        if Pq.kind == "box":
+            z = torch.minimum(torch.maximum(z, Pq.lo), Pq.hi)
+        zs = torch.where(torch.isfinite(z), z, y)
+        good = torch.isfinite(z).all(-1) & (Pq.rule(zs) <= ctol) & (Pq.bounds_residual(zs) <= 1e-12)
+        y = torch.where(good[:, None], zs, y)
+    out = x.clone()
+    out[idx] = y
+    return out
 
 
 def violation_minimiser_qpth(P: Problem, tol: float, max_iter: int, stats: QpthStats):

@@ -1,0 +1,75 @@
+"""Command line: ``netalt run NAME_OR_FILE --out DIR``, ``netalt list``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["main"]
+
+
+def _cmd_list(args) -> int:
+    from .scenarios import BUILTIN
+
+    for name, spec in BUILTIN.items():
+        print(f"{name:16s} {spec['description']}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from .runner import run_scenario
+    from .scenarios import ScenarioError, apply_overrides, load_scenario, validate_spec
+    from .simulate import SimulationError
+
+    try:
+        spec = apply_overrides(load_scenario(args.scenario), args.set)
+        validate_spec(spec)
+    except ScenarioError as exc:
+        print(f"netalt: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        res = run_scenario(spec, args.out, baseline=args.baseline, figures=not args.no_figures, progress=not args.quiet)
+    except ScenarioError as exc:
+        print(f"netalt: error: {exc}", file=sys.stderr)
+        return 2
+    except SimulationError as exc:
+        print(f"netalt: run failed, partial trajectory saved in {args.out}: {exc}", file=sys.stderr)
+        return 1
+    traj = res["rule"]["trajectory"]
+    if args.rerun or args.rerun_spawn or args.rerun_web:
+        from .rerun_log import log_run
+
+        log_run(traj, res["rule"]["spec"], path=args.rerun, spawn=args.rerun_spawn, web=args.rerun_web)
+    m = res["rule"]["metrics"]
+    summary = {k: m.get(k) for k in ("scenario", "steps", "all_arrived", "arrival_time", "detour", "min_separation",
+                                      "infeasible_steps", "theorem1_violations", "cut")}
+    print(json.dumps(summary, default=str))
+    if traj.cut:
+        print(f"netalt: run cut short: {traj.cut_reason}; the completed steps are saved", file=sys.stderr)
+        return 130 if "interrupted" in traj.cut_reason else 1
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="netalt", description="Hamilton's rule for altruism in multi-agent systems")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_list = sub.add_parser("list", help="list the built-in scenarios")
+    p_list.set_defaults(fn=_cmd_list)
+    p_run = sub.add_parser("run", help="run a built-in scenario or a TOML file")
+    p_run.add_argument("scenario", help="built-in name (see `netalt list`) or path to a .toml file")
+    p_run.add_argument("--out", required=True, help="output folder")
+    p_run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a scenario field, dotted keys (e.g. rule.quadratic=false, couplings.0.gamma=0.2)")
+    p_run.add_argument("--baseline", action="store_true", help="also run without the rule into OUT/baseline and draw comparison.png")
+    p_run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p_run.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_run.add_argument("--rerun", metavar="FILE", help="write a Rerun recording (.rrd)")
+    p_run.add_argument("--rerun-spawn", action="store_true", help="open the Rerun desktop viewer")
+    p_run.add_argument("--rerun-web", action="store_true", help="serve the Rerun web viewer on localhost")
+    p_run.set_defaults(fn=_cmd_run)
+    args = parser.parse_args(argv)
+    return args.fn(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,87 @@
+"""Run metrics: arrival, path length and detour, separation, feasibility, Theorem 1."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .qp.types import FALLBACK_NAMES, SOLVER_NAMES
+from .trajectory import Trajectory
+
+__all__ = ["compute_metrics"]
+
+
+def _nan_to_none(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 0.05, outputs: np.ndarray | None = None) -> dict:
+    """Metrics of scenario ``scenario`` of a trajectory, as a JSON-ready dict.
+
+    Parameters
+    ----------
+    traj : Trajectory
+    scenario : int
+    arrive_tol : float
+        An agent has arrived once its output is within this distance of its goal.
+    outputs : (T+1, n, p) array, optional
+        Agent outputs over time; defaults to the first ``p`` state coordinates.
+
+    Returns
+    -------
+    dict with per-agent lists ``arrival_time`` (None if never), ``path_length``,
+    ``straight_distance``, ``detour`` (path minus straight line), ``final_distance``, and
+    totals ``min_separation``, ``infeasible_agent_steps``, ``infeasible_steps``,
+    ``fallback`` and ``solver`` counts, ``theorem1_checked_steps``,
+    ``theorem1_violations``, ``theorem1_violation_steps``, ``max_sum_w_phi2``, ``deadlocked``.
+    """
+    goals = traj.goals[scenario]
+    p = goals.shape[-1]
+    y = traj.x[:, scenario, :, :p] if outputs is None else outputs
+    dist = np.linalg.norm(y - goals[None], axis=-1)  # (T+1, n)
+    arrived = dist <= arrive_tol
+    first = np.where(arrived.any(0), arrived.argmax(0), -1)
+    arrival = [float(traj.t[k]) if k >= 0 else None for k in first]
+    seg = np.linalg.norm(np.diff(y, axis=0), axis=-1)
+    path = seg.sum(0)
+    straight = np.linalg.norm(y[0] - goals, axis=-1)
+    T = traj.T
+    out = {
+        "steps": T,
+        "duration": float(traj.t[-1] - traj.t[0]),
+        "cut": bool(traj.cut),
+        "cut_reason": traj.cut_reason,
+        "arrive_tol": arrive_tol,
+        "arrival_time": arrival,
+        "all_arrived": bool(all(a is not None for a in arrival)),
+        "path_length": path.tolist(),
+        "straight_distance": straight.tolist(),
+        "detour": (path - straight).tolist(),
+        "final_distance": dist[-1].tolist(),
+    }
+    if T == 0:
+        return out
+    s = {k: v[:, scenario] for k, v in traj.steps.items()}
+    feas = s["feasible"].astype(bool)
+    # Deadlock: not arrived at the end and (nearly) still over the last 10% of the run.
+    tail = max(1, T // 10)
+    speed_tail = seg[-tail:].mean(0) / (traj.t[1] - traj.t[0]) if T > 1 else np.zeros_like(path)
+    out.update({
+        "min_separation": _nan_to_none(float(s["min_separation"].min())),
+        "infeasible_agent_steps": int((~feas).sum()),
+        "infeasible_steps": int((~feas).any(-1).sum()),
+        "infeasible_per_agent": (~feas).sum(0).tolist(),
+        "rule_active_agent_steps": int(s["active"].sum()),
+        "fallback": {name: int((s["fallback"] == code).sum()) for code, name in FALLBACK_NAMES.items()},
+        "solver": {name: int((s["solver"] == code).sum()) for code, name in SOLVER_NAMES.items()} | {"none": int((s["solver"] < 0).sum())},
+        "theorem1_checked_steps": int(s["theorem1_checked"].sum()),
+        "theorem1_violations": int(s["theorem1_violation"].sum()),
+        "theorem1_violation_steps": np.nonzero(s["theorem1_violation"])[0].tolist()[:100],
+        "max_sum_w_phi2": float(s["sum_w_phi2"].max()),
+        "max_sum_w_phi2_checked": _nan_to_none(float(np.where(s["theorem1_checked"], s["sum_w_phi2"], -np.inf).max())),
+        "undirected_steps": int(s["undirected"].sum()),
+        "deadlocked": [bool(a is None and v < 1e-3) for a, v in zip(arrival, speed_tail)],
+    })
+    return out

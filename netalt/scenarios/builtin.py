@@ -1,0 +1,65 @@
+"""The paper's scenarios (Figs. 2 and 3), built in."""
+from __future__ import annotations
+
+import math
+
+__all__ = ["BUILTIN", "get_builtin"]
+
+_REPULSION = {"type": "repulsion", "gamma": 0.1, "delta": 0.5, "cutoff": "hard"}
+
+
+def _swap8(weights, name, description):
+    n, R = 8, 1.0
+    init = [[R * math.cos(2 * math.pi * k / n), R * math.sin(2 * math.pi * k / n)] for k in range(n)]
+    goals = [[-a, -b] for a, b in init]
+    return {
+        "name": name,
+        "description": description,
+        "dt": 0.01,
+        "steps": 1000,
+        "agents": {"type": "single_integrator", "initial": init, "goals": goals, "weights": weights},
+        "certificate": {"sigma1": 1.0, "sigma2": 1.0},
+        "couplings": [dict(_REPULSION)],
+        "bounds": {"kind": "norm", "radius": 1.0},
+    }
+
+
+def _swap2(weights, offset, name, description):
+    return {
+        "name": name,
+        "description": description,
+        "dt": 0.01,
+        "steps": 800,
+        "colors": ["tab:blue", "tab:red"],
+        "agents": {
+            "type": "single_integrator",
+            "initial": [[-1.0, 0.0], [1.0, offset]],
+            "goals": [[1.0, 0.0], [-1.0, offset]],
+            "weights": weights,
+        },
+        "certificate": {"sigma1": 1.0, "sigma2": 1.0},
+        "couplings": [dict(_REPULSION)],
+        "rule": {"order": "first"},
+        "nominal": {"type": "goto", "gain": 2.0, "vmax": 1.0},
+        "bounds": {"kind": "norm", "radius": 1.0},
+    }
+
+
+BUILTIN = {
+    "swap2": _swap2([1.0, 1.0], 0.02, "swap2", "Fig. 2a: two agents swap places, equal importance (first-order rule)"),
+    "swap2-weighted": _swap2([1.0, 10.0], 0.02, "swap2-weighted", "Fig. 2b: w_blue < w_red; blue yields (first-order rule)"),
+    "swap2-offset": _swap2([1.0, 10.0], 0.2, "swap2-offset", "Fig. 2c: slightly offset swap, w_blue < w_red (first-order rule)"),
+    "swap8": _swap8([1.0] * 8, "swap8", "Fig. 1a: eight agents swap to antipodal goals, equal importance (CCLF rule)"),
+    "swap8-weighted": _swap8([1e6, 1e3] + [1.0] * 6, "swap8-weighted", "Fig. 1b / Fig. 3: w_blue = 1e6, w_orange = 1e3, others 1 (CCLF rule)"),
+}
+
+
+def get_builtin(name: str) -> dict:
+    import copy
+    import difflib
+
+    if name not in BUILTIN:
+        close = difflib.get_close_matches(name, BUILTIN, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise KeyError(f"unknown scenario {name!r}{hint} (built in: {sorted(BUILTIN)})")
+    return copy.deepcopy(BUILTIN[name])
