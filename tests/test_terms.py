@@ -327,3 +327,29 @@ def test_fd_helper_can_fail():
     terms.cross_g = terms.cross_g * (1 + 1e-4)
     with pytest.raises(AssertionError):
         assert_matches_fd(terms, ref)
+
+
+def test_two_couplings_on_the_same_pair_add_up():
+    """Repulsion + Formation both on 0 <-> 1: one edge per coupling; their cross terms sum to
+    the finite-difference derivative of the combined drift."""
+    graph = nx.Graph([(0, 1), (1, 2)])
+    offsets = torch.tensor([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]], dtype=DT)
+    goals = torch.tensor([[1.0, 1.0], [2.0, 1.0], [3.0, 0.0]], dtype=DT)
+    net = Network(
+        SingleIntegrator(2), n=3,
+        couplings=[Repulsion(0.2, 0.8), Formation(graph, offsets, nodelist=[0, 1, 2], gain=0.4)],
+        certificate=QuadraticGoal(goals),
+    )
+    x = torch.tensor([[[0.0, 0.0], [0.3, 0.2], [1.5, 0.1]]], dtype=DT)
+    edges = net.edges(x)
+    terms, ref, dF = fd_terms(net, x, edges)
+    e = terms.edges
+    assert e.num_edges == edges[0].num_edges + edges[1].num_edges == 2 + 4
+    # per (dst, src): sum of the couplings' terms vs the FD of the total
+    key = e.dst * 3 + e.src
+    for name, val in (("cross_f", terms.cross_f), ("cross_g", terms.cross_g)):
+        tot = torch.zeros((9, *val.shape[1:]), dtype=DT).index_add(0, key, val)
+        want = torch.zeros_like(tot).index_add(0, key, ref[name]) / torch.bincount(key, minlength=9).clamp(min=1).reshape(-1, *[1] * (val.ndim - 1))
+        assert_close_scaled(tot, want, name, rel=1e-6)
+    for name in ("Lf2V", "LgLfV", "LfLgV", "Lg2V"):
+        assert_close_scaled(getattr(terms, name), ref[name], name, rel=1e-6)
