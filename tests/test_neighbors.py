@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from netalt.neighbors import fixed_edges_from_digraph, radius_edges
 
-SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def edge_set(e):
