@@ -1,0 +1,127 @@
+"""Per-step cost of the second-order CCLF terms: autograd (``lie_terms``) vs hand-derived.
+
+For ``n`` single integrators with the paper's repulsion, uniformly random in a square box of
+side ``L = sqrt(n pi delta^2 / 6)`` (about 6 neighbours per agent on average), time:
+
+* ``edges``    -- the neighbour search ``net.edges(x)`` alone;
+* ``autograd`` -- ``net.edges(x)`` + ``lie_terms(net, x, edges=...)``;
+* ``analytic`` -- ``net.edges(x)`` + ``analytic.repulsion_terms`` on the same edges.
+
+Both full columns include the edge search, so ``ratio = autograd / analytic`` is the ratio of
+the whole per-step term computation.  ``ag_terms`` / ``an_terms`` time the terms alone on a
+fixed edge list (``ratio_t``): the search is shared code, so this is the ratio that measures
+``terms.py``.  Each entry is the median of ``--reps`` repetitions after two warm-up calls,
+with the columns interleaved rep by rep.  ``us/agent`` is ``ag_terms`` per agent (flat =
+linear growth); ``rel.diff`` is the largest autograd/analytic difference over the term scale.
+
+    python benchmarks/terms.py --sizes 64 512 4096 16384 --reps 7 [--profile 4096]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+
+from netalt import analytic
+from netalt.agents import SingleIntegrator
+from netalt.certificates import QuadraticGoal
+from netalt.couplings import Repulsion
+from netalt.network import Network
+from netalt.terms import lie_terms
+
+GAMMA, DELTA = 0.1, 0.5
+
+
+def setup(n: int, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    L = math.sqrt(n * math.pi * DELTA**2 / 6)
+    x = torch.rand(1, n, 2, generator=gen, dtype=torch.float64) * L
+    goals = torch.rand(n, 2, generator=gen, dtype=torch.float64) * L
+    net = Network(SingleIntegrator(2), n=n, couplings=[Repulsion(GAMMA, DELTA)], certificate=QuadraticGoal(goals))
+    return net, x, goals, L
+
+
+def interleaved_medians(fns: dict, reps: int) -> dict:
+    """Median wall time of each callable; the reps are interleaved (a, b, c, a, b, c, ...)
+    so that a load change on a shared machine hits every column alike."""
+    for fn in fns.values():  # warm-up
+        fn()
+        fn()
+    ts = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def bench(n: int, reps: int) -> dict:
+    net, x, goals, L = setup(n)
+    edges = net.edges(x)
+    E = edges[0].num_edges
+    fns = {
+        "edges": lambda: net.edges(x),
+        "ag_terms": lambda: lie_terms(net, x, edges=edges),
+        "an_terms": lambda: analytic.repulsion_terms(x, goals, edges[0], GAMMA),
+        "autograd": lambda: lie_terms(net, x, edges=net.edges(x)),
+        "analytic": lambda: analytic.repulsion_terms(x, goals, net.edges(x)[0], GAMMA),
+    }
+    # sanity: the two agree on this configuration (relative to the term magnitude)
+    a, b = fns["ag_terms"](), fns["an_terms"]()
+    err = max(
+        float((getattr(a, k) - getattr(b, k)).abs().max()) / max(1.0, float(getattr(b, k).abs().max()))
+        for k in ("Lf2V", "LgLfV", "cross_f", "cross_g")
+    )
+    out = interleaved_medians(fns, reps)
+    out.update(n=n, L=L, nbrs=E / n, err=err)
+    return out
+
+
+def profile(n: int) -> None:
+    from torch.profiler import ProfilerActivity, profile as tprofile
+
+    net, x, _, _ = setup(n)
+    edges = net.edges(x)
+    for _ in range(2):
+        lie_terms(net, x, edges=edges)
+    with tprofile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(5):
+            lie_terms(net, x, edges=edges)
+    print(f"torch.profiler, 5 x lie_terms at n = {n} (edges fixed, search excluded):")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 512, 4096, 16384])
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument("--profile", type=int, default=None, metavar="N", help="also print a torch.profiler table at n = N")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64 CPU; gamma={GAMMA}, delta={DELTA}")
+    print("ms per step, median of interleaved reps. edges = neighbour search alone;")
+    print("autograd / analytic = search + terms; *_terms = terms alone on the same fixed edges")
+    hdr = (f"{'n':>6} {'nbrs':>5} {'edges':>8} {'autograd':>9} {'analytic':>9} {'ratio':>6} "
+           f"{'ag_terms':>9} {'an_terms':>9} {'ratio_t':>7} {'us/agent':>8} {'rel.diff':>8}")
+    print(hdr)
+    print("-" * len(hdr))
+    for n in args.sizes:
+        r = bench(n, args.reps)
+        ms = {k: 1e3 * r[k] for k in ("edges", "autograd", "analytic", "ag_terms", "an_terms")}
+        print(
+            f"{n:>6} {r['nbrs']:>5.2f} {ms['edges']:>8.2f} {ms['autograd']:>9.2f} {ms['analytic']:>9.2f} "
+            f"{r['autograd'] / r['analytic']:>6.2f} {ms['ag_terms']:>9.2f} {ms['an_terms']:>9.2f} "
+            f"{r['ag_terms'] / r['an_terms']:>7.2f} {1e3 * ms['ag_terms'] / n:>8.2f} {r['err']:>8.1e}"
+        )
+    if args.profile:
+        profile(args.profile)
+
+
+if __name__ == "__main__":
+    main()
