@@ -190,3 +190,24 @@ def test_cli_rerun(tmp_path):
     data = _read(str(rrd))
     assert "/world/agents" in data and "/metrics/agent_1/phi2" in data
     _verify(rrd)
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_web_viewer_serves(run):
+    import urllib.request
+
+    grpc_port, web_port = _free_port(), _free_port()
+    rec = log_run(run["file"], web=True, wait=False, open_browser=False, grpc_port=grpc_port, web_port=web_port,
+                  quiet=True)
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
+            assert r.status == 200
+    finally:
+        rec.disconnect()
