@@ -247,14 +247,14 @@ def apply_overrides(spec: dict, items) -> dict:
             raise ScenarioError(f"--set expects key=value, got {item!r}")
         key, text = item.split("=", 1)
         parts = key.strip().split(".")
+        if parts[0] not in DEFAULTS:
+            raise ScenarioError(f"unknown key {parts[0]!r} in --set {item!r}{_suggest(parts[0], DEFAULTS)}")
         node = spec
-        for j, part in enumerate(parts[:-1]):
+        for part in parts[:-1]:
             if isinstance(node, list):
                 node = node[int(part)]
             else:
                 if part not in node:
-                    if part not in DEFAULTS and j == 0:
-                        raise ScenarioError(f"unknown key {part!r} in --set {item!r}{_suggest(part, DEFAULTS)}")
                     node[part] = {}
                 node = node[part]
         last = parts[-1]
