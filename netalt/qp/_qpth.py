@@ -18,7 +18,8 @@ _PDIPM_EPS = 1e-14
 _PDIPM_ITERS = 60
 _CUT_TOL_FACTOR = 1e-3  # cuts are added until the violation is <= tol * this factor
 PROX_DELTA = 1e-7
-_FAR = 1e3  # proximal weight selecting the violation minimiser closest to u_nom
+_FAR = 1e3
+_STALL_ITERS = 4  # proximal weight selecting the violation minimiser closest to u_nom
 
 
 @dataclass
@@ -109,15 +110,20 @@ def cutting_plane(Q, q, Glin, hlin, quads, x0, tol, max_iter, stats: QpthStats, 
     converged = torch.zeros(N, dtype=torch.bool, device=dev)
     ctol = tol * _CUT_TOL_FACTOR
 
+    best_v = torch.full((N,), float("inf"), dtype=dt, device=dev)
+    stall = torch.zeros(N, dtype=torch.long, device=dev)
+
     def add_cuts(x, mask):
-        nonlocal cutsG, cutsh
+        nonlocal cutsG, cutsh, best_v, stall
         newG, newh = [], []
         viol = torch.zeros(N, dtype=torch.bool, device=dev)
+        vmax = torch.zeros(N, dtype=dt, device=dev)
         for Hq, pq, sq in quads:
             g, grad = _quad_value_grad(Hq, pq, sq, x)
             gn = torch.linalg.vector_norm(grad, dim=-1)
             use = mask & (g > ctol) & (gn > 0) & torch.isfinite(g)
             viol |= mask & ~(g <= ctol)
+            vmax = torch.maximum(vmax, torch.nan_to_num(g / torch.clamp(gn, min=1e-300), nan=float("inf")))
             scale = torch.where(use, 1 / torch.clamp(gn, min=1e-300), torch.zeros_like(gn))
             Gr = grad * scale.unsqueeze(-1)
             hr = torch.where(use, ((grad * x).sum(-1) - g) * scale, far)
@@ -127,14 +133,23 @@ def cutting_plane(Q, q, Glin, hlin, quads, x0, tol, max_iter, stats: QpthStats, 
             xn = torch.linalg.vector_norm(x, dim=-1)
             use = mask & (xn - ball_r > ctol) & torch.isfinite(xn)
             viol |= mask & ~(xn - ball_r <= ctol)
+            vmax = torch.maximum(vmax, torch.nan_to_num(xn - ball_r, nan=float("inf")))
             d = x / torch.clamp(xn, min=1e-300).unsqueeze(-1)
             newG.append(torch.where(use.unsqueeze(-1), d, e1.expand(N, m)).unsqueeze(1))
             newh.append(torch.where(use, ball_r, far).unsqueeze(1))
+        # stall detection: Kelley iterates of an infeasible agent (empty cut polyhedron:
+        # qpth returns arbitrary points) do not reduce the violation; stop them early.
+        improved = vmax < 0.5 * best_v
+        stall = torch.where(improved, torch.zeros_like(stall), stall + 1)
+        best_v = torch.minimum(best_v, vmax)
+        viol = viol & (stall < _STALL_ITERS)
+        stalled_out.__ior__(mask & (stall >= _STALL_ITERS) & ~(vmax <= ctol))
         if newG:
             cutsG = torch.cat([cutsG] + newG, 1)
             cutsh = torch.cat([cutsh] + newh, 1)
         return viol
 
+    stalled_out = torch.zeros(N, dtype=torch.bool, device=dev)
     viol = add_cuts(x, active)
     # agents whose starting point already satisfies all quads still need the linear rows
     it = 0
@@ -151,7 +166,7 @@ def cutting_plane(Q, q, Glin, hlin, quads, x0, tol, max_iter, stats: QpthStats, 
         bad = active & ~fin
         active = active & fin
         viol = add_cuts(torch.where(fin.unsqueeze(-1), x, torch.zeros_like(x)), active)
-        newly = active & ~viol
+        newly = active & ~viol & ~stalled_out
         converged |= newly
         active = active & viol
         del bad
