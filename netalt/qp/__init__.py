@@ -52,7 +52,7 @@ __all__ = [
 
 DEFAULT_MAX_ITER = 50
 #: tolerance for accepting a qpth answer against the exact one (where exact applies)
-EXACT_AGREE_TOL = 1e-7
+EXACT_AGREE_TOL = 1e-8
 #: SQP polishing iterations (batched qpth calls) after the cutting planes
 POLISH_ITERS = 3
 
