@@ -184,6 +184,7 @@ def test_wrong_shape_g_is_rejected_with_shapes():
         Network(WrongShapeG(), n=3, certificate=_goals(3))
 
 
+@pytest.mark.filterwarnings("ignore:Converting a tensor")
 def test_graph_breaking_g_is_rejected():
     with pytest.raises(ValueError, match=r"g\(x\) of GraphBreakingG does not depend on x through autograd"):
         Network(GraphBreakingG(), n=2, certificate=_goals(2))
