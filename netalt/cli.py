@@ -28,7 +28,8 @@ def _cmd_run(args) -> int:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
     try:
-        res = run_scenario(spec, args.out, baseline=args.baseline, figures=not args.no_figures, progress=not args.quiet)
+        res = run_scenario(spec, args.out, baseline=args.baseline, figures=not args.no_figures,
+                           progress=not args.quiet, resume=args.resume)
     except ScenarioError as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
@@ -61,6 +62,7 @@ def main(argv=None) -> int:
     p_run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a scenario field, dotted keys (e.g. rule.quadratic=false, couplings.0.gamma=0.2)")
     p_run.add_argument("--baseline", action="store_true", help="also run without the rule into OUT/baseline and draw comparison.png")
+    p_run.add_argument("--resume", action="store_true", help="continue the cut run saved in OUT from its last step")
     p_run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.add_argument("--rerun", metavar="FILE", help="write a Rerun recording (.rrd)")

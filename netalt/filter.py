@@ -81,6 +81,7 @@ class HamiltonFilter:
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
         if objective not in ("track", "min_norm"):
             raise ValueError(f"objective must be 'track' or 'min_norm', got {objective!r}")
+        _check_zero_admissible(bounds, net.m)
         self.net = net
         self.weights = weights if isinstance(weights, Importance) else Importance(weights)
         self.dt = float(dt)
@@ -133,3 +134,18 @@ def _project_bounds(u: torch.Tensor, bounds: InputBounds) -> torch.Tensor:
     r = r.reshape(1, -1, 1) if r.numel() > 1 else r.reshape(1, 1, 1)
     norm = u.norm(dim=-1, keepdim=True)
     return u * torch.clamp(r / torch.clamp(norm, min=1e-300), max=1.0)
+
+
+def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
+    """The rule needs ``u = 0`` in ``U``: an agent at its goal with no neighbours has
+    ``b_i = L_g V u'`` terms that only ``u = 0`` makes zero, and the rate estimate is anchored
+    at ``u^prev = 0`` before the first step. Reject bounds that exclude it."""
+    if bounds.kind != "box":
+        return
+    lo = torch.as_tensor(bounds.lower, dtype=torch.float64)
+    hi = torch.as_tensor(bounds.upper, dtype=torch.float64)
+    if (lo > 0).any() or (hi < 0).any():
+        raise ValueError(
+            f"bounds exclude u = 0 (lower={lo.tolist()}, upper={hi.tolist()}); the rule needs 0 to be an "
+            "admissible input (an agent at rest on its goal), so choose lower <= 0 <= upper"
+        )

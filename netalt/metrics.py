@@ -82,6 +82,12 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
         "max_sum_w_phi2": float(s["sum_w_phi2"].max()),
         "max_sum_w_phi2_checked": _nan_to_none(float(np.where(s["theorem1_checked"], s["sum_w_phi2"], -np.inf).max())),
         "undirected_steps": int(s["undirected"].sum()),
+        "events": {
+            "coincident_pair_steps": int((s["coincident_pairs"] > 0).sum()) if "coincident_pairs" in s else 0,
+            "vanishing_normal_agent_steps": int(s["vanishing_normal"].sum()) if "vanishing_normal" in s else 0,
+            "at_goal_agent_steps": int(s["at_goal"].sum()) if "at_goal" in s else 0,
+            "weight_ratio_max": float((s["weights"].max(-1) / s["weights"].min(-1)).max()),
+        },
         "deadlocked": [bool(a is None and v < 1e-3) for a, v in zip(arrival, speed_tail)],
     })
     return out

@@ -83,6 +83,9 @@ class Network:
         self.certificate = certificate
         self.dtype, self.device = dtype, torch.device(device)
         goals = certificate.goal_output()
+        probe = torch.zeros(1, self.n, self.d, dtype=dtype, device=device)
+        if goals is not None and goals.ndim == 2 and goals.shape == (self.n, self.p):
+            self.V(probe)
         if goals is not None:
             if goals.shape[-2:] != (self.n, self.p):
                 raise ValueError(
@@ -148,7 +151,16 @@ class Network:
 
     def V(self, x: torch.Tensor) -> torch.Tensor:
         """Certificates. ``x: (B, n, d) -> (B, n)``."""
-        return self.certificate.V(x, self.output(x))
+        v = self.certificate.V(x, self.output(x))
+        if not isinstance(v, torch.Tensor) or tuple(v.shape) != tuple(x.shape[:2]):
+            got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+            raise ValueError(
+                f"Invalid shape for V(x, y) of {type(self.certificate).__name__}: got {got}, "
+                f"expected (B, n) = {tuple(x.shape[:2])}"
+            )
+        if v.dtype != x.dtype:
+            raise ValueError(f"Invalid dtype for V(x, y) of {type(self.certificate).__name__}: got {v.dtype}, expected {x.dtype}")
+        return v
 
     def edges(self, x: torch.Tensor) -> list[EdgeIndex]:
         """Who interacts, one :class:`EdgeIndex` per coupling. ``x: (B, n, d)``."""

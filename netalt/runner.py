@@ -38,7 +38,7 @@ def write_outputs(traj: Trajectory, spec: dict, out_dir: str, *, figures: bool =
 
 
 def run_scenario(spec: dict, out_dir: str | None = None, *, baseline: bool = False, figures: bool = True,
-                 progress: bool | None = None, rerun=None, checkpoint_every: int = 100) -> dict:
+                 progress: bool | None = None, checkpoint_every: int = 100, resume: bool = False) -> dict:
     """Build and run ``spec``; with ``out_dir`` write its outputs there.
 
     Parameters
@@ -49,8 +49,9 @@ def run_scenario(spec: dict, out_dir: str | None = None, *, baseline: bool = Fal
     baseline : bool
         Also run the same scenario with the rule disabled into ``out_dir/baseline`` and draw
         ``comparison.png``.
-    rerun : callable, optional
-        A step callback factory for live logging (see :mod:`netalt.rerun_log`).
+    resume : bool
+        Continue the cut run saved in ``out_dir`` (its spec from the file is used) instead of
+        starting over; a finished run is left as it is.
     checkpoint_every : int
         Save the partial trajectory this often, so an interrupted run loses nothing.
 
@@ -72,9 +73,16 @@ def run_scenario(spec: dict, out_dir: str | None = None, *, baseline: bool = Fal
             os.makedirs(d, exist_ok=True)
             path = os.path.join(d, "trajectory.npz")
             ck = lambda tr, path=path: tr.save(path)
+        prev = None
+        if resume and d is not None and os.path.exists(os.path.join(d, "trajectory.npz")):
+            prev = Trajectory.load(os.path.join(d, "trajectory.npz"))
+            saved = prev.meta.get("spec")
+            if saved is not None:
+                b = build(saved)
         try:
             traj = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator, progress=progress,
-                            meta={"scenario": b.spec["name"]}, checkpoint=ck, checkpoint_every=checkpoint_every)
+                            meta={"scenario": b.spec["name"]}, checkpoint=ck, checkpoint_every=checkpoint_every,
+                            resume=prev)
         except SimulationError as exc:
             if d is not None:
                 write_outputs(exc.trajectory, b.spec, d, figures=False)

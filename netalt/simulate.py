@@ -47,6 +47,19 @@ def theorem1_scale(out: FilterOutput, parts, sigma1: torch.Tensor, sigma2: torch
     return 1.0 + (out.weights * size).sum(-1)
 
 
+def _events(out: FilterOutput, y: torch.Tensor):
+    """Per-step counts of degenerate situations, each ``(B,)``: coincident interacting pairs,
+    rules whose normal vanishes (``p = 0`` and ``H = 0``), agents exactly on their goals."""
+    e = out.terms.edges
+    B = y.shape[0]
+    gap = (y[e.batch, e.src] - y[e.batch, e.dst]).norm(dim=-1)
+    coincident = torch.zeros(B, dtype=torch.int64).index_add(0, e.batch, (gap <= 1e-12).to(torch.int64))
+    rows = out.rows
+    flat = (rows.p.norm(dim=-1) <= 1e-12 * (1 + rows.s.abs())) & (rows.H.flatten(2).abs().amax(-1) <= 1e-12)
+    at_goal = out.terms.V <= 1e-24
+    return (("coincident_pairs", coincident), ("vanishing_normal", flat.sum(-1)), ("at_goal", at_goal.sum(-1)))
+
+
 def _undirected(edges: EdgeIndex) -> torch.Tensor:
     """(B,) bool: every edge (j, i) of scenario b has its reverse (i, j)."""
     B, n = edges.num_batch, edges.num_agents
@@ -85,6 +98,7 @@ def simulate(
     integrator: str = "rk4",
     u_init=None,
     t0: float = 0.0,
+    resume: Trajectory | None = None,
     theorem_tol: float = 1e-9,
     record_edges: bool = True,
     progress: bool | None = None,
@@ -105,7 +119,10 @@ def simulate(
     u_init : (B, n, m), optional
         The input "before the first step" used by the backward rate estimate. Default zeros.
     t0 : float
-        Time of the first step (for time-varying weights, and for resumed runs).
+        Time of the first step (for time-varying weights).
+    resume : Trajectory, optional
+        A cut run of the same scenario (e.g. ``Trajectory.load(path)``): continue from its last
+        completed step up to ``steps`` in all; the result equals an uninterrupted run.
     theorem_tol : float
         A Theorem 1 violation is ``sum_i w_i phi2_i > sum_i w_i max(lhs_i, 0) + theorem_tol * scale``
         (``lhs_i`` the rule's left-hand side at the applied input, i.e. the solver's residual;
@@ -135,6 +152,17 @@ def simulate(
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
     step_fn = INTEGRATORS[integrator]
+    first = 0
+    if resume is not None:
+        if resume.T >= steps:
+            return resume
+        first = resume.T
+        t0 = float(resume.meta.get("t0", resume.t[0]))
+        x0 = torch.as_tensor(resume.x[-1])
+        if resume.T > 0:
+            u_init = torch.as_tensor(resume.steps["u"][-1])
+        elif "u_init" in resume.meta:
+            u_init = torch.as_tensor(resume.meta["u_init"])
     x = net.check_state(x0, "x0")
     B, n, d = x.shape
     m = net.m
@@ -150,7 +178,7 @@ def simulate(
     rec: dict[str, list] = {k: [] for k in (
         "u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
         "solver", "fallback", "sum_w_phi2", "theorem1_checked", "theorem1_violation", "num_edges",
-        "min_separation", "undirected",
+        "min_separation", "undirected", "coincident_pairs", "vanishing_normal", "at_goal",
     )}
     edge_log: list = []
     cut, reason = False, ""
@@ -167,6 +195,15 @@ def simulate(
     )
     base_meta.update(meta or {})
 
+    if resume is not None:
+        base_meta["u_init"] = resume.meta.get("u_init", base_meta["u_init"])
+        xs = [torch.as_tensor(v) for v in resume.x]
+        for k_, v in rec.items():
+            if k_ in resume.steps:
+                v.extend(list(resume.steps[k_]))
+        edge_log.extend(resume.edges)
+        x = xs[-1].clone()
+
     def build() -> Trajectory:
         T = len(rec["u"])
         t = t0 + dt * np.arange(T + 1)
@@ -179,9 +216,9 @@ def simulate(
     if show:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=steps, desc="netalt", unit="step")
+        bar = tqdm(total=steps, initial=first, desc="netalt", unit="step")
     try:
-        for k in range(steps):
+        for k in range(first, steps):
             t = t0 + k * dt
             out = filt(x, u_prev, t)
             parts = phi_fn(out.terms, out.u, out.udot, s1, s2, quadratic=True)
@@ -219,6 +256,7 @@ def simulate(
                 ("solver", solver), ("fallback", fb), ("sum_w_phi2", sum_w), ("theorem1_checked", checked),
                 ("theorem1_violation", viol), ("num_edges", torch.bincount(out.terms.edges.batch, minlength=B)),
                 ("min_separation", _min_separation(y, out.terms.edges)), ("undirected", und),
+                *_events(out, y),
             ):
                 rec[key].append(val.detach().numpy().copy())
             if record_edges:

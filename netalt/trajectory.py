@@ -13,7 +13,7 @@ __all__ = ["Trajectory", "load_trajectory", "STEP_FIELDS"]
 STEP_FIELDS = (
     "u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
     "solver", "fallback", "sum_w_phi2", "theorem1_checked", "theorem1_violation", "num_edges",
-    "min_separation",
+    "min_separation", "undirected", "coincident_pairs", "vanishing_normal", "at_goal",
 )
 
 
@@ -82,6 +82,22 @@ class Trajectory:
         )
         os.replace(tmp, path)
         return path
+
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> "Trajectory":
+        """Read a ``trajectory.npz`` back as a one-scenario Trajectory (e.g. to resume it)."""
+        z = load_trajectory(path)
+        T = z["x"].shape[0] - 1
+        steps = {k: z[k][:, None] for k in STEP_FIELDS if k in z}
+        edges = []
+        for k in range(T):
+            sel = z["edges_t"] == k
+            m = int(sel.sum())
+            edges.append((np.zeros(m, dtype=np.int64), z["edges_src"][sel], z["edges_dst"][sel]))
+        meta = dict(z["meta"])
+        return Trajectory(t=z["t"], x=z["x"][:, None], steps=steps, goals=z["goals"][None], meta=meta,
+                          edges=edges, cut=z["cut"], cut_reason=meta.get("cut_reason", ""))
 
 
 def _json_default(o):
