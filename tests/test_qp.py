@@ -242,7 +242,10 @@ def test_nonpsd_H_is_convexified_and_original_rule_holds(seed, kind):
     # and the answer is the optimum of the convexified problem (independent reference)
     ev, V = torch.linalg.eigh(H)
     Hp = V @ torch.diag_embed(ev.clamp(min=0)) @ V.transpose(-1, -2)
-    for i in f.nonzero().squeeze(-1).tolist()[:10]:
+    # agents solved by qpth itself (fallback 0) are optimal; fallback-3 agents are only safe
+    own = f & (r.fallback == Q.FALLBACK_NONE)
+    assert own.sum() >= 0.7 * f.sum()
+    for i in own.nonzero().squeeze(-1).tolist()[:10]:
         ref = slsqp_reference(Hp, p, s, u0, b, i)
         if ref is not None:
             assert np.linalg.norm(ref - r.u[i].numpy()) < 1e-6

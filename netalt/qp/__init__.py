@@ -52,7 +52,7 @@ __all__ = [
 
 DEFAULT_MAX_ITER = 50
 #: tolerance for accepting a qpth answer against the exact one (where exact applies)
-EXACT_AGREE_TOL = 1e-8
+EXACT_AGREE_TOL = 2e-9
 #: SQP polishing iterations (batched qpth calls) after the cutting planes
 POLISH_ITERS = 3
 
@@ -97,6 +97,17 @@ def _run_exact(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float) -> None:
     acc.bisect = max(acc.bisect, nb)
 
 
+def _check(Pq: Problem, x: torch.Tensor, conv: torch.Tensor, tol: float, Q_):
+    """Per-agent verification of a qpth answer: finite, bounds, rule, KKT."""
+    finite = torch.isfinite(x).all(-1)
+    xs = torch.where(finite.unsqueeze(-1), x, torch.zeros_like(x))
+    ok = finite & conv
+    ok &= Pq.bounds_residual(xs) <= max(tol, 1e-9)
+    ok &= Pq.rule(xs, convex=True) <= tol
+    ok &= Q_.kkt_ok(Pq, xs)
+    return ok, xs
+
+
 def _run_qpth(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float, max_iter: int) -> None:
     """qpth path for agents idx, with verification and fallbacks 1/2/3."""
     from . import _qpth as Q_
@@ -117,13 +128,25 @@ def _run_qpth(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float, max_iter: in
     if Pq.kind == "box":  # qpth is accurate to ~1e-12: snap into the box
         x = torch.where(torch.isfinite(x), torch.minimum(torch.maximum(x, Pq.lo), Pq.hi), x)
     x = Q_.sqp_polish(Pq, x, conv & torch.isfinite(x).all(-1), tol, POLISH_ITERS, stats)
-    # ---- verification ---------------------------------------------------
-    finite = torch.isfinite(x).all(-1)
-    xs = torch.where(finite.unsqueeze(-1), x, torch.zeros_like(x))
-    ok = finite & conv
-    ok &= Pq.bounds_residual(xs) <= max(tol, 1e-9)
-    ok &= Pq.rule(xs, convex=True) <= tol
-    ok &= Q_.kkt_ok(Pq, xs)
+    ok, xs = _check(Pq, x, conv, tol, Q_)
+    # qpth's batched interior point stops on batch-wide criteria, so an agent's answer
+    # depends on the others in the batch: retry the failed agents once, on their own batch.
+    if bool((~ok).any()) and bool(ok.any()):
+        ridx = (~ok).nonzero().squeeze(-1)
+        Pr = Pq.subset(ridx)
+        Glr, hlr = Q_.linear_rows(Pr)
+        xr, cr, itr = Q_.cutting_plane(Qm[ridx], q[ridx], Glr, hlr, [(Pr.Hc, Pr.p, Pr.s)],
+                                       Pr.project_U(Pr.u_nom), tol, max_iter, stats,
+                                       ball_r=Pr.r if Pr.kind == "norm" else None)
+        acc.cut_iters = max(acc.cut_iters, it + itr)
+        if Pr.kind == "box":
+            xr = torch.where(torch.isfinite(xr), torch.minimum(torch.maximum(xr, Pr.lo), Pr.hi), xr)
+        xr = Q_.sqp_polish(Pr, xr, cr & torch.isfinite(xr).all(-1), tol, POLISH_ITERS, stats)
+        okr, xsr = _check(Pr, xr, cr, tol, Q_)
+        ok = ok.clone()
+        xs = xs.clone()
+        ok[ridx] = okr
+        xs[ridx] = xsr
     emask = Pq.exact_mask()
     have_exact = bool(emask.any())
     if have_exact:
