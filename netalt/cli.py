@@ -51,6 +51,33 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    import os
+
+    from .scenarios import ScenarioError
+    from .sweep import load_sweep, read_done, sweep, write_rows
+
+    try:
+        cfg = load_sweep(args.file)
+    except ScenarioError as exc:
+        print(f"netalt: error: {exc}", file=sys.stderr)
+        return 2
+    os.makedirs(args.out, exist_ok=True)
+    table = os.path.join(args.out, "results.csv")
+    done = read_done(table) if args.resume else set()
+    if not args.resume and os.path.exists(table):
+        os.remove(table)
+    try:
+        rows = sweep(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=args.chunk or cfg["chunk"],
+                     scheduler=args.scheduler, traj_dir=os.path.join(args.out, "trajectories") if args.trajectories else None,
+                     progress=not args.quiet, done=done, on_rows=lambda r: write_rows(r, table, append=True))
+    except ScenarioError as exc:
+        print(f"netalt: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"scenarios_run": len(rows), "skipped": len(done), "table": table}))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="netalt", description="Hamilton's rule for altruism in multi-agent systems")
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -69,6 +96,15 @@ def main(argv=None) -> int:
     p_run.add_argument("--rerun-spawn", action="store_true", help="open the Rerun desktop viewer")
     p_run.add_argument("--rerun-web", action="store_true", help="serve the Rerun web viewer on localhost")
     p_run.set_defaults(fn=_cmd_run)
+    p_sw = sub.add_parser("sweep", help="run a grid of scenarios as batches, write OUT/results.csv")
+    p_sw.add_argument("file", help="sweep TOML file (see docs/sweeps.md)")
+    p_sw.add_argument("--out", required=True, help="output folder")
+    p_sw.add_argument("--scheduler", default=None, help="'local' for a Dask LocalCluster, or a scheduler address tcp://HOST:PORT")
+    p_sw.add_argument("--chunk", type=int, default=None, help="scenarios per batch (overrides the file)")
+    p_sw.add_argument("--trajectories", action="store_true", help="also write every scenario's trajectory")
+    p_sw.add_argument("--resume", action="store_true", help="skip scenarios already in OUT/results.csv")
+    p_sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_sw.set_defaults(fn=_cmd_sweep)
     args = parser.parse_args(argv)
     return args.fn(args)
 

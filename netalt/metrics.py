@@ -32,7 +32,7 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     Returns
     -------
     dict with per-agent lists ``arrival_time`` (None if never), ``path_length``,
-    ``straight_distance``, ``detour`` (path minus straight line), ``final_distance``, and
+    ``straight_distance`` (start to end), ``detour`` (path minus that straight line, >= 0), ``final_distance``, and
     totals ``min_separation``, ``infeasible_agent_steps``, ``infeasible_steps``,
     ``fallback`` and ``solver`` counts, ``theorem1_checked_steps``,
     ``theorem1_violations``, ``theorem1_violation_steps``, ``max_sum_w_phi2``, ``deadlocked``.
@@ -46,7 +46,8 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     arrival = [float(traj.t[k]) if k >= 0 else None for k in first]
     seg = np.linalg.norm(np.diff(y, axis=0), axis=-1)
     path = seg.sum(0)
-    straight = np.linalg.norm(y[0] - goals, axis=-1)
+    # Detour: path length beyond the straight line from start to where the agent ended.
+    straight = np.linalg.norm(y[0] - y[-1], axis=-1)
     T = traj.T
     out = {
         "steps": T,
@@ -58,6 +59,7 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
         "all_arrived": bool(all(a is not None for a in arrival)),
         "path_length": path.tolist(),
         "straight_distance": straight.tolist(),
+        "goal_distance_start": np.linalg.norm(y[0] - goals, axis=-1).tolist(),
         "detour": (path - straight).tolist(),
         "final_distance": dist[-1].tolist(),
     }

@@ -51,9 +51,10 @@ DEFAULTS = {
     "integrator": "rk4",
     "arrive_tol": 0.05,
     "colors": [],
+    "seed": 0,
     "solver": "auto",
     "objective": "track",
-    "agents": {"type": "single_integrator", "lookahead": 0.1, "groups": [], "initial": None, "goals": None, "weights": None},
+    "agents": {"type": "single_integrator", "lookahead": 0.1, "groups": [], "initial": None, "goals": None, "weights": None, "jitter": 0.0},
     "certificate": {"type": "quadratic", "sigma1": 1.0, "sigma2": 1.0, "tau": 0.5},
     "couplings": [],
     "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out"},
@@ -176,11 +177,26 @@ def _array(value, name, ndim):
     return arr
 
 
+def initial_states(full: dict) -> np.ndarray:
+    """``agents.initial`` plus Gaussian noise of std ``agents.jitter`` drawn from ``seed``."""
+    ag = full["agents"]
+    x0 = _array(ag["initial"], "agents.initial", 2)
+    jit = ag["jitter"]
+    if not (isinstance(jit, (int, float)) and math.isfinite(jit) and jit >= 0):
+        raise ScenarioError(f"agents.jitter must be a finite number >= 0, got {jit!r}")
+    if jit > 0:
+        seed = full["seed"]
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            raise ScenarioError(f"seed must be an integer >= 0, got {seed!r}")
+        x0 = x0 + jit * np.random.default_rng(seed).standard_normal(x0.shape)
+    return x0
+
+
 def build(spec: dict) -> Built:
     """Validate ``spec`` and build the network, filter and initial state."""
     full = validate_spec(spec)
     ag = full["agents"]
-    x0 = _array(ag["initial"], "agents.initial", 2)
+    x0 = initial_states(full)
     goals = _array(ag["goals"], "agents.goals", 2)
     n = x0.shape[0]
     if goals.shape[0] != n:
