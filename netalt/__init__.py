@@ -3,9 +3,9 @@
 The public surface is small: build a :class:`Network` from agents, couplings and a
 certificate, wrap it in a :class:`HamiltonFilter`, and :func:`simulate` it.
 """
-from .agents import Agent, DoubleIntegrator, SingleIntegrator, Unicycle
+from .agents import Agent, CruiseGoal, DoubleIntegrator, Rider, SingleIntegrator, Unicycle
 from .certificates import Certificate, LookaheadGoal, QuadraticGoal
-from .couplings import Coupling, Formation, Repulsion
+from .couplings import Coupling, Drafting, Formation, Repulsion
 from .edges import EdgeIndex
 from .filter import FilterOutput, HamiltonFilter
 from .importance import Importance
@@ -20,9 +20,9 @@ from .trajectory import Trajectory, load_trajectory
 __version__ = "0.1.0"
 
 __all__ = [
-    "Agent", "SingleIntegrator", "Unicycle", "DoubleIntegrator",
+    "Agent", "SingleIntegrator", "Unicycle", "DoubleIntegrator", "Rider", "CruiseGoal",
     "Certificate", "QuadraticGoal", "LookaheadGoal",
-    "Coupling", "Repulsion", "Formation", "EdgeIndex",
+    "Coupling", "Repulsion", "Formation", "Drafting", "EdgeIndex",
     "Network", "LieTerms", "lie_terms",
     "RuleOptions", "Importance", "NominalController", "MinNormCLF", "GoToGoal",
     "InputBounds", "QPResult", "HamiltonFilter", "FilterOutput",
