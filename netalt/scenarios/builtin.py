@@ -54,6 +54,53 @@ BUILTIN = {
 }
 
 
+def _platoon(weights, name, description):
+    # Single file, leader (index 0, 3 W/kg) at the back behind three domestiques (4.5 W/kg)
+    # who would rather cruise at 10.5 m/s; the leader wants 14 m/s. docs/platoon.md.
+    n, spacing = 4, 2.3
+    return {
+        "name": name,
+        "description": description,
+        "dt": 0.1,
+        "steps": 1100,
+        "arrive_tol": 1.0,
+        "colors": ["tab:red", "tab:blue", "tab:green", "tab:purple"],
+        "agents": {"type": "rider", "initial": [[k * spacing, 10.5] for k in range(n)],
+                   "goals": [[1000.0]] * n, "weights": weights},
+        "certificate": {"type": "cruise", "speeds": [14.0] + [10.5] * (n - 1), "sigma1": 0.5, "sigma2": 0.5},
+        "couplings": [{"type": "drafting", "r_max": 0.45, "decay": 3.0, "bike_length": 1.8, "range": 10.0,
+                       "mode": "all", "guard_gap": 0.3, "guard_decel": 3.0}],
+        "bounds": {"kind": "box", "lower": 0.0, "upper": [[3.0]] + [[4.5]] * (n - 1)},
+    }
+
+
+def _formation_chain():
+    # Leader-follower chain 0 -> 1 -> 2 -> 3 -> 4 (a DiGraph: i pulls i+1), line formation,
+    # individual way-points on a V that disagree with the line.
+    n = 5
+    return {
+        "name": "formation-chain",
+        "description": "Directed leader-follower chain (Formation on a DiGraph) with individual way-points",
+        "dt": 0.01,
+        "steps": 800,
+        "agents": {"type": "single_integrator",
+                   "initial": [[-1.0 + 0.1 * k, -0.5 + 0.25 * k * (-1) ** k] for k in range(n)],
+                   "goals": [[1.0 - 0.3 * k, 0.3 * k * (-1) ** k] for k in range(n)],
+                   "weights": [10.0, 1.0, 1.0, 1.0, 1.0]},
+        "certificate": {"sigma1": 1.0, "sigma2": 1.0},
+        "couplings": [{"type": "formation", "gain": 0.5, "offsets": [[-0.3 * k, 0.0] for k in range(n)],
+                       "edges": [[k, k + 1] for k in range(n - 1)], "directed": True}],
+        "bounds": {"kind": "norm", "radius": 1.0},
+    }
+
+
+BUILTIN.update({
+    "platoon": _platoon([1e3, 1.0, 1.0, 1.0], "platoon", "Bicycle platoon (drafting, directed): leader w = 1e3, three domestiques w = 1"),
+    "platoon-equal": _platoon([1.0] * 4, "platoon-equal", "Bicycle platoon (drafting, directed), equal weights"),
+    "formation-chain": _formation_chain(),
+})
+
+
 def get_builtin(name: str) -> dict:
     import copy
     import difflib

@@ -29,7 +29,8 @@ import torch
 
 from ..agents import AGENTS
 from ..certificates import LookaheadGoal, QuadraticGoal
-from ..couplings import Formation, Repulsion
+from ..agents.rider import CruiseGoal
+from ..couplings import Drafting, Formation, Repulsion
 from ..filter import HamiltonFilter
 from ..network import Network
 from ..nominal import GoToGoal, MinNormCLF
@@ -55,7 +56,7 @@ DEFAULTS = {
     "solver": "auto",
     "objective": "track",
     "agents": {"type": "single_integrator", "lookahead": 0.1, "groups": [], "initial": None, "goals": None, "weights": None, "jitter": 0.0},
-    "certificate": {"type": "quadratic", "sigma1": 1.0, "sigma2": 1.0, "tau": 0.5},
+    "certificate": {"type": "quadratic", "sigma1": 1.0, "sigma2": 1.0, "tau": 0.5, "speeds": None},
     "couplings": [],
     "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out"},
     "nominal": {"type": "clf", "gain": 1.0, "vmax": 1.0},
@@ -63,6 +64,7 @@ DEFAULTS = {
 }
 _COUPLING_KEYS = {
     "repulsion": {"type", "gamma", "delta", "cutoff", "eps"},
+    "drafting": {"type", "r_max", "decay", "bike_length", "range", "mode", "guard_gap", "guard_decel", "rho", "cda", "mass"},
     "formation": {"type", "gain", "offsets", "edges", "directed"},
 }
 _GROUP_KEYS = {"type", "count", "lookahead"}
@@ -119,7 +121,7 @@ def validate_spec(spec: dict) -> dict:
                 raise ScenarioError(f"agents.groups[{i}].type must be one of {sorted(AGENTS)}, got {g.get('type')!r}{_suggest(g.get('type'), AGENTS)}")
     elif ag["type"] not in AGENTS:
         raise ScenarioError(f"agents.type must be one of {sorted(AGENTS)}, got {ag['type']!r}{_suggest(ag['type'], AGENTS)}")
-    if full["certificate"]["type"] not in ("quadratic", "lookahead"):
+    if full["certificate"]["type"] not in ("quadratic", "lookahead", "cruise"):
         raise ScenarioError(f"certificate.type must be 'quadratic' or 'lookahead', got {full['certificate']['type']!r}")
     if not isinstance(full["couplings"], list):
         raise ScenarioError(f"couplings must be a list of tables, got {full['couplings']!r}")
@@ -207,11 +209,17 @@ def build(spec: dict) -> Built:
             certificate = QuadraticGoal(goals, sigma1=cert["sigma1"], sigma2=cert["sigma2"])
         else:
             certificate = LookaheadGoal(goals, tau=cert["tau"], sigma1=cert["sigma1"], sigma2=cert["sigma2"])
+        if cert["type"] == "cruise":  # riders: target speeds, goals = finish lines (docs/platoon.md)
+            if cert["speeds"] is None:
+                raise ScenarioError("certificate.speeds is required for a cruise certificate")
+            certificate = CruiseGoal(cert["speeds"], finish=goals[:, 0], sigma1=cert["sigma1"], sigma2=cert["sigma2"])
         couplings = []
         for i, c in enumerate(full["couplings"]):
             kw = {k: v for k, v in c.items() if k != "type"}
             if c["type"] == "repulsion":
                 couplings.append(Repulsion(**kw))
+            elif c["type"] == "drafting":
+                couplings.append(Drafting(**kw))
             else:
                 edges = kw.pop("edges", None)
                 directed = kw.pop("directed", False)
