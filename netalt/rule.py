@@ -23,7 +23,7 @@ __all__ = ["RuleOptions", "RuleRows", "rule_rows", "input_rate", "rule_lhs"]
 _CHOICES = {
     "order": ("second", "first"),
     "rate": ("backward", "nominal"),
-    "accounting": ("out", "in_out"),
+    "accounting": ("out", "in_out", "in"),
 }
 
 
@@ -51,14 +51,18 @@ class RuleOptions:
     accounting : {"out", "in_out"}
         ``"out"``: agent ``i`` weighs its effect on ``N_i^-`` (the paper).  ``"in_out"``: it
         also adds ``r_ij a_ij`` for its in-neighbours ``j in N_i^+`` at their previous inputs,
-        a variant studied for directed graphs (see docs/experiments.md).
+        a variant studied for directed graphs (see docs/experiments.md).  ``"in"``: an agent
+        that only knows its in-neighbours ``N_i^+`` (whom it senses): it weighs its effect
+        ``r_ij a_ji(u_i)`` exactly, but only on the ``j in N_i^+ cap N_i^-``; an out-edge
+        ``i -> j`` whose reverse ``j -> i`` is missing is unknown to it and dropped.  Equal to
+        ``"out"`` on undirected graphs; on a directed chain every agent ignores its follower.
     """
 
     enabled: bool = True
     order: Literal["second", "first"] = "second"
     quadratic: bool = True
     rate: Literal["backward", "nominal"] = "backward"
-    accounting: Literal["out", "in_out"] = "out"
+    accounting: Literal["out", "in_out", "in"] = "out"
 
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
@@ -133,6 +137,9 @@ def rule_rows(
     B, n, m = terms.LgV.shape
     e = terms.edges
     r = relatedness(terms, weights)
+    if options.accounting == "in":
+        # Only out-edges that are also in-edges (the reverse edge exists) are known to the source.
+        r = r * _has_reverse(e).to(r.dtype)
     # Out-neighbour effects, collected at the source: sum_{j in N_i^-} r_ij a_ji(u_i).
     p_out = scatter_nodes(r.unsqueeze(-1) * terms.cross_g, e.src_flat, B, n)
     s_out = scatter_nodes(r * terms.cross_f, e.src_flat, B, n)
@@ -155,6 +162,18 @@ def rule_rows(
     else:
         H = terms.Lg2V.new_zeros(B, n, m, m)
     return RuleRows(H=H, p=q + p_out + p_rate, s=c + s_out + s_rate, r=r)
+
+
+def _has_reverse(e) -> torch.Tensor:
+    """(E,) bool: edge ``src -> dst`` of scenario ``b`` has a reverse ``dst -> src`` (any coupling)."""
+    if e.num_edges == 0:
+        return torch.zeros(0, dtype=torch.bool)
+    n = e.num_agents
+    fwd = (e.batch * n + e.src) * n + e.dst
+    rev = (e.batch * n + e.dst) * n + e.src
+    fs = torch.sort(fwd).values
+    pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
+    return fs[pos] == rev
 
 
 def input_rate(u: torch.Tensor, *, u_prev: torch.Tensor, u_nom: torch.Tensor, dt: float, options: RuleOptions) -> torch.Tensor:
