@@ -196,8 +196,11 @@ class Network:
         for k, (c, e) in enumerate(zip(self.couplings, edges)):
             if e.num_edges == 0:
                 continue
-            x_dst = x[e.batch, e.dst]
-            x_src = x[e.batch, e.src] if src_states is None else src_states[k]
+            # Gathers along one flattened axis: their backward is an index_add, much cheaper
+            # than the accumulating index_put of two-tensor advanced indexing.
+            xf = x.reshape(B * n, d)
+            x_dst = xf.index_select(0, e.dst_flat)
+            x_src = xf.index_select(0, e.src_flat) if src_states is None else src_states[k]
             y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
             y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
             val = c.pair(x_dst, x_src, y_dst, y_src, e)
@@ -214,7 +217,7 @@ class Network:
                 fbar = fbar + agg
         if induced is not None:
             u_n = self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
-            fbar = fbar + torch.einsum("bndm,bnm->bnd", self.g(x), u_n)
+            fbar = fbar + (self.g(x) * u_n.unsqueeze(-2)).sum(-1)
         return fbar
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:

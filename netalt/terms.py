@@ -109,8 +109,9 @@ def lie_terms(
         V = net.V(X)
         (gradV,) = torch.autograd.grad(V.sum(), X, create_graph=True)
         G = net.g(X)
-        LgV = torch.einsum("bnd,bndm->bnm", gradV, G)
-        src_leaves = [X.detach()[e.batch, e.src].requires_grad_(True) for e in edges]
+        LgV = _vec_mat(gradV, G)
+        Xf = X.detach().reshape(B * n, d)
+        src_leaves = [Xf.index_select(0, e.src_flat).requires_grad_(True) for e in edges]
         fbar = net.drift(X, edges, src_states=src_leaves)
         LfV = (gradV * fbar).sum(-1)
 
@@ -122,7 +123,9 @@ def lie_terms(
         fb = fbar if create_graph else fbar.detach()
         Gd = G if create_graph else G.detach()
         Lf2V = (dF_dxi * fb).sum(-1)
-        LgLfV = torch.einsum("bnd,bndm->bnm", dF_dxi, Gd)
+        LgLfV = _vec_mat(dF_dxi, Gd)
+        fb_flat = fb.reshape(B * n, d)
+        G_flat = Gd.reshape(B * n, d, -1)
 
         cross_f, cross_g = [], []
         k = 1
@@ -131,8 +134,8 @@ def lie_terms(
                 continue
             dF_dxj = _zero_if_none(grads[k], leaf)
             k += 1
-            cross_f.append((dF_dxj * fb[e.batch, e.src]).sum(-1))
-            cross_g.append(torch.einsum("ed,edm->em", dF_dxj, Gd[e.batch, e.src]))
+            cross_f.append((dF_dxj * fb_flat.index_select(0, e.src_flat)).sum(-1))
+            cross_g.append(_vec_mat(dF_dxj, G_flat.index_select(0, e.src_flat)))
         m = G.shape[-1]
         cf = torch.cat(cross_f) if cross_f else X.new_zeros(0)
         cg = torch.cat(cross_g) if cross_g else X.new_zeros(0, m)
@@ -144,7 +147,7 @@ def lie_terms(
             ) or (None,)
             dGk = _zero_if_none(dGk, X)
             LfLgV.append((dGk * fb).sum(-1))
-            Lg2V_rows.append(torch.einsum("bnd,bndm->bnm", dGk, Gd))
+            Lg2V_rows.append(_vec_mat(dGk, Gd))
         LfLgV_t = torch.stack(LfLgV, -1)
         Lg2V = torch.stack(Lg2V_rows, -2)
 
@@ -154,6 +157,12 @@ def lie_terms(
         fbar=fbar, g=G,
     )
     return terms if create_graph else terms.detach()
+
+
+def _vec_mat(v: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """``v^T M`` over leading axes: ``(..., d), (..., d, m) -> (..., m)``; a broadcast
+    multiply-sum, faster than einsum's batched matmul for the tiny d, m of agents."""
+    return (v.unsqueeze(-1) * M).sum(-2)
 
 
 def _zero_if_none(t, like):

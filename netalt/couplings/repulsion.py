@@ -56,13 +56,13 @@ class Repulsion(Coupling):
         diff = y_dst - y_src
         r2 = (diff * diff).sum(-1, keepdim=True)
         denom = r2 + self.eps**2
-        # Coincident agents: the printed field is singular; return 0 there instead of NaN and
-        # keep the gradient finite by feeding a safe denominator to the division.
-        safe = torch.where(denom > 0, denom, torch.ones_like(denom))
-        field = torch.where(denom > 0, self.gamma * diff / safe, torch.zeros_like(diff))
+        # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
+        # NaN) and the clamp keeps the division and its gradient finite.
+        inv = (denom > 0).to(diff.dtype) / denom.clamp(min=1e-300)
+        field = self.gamma * diff * inv
         if self.cutoff == "smooth":
             w = torch.clamp(1.0 - r2 / self.delta**2, min=0.0)
-            field = field * w**3
+            field = field * (w * w * w)
         return field
 
     def __repr__(self) -> str:

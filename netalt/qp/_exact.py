@@ -95,6 +95,10 @@ def solve_exact_problem(P: Problem, tol: float):
         todo = miss
         if not bool(todo.any()):
             return u, feasible, infeas, 0
+    if P.kind == "norm" and bool(todo.any()):
+        u_cf, ok_cf = _norm_closed_form(P, u0, todo, tol)
+        u = torch.where((todo & ok_cf).unsqueeze(-1), u_cf, u)
+        todo = todo & ~ok_cf
     if bool(todo.any()):
         idx = todo.nonzero().squeeze(-1)
         Q = P.subset(idx)
@@ -124,3 +128,57 @@ def solve_exact_problem(P: Problem, tol: float):
         u = u.clone()
         u[idx] = ub
     return u, feasible, infeas, n_bisect
+
+
+def _norm_closed_form(P: Problem, u0: torch.Tensor, todo: torch.Tensor, tol: float):
+    """Rule (ball or half-space) with a norm bound ``|u| <= r``, in closed form.
+
+    KKT gives ``(1 + mu + 2 h lam) u = u0 + 2 h lam c`` (ball, centre ``c``) or
+    ``u0 - lam p`` (half-space): the answer lies in the plane of ``u0`` and the rule's axis
+    ``e1``. It is the projection onto the rule set if that is within the bound, else the
+    point of that plane on both boundaries, on ``u0``'s side of the axis.
+    Returns ``(u, ok)``; agents with ``ok = False`` (degenerate geometry, or a check that
+    fails by rounding) are left to the bisection.
+    """
+    h, p, s, r = P.h_scalar, P.p, P.s, P.r
+    pos = h > 0
+    hh = torch.where(pos, h, torch.ones_like(h))
+    c = -p / (2 * hh).unsqueeze(-1)
+    pn = torch.linalg.vector_norm(p, dim=-1)
+    # projection on the rule set alone
+    rho = torch.sqrt(torch.clamp((c * c).sum(-1) - s / hh, min=0))
+    d = u0 - c
+    dn = torch.linalg.vector_norm(d, dim=-1)
+    u_ball = c + d * (rho / torch.clamp(dn, min=1e-300)).unsqueeze(-1)
+    g0 = h * (u0 * u0).sum(-1) + (p * u0).sum(-1) + s
+    u_half = u0 - (torch.clamp(g0, min=0) / torch.clamp(pn * pn, min=1e-300)).unsqueeze(-1) * p
+    u_rule = torch.where(pos.unsqueeze(-1), u_ball, u_half)
+    inside = torch.linalg.vector_norm(u_rule, dim=-1) <= r
+    # both boundaries active
+    cn = torch.linalg.vector_norm(c, dim=-1)
+    axis_len = torch.where(pos, cn, pn)
+    e1 = torch.where(pos.unsqueeze(-1), c, p) / torch.clamp(axis_len, min=1e-300).unsqueeze(-1)
+    a = torch.where(pos, (r * r - rho * rho + cn * cn) / (2 * torch.clamp(cn, min=1e-300)), -s / torch.clamp(pn, min=1e-300))
+    w = u0 - (u0 * e1).sum(-1, keepdim=True) * e1
+    wn = torch.linalg.vector_norm(w, dim=-1)
+    e2 = w / torch.clamp(wn, min=1e-300).unsqueeze(-1)
+    if P.m >= 2:
+        # u0 on the axis: every direction is optimal by symmetry; take a fixed one.
+        ref = torch.zeros_like(e1)
+        ref[:, 0] = 1.0
+        ref = torch.where((e1[:, :1].abs() > 0.9), torch.roll(ref, 1, dims=-1), ref)
+        alt = ref - (ref * e1).sum(-1, keepdim=True) * e1
+        alt = alt / torch.clamp(torch.linalg.vector_norm(alt, dim=-1, keepdim=True), min=1e-300)
+        e2 = torch.where((wn <= 1e-14 * (1 + torch.linalg.vector_norm(u0, dim=-1))).unsqueeze(-1), alt, e2)
+    b = torch.sqrt(torch.clamp(r * r - a * a, min=0))
+    u_both = a.unsqueeze(-1) * e1 + b.unsqueeze(-1) * e2
+    u = torch.where(inside.unsqueeze(-1), u_rule, u_both)
+    valid = axis_len > 1e-300
+    if P.m < 2:  # on a line the "plane" is the line itself: only the single-active case
+        valid = valid & inside
+    scale = 1 + h * (u * u).sum(-1) + pn * torch.linalg.vector_norm(u, dim=-1) + s.abs()
+    ok = todo & valid & (_g(P, u) <= tol * scale) & (torch.linalg.vector_norm(u, dim=-1) <= r * (1 + 1e-12))
+    # The bound must hold exactly: scale back the rounding excess.
+    nrm = torch.linalg.vector_norm(u, dim=-1)
+    u = u * torch.clamp(r / torch.clamp(nrm, min=1e-300), max=1.0).unsqueeze(-1)
+    return u, ok
