@@ -47,6 +47,23 @@ def violation_minimiser(P: Problem):
     return u, f
 
 
+def _proj_rule(P: Problem, u0: torch.Tensor) -> torch.Tensor:
+    """Projection of ``u0`` onto ``{h|u|^2 + p.u + s <= 0}`` (ball or half-space), computed
+    without cancellation: the projection moves along ``-grad g(u0)`` (true for balls and
+    half-spaces) by the smaller root of a scalar quadratic, in its stable form. With large
+    ``p`` (weights of 1e6 enter it) the textbook ``c + rho (u0 - c)/|u0 - c|`` loses ~10 digits.
+    """
+    h, p, s = P.h_scalar, P.p, P.s
+    g0 = h * (u0 * u0).sum(-1) + (p * u0).sum(-1) + s
+    grad = p + 2 * h.unsqueeze(-1) * u0
+    gn = torch.linalg.vector_norm(grad, dim=-1)
+    dirn = -grad / torch.clamp(gn, min=1e-300).unsqueeze(-1)
+    B = (grad * dirn).sum(-1)  # = -|grad| < 0
+    disc = torch.sqrt(torch.clamp(B * B - 4 * h * torch.clamp(g0, min=0), min=0))
+    tau = 2 * torch.clamp(g0, min=0) / torch.clamp(disc - B, min=1e-300)
+    return u0 + tau.unsqueeze(-1) * dirn
+
+
 def _u_of_lam(P: Problem, lam: torch.Tensor) -> torch.Tensor:
     x = (P.u_nom - 0.5 * lam.unsqueeze(-1) * P.p) / (1 + lam * P.h_scalar).unsqueeze(-1)
     return P.project_U(x)
@@ -76,20 +93,8 @@ def solve_exact_problem(P: Problem, tol: float):
     u = torch.where(infeas.unsqueeze(-1), u_v, u)
     n_bisect = 0
     if P.kind == "none" and bool(todo.any()):
-        # closed forms: half-space (h = 0) and ball (h > 0)
-        pn2 = (p * p).sum(-1)
-        hs = todo & (h == 0)
-        u_hs = u0 - (g0 / torch.clamp(pn2, min=1e-300)).unsqueeze(-1) * p
-        ball = todo & (h > 0)
-        hh = torch.where(h > 0, h, torch.ones_like(h))
-        c = -p / (2 * hh).unsqueeze(-1)
-        rho2 = (c * c).sum(-1) - s / hh
-        rho = torch.sqrt(torch.clamp(rho2, min=0))
-        d = u0 - c
-        dn = torch.linalg.vector_norm(d, dim=-1)
-        u_b = c + d * (rho / torch.clamp(dn, min=1e-300)).unsqueeze(-1)
-        u = torch.where(hs.unsqueeze(-1), u_hs, u)
-        u = torch.where(ball.unsqueeze(-1), u_b, u)
+        # closed form: the projection onto the ball (h > 0) or half-space (h = 0)
+        u = torch.where(todo.unsqueeze(-1), _proj_rule(P, u0), u)
         # guard rounding: if the closed form misses the rule by more than tol, bisect those
         miss = todo & (_g(P, u) > tol)
         todo = miss
@@ -141,24 +146,14 @@ def _norm_closed_form(P: Problem, u0: torch.Tensor, todo: torch.Tensor, tol: flo
     fails by rounding) are left to the bisection.
     """
     h, p, s, r = P.h_scalar, P.p, P.s, P.r
-    pos = h > 0
-    hh = torch.where(pos, h, torch.ones_like(h))
-    c = -p / (2 * hh).unsqueeze(-1)
     pn = torch.linalg.vector_norm(p, dim=-1)
-    # projection on the rule set alone
-    rho = torch.sqrt(torch.clamp((c * c).sum(-1) - s / hh, min=0))
-    d = u0 - c
-    dn = torch.linalg.vector_norm(d, dim=-1)
-    u_ball = c + d * (rho / torch.clamp(dn, min=1e-300)).unsqueeze(-1)
-    g0 = h * (u0 * u0).sum(-1) + (p * u0).sum(-1) + s
-    u_half = u0 - (torch.clamp(g0, min=0) / torch.clamp(pn * pn, min=1e-300)).unsqueeze(-1) * p
-    u_rule = torch.where(pos.unsqueeze(-1), u_ball, u_half)
+    u_rule = _proj_rule(P, u0)
     inside = torch.linalg.vector_norm(u_rule, dim=-1) <= r
-    # both boundaries active
-    cn = torch.linalg.vector_norm(c, dim=-1)
-    axis_len = torch.where(pos, cn, pn)
-    e1 = torch.where(pos.unsqueeze(-1), c, p) / torch.clamp(axis_len, min=1e-300).unsqueeze(-1)
-    a = torch.where(pos, (r * r - rho * rho + cn * cn) / (2 * torch.clamp(cn, min=1e-300)), -s / torch.clamp(pn, min=1e-300))
+    # Both boundaries: |u| = r and h|u|^2 + p.u + s = 0 give u.e1 = a with e1 = -p/|p| and
+    # a = (h r^2 + s)/|p| (no cancellation between the huge centre and radius of the ball).
+    axis_len = pn
+    e1 = -p / torch.clamp(pn, min=1e-300).unsqueeze(-1)
+    a = (h * r * r + s) / torch.clamp(pn, min=1e-300)
     w = u0 - (u0 * e1).sum(-1, keepdim=True) * e1
     wn = torch.linalg.vector_norm(w, dim=-1)
     e2 = w / torch.clamp(wn, min=1e-300).unsqueeze(-1)
