@@ -8,7 +8,7 @@ __all__ = ["BUILTIN", "get_builtin"]
 _REPULSION = {"type": "repulsion", "gamma": 0.1, "delta": 0.5, "cutoff": "hard"}
 
 
-def _swap8(weights, name, description):
+def _swap8(weights, name, description, jitter=0.0):
     n, R = 8, 1.0
     init = [[R * math.cos(2 * math.pi * k / n), R * math.sin(2 * math.pi * k / n)] for k in range(n)]
     goals = [[-a, -b] for a, b in init]
@@ -17,7 +17,8 @@ def _swap8(weights, name, description):
         "description": description,
         "dt": 0.01,
         "steps": 1000,
-        "agents": {"type": "single_integrator", "initial": init, "goals": goals, "weights": weights},
+        "seed": 1,
+        "agents": {"type": "single_integrator", "initial": init, "goals": goals, "weights": weights, "jitter": jitter},
         "certificate": {"sigma1": 1.0, "sigma2": 1.0},
         "couplings": [dict(_REPULSION)],
         "bounds": {"kind": "norm", "radius": 1.0},
@@ -49,7 +50,9 @@ BUILTIN = {
     "swap2": _swap2([1.0, 1.0], 0.02, "swap2", "Fig. 2a: two agents swap places, equal importance (first-order rule)"),
     "swap2-weighted": _swap2([1.0, 10.0], 0.02, "swap2-weighted", "Fig. 2b: w_blue < w_red; blue yields (first-order rule)"),
     "swap2-offset": _swap2([1.0, 10.0], 0.2, "swap2-offset", "Fig. 2c: slightly offset swap, w_blue < w_red (first-order rule)"),
-    "swap8": _swap8([1.0] * 8, "swap8", "Fig. 1a: eight agents swap to antipodal goals, equal importance (CCLF rule)"),
+    # Equal weights leave the 8-fold symmetry intact, which the rule cannot break (NOTES.md
+    # point 5): a 1 cm jitter of the starts (seed 1) breaks it; agents.jitter=0 shows the deadlock.
+    "swap8": _swap8([1.0] * 8, "swap8", "Fig. 1a: eight agents swap to antipodal goals, equal importance, starts jittered by 1 cm (CCLF rule)", jitter=0.01),
     "swap8-weighted": _swap8([1e6, 1e3] + [1.0] * 6, "swap8-weighted", "Fig. 1b / Fig. 3: w_blue = 1e6, w_orange = 1e3, others 1 (CCLF rule)"),
 }
 
