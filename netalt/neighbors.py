@@ -20,7 +20,7 @@ import torch
 
 from .edges import EdgeIndex
 
-__all__ = ["radius_edges", "fixed_edges_from_digraph"]
+__all__ = ["radius_edges", "NeighborCache", "fixed_edges_from_digraph"]
 
 _METHODS = ("auto", "dense", "grid")
 _DENSE_MAX_N = 256  # "auto" uses dense up to this many agents per scenario
@@ -99,6 +99,13 @@ def radius_edges(
     dense int64 ids, so no coordinate range can overflow.  No gradients are tracked.
     """
     r = _check_radius(radius)
+    y = _prepare(y, method)
+    with torch.no_grad():
+        return _search(y, r, strict, method, include_self)
+
+
+def _prepare(y, method: str) -> torch.Tensor:
+    """Validate ``method`` and ``y``; return ``y`` detached, float64, (B, n, p)."""
     if method not in _METHODS:
         close = difflib.get_close_matches(str(method), _METHODS, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
@@ -109,18 +116,112 @@ def radius_edges(
         raise ValueError(f"y must have shape (B, n, p), got y.shape={tuple(y.shape)}")
     with torch.no_grad():
         y = y.detach().to(torch.float64)
-        bad = ~torch.isfinite(y).all(dim=-1)
-        if bad.any():
+        if not bool(torch.isfinite(y).all()):
+            bad = ~torch.isfinite(y).all(dim=-1)
             b, i = (int(v) for v in bad.nonzero()[0])
             raise ValueError(f"y has non-finite position in scenario {b}, agent {i}: y[{b}, {i}] = {y[b, i].tolist()}")
-        B, n, _ = y.shape
-        if B == 0 or n == 0:
-            return EdgeIndex.empty(B, n, device=y.device)
-        if method == "auto":
-            method = "dense" if n <= _DENSE_MAX_N else "grid"
-        fn = _dense if method == "dense" else _grid
-        batch, dst, src = fn(y, r * r, strict, include_self)
-        return EdgeIndex(batch, src, dst, B, n).sorted()
+    return y
+
+
+def _search(y: torch.Tensor, r: float, strict: bool, method: str, include_self: bool) -> EdgeIndex:
+    B, n, _ = y.shape
+    if B == 0 or n == 0:
+        return EdgeIndex.empty(B, n, device=y.device)
+    if method == "auto":
+        method = "dense" if n <= _DENSE_MAX_N else "grid"
+    fn = _dense if method == "dense" else _grid
+    batch, dst, src = fn(y, r * r, strict, include_self)
+    return EdgeIndex(batch, src, dst, B, n).sorted()
+
+
+class NeighborCache:
+    """A Verlet list: :func:`radius_edges` answered from a cached, wider candidate list.
+
+    The first query at positions ``y0`` searches with radius ``radius + skin`` and keeps the
+    candidates.  A later query at ``y`` whose largest displacement ``max_i |y_i - y0_i|`` is
+    below ``skin / 2`` (with a rounding margin) can miss no pair: ``|y0_i - y0_j| <=
+    |y_i - y_j| + 2 max displacement <= radius + skin``.  It only re-tests the candidates with
+    the exact distance test of :func:`radius_edges` (same float64 operations, same
+    comparison), so the answer is *bit-identical* to ``radius_edges(y, radius, ...)``,
+    including the (batch, dst, src) order, whatever the cache held before.  Otherwise, or when
+    the shape or any option changes, the candidates are rebuilt at ``y``.
+
+    Parameters
+    ----------
+    skin : float
+        Extra search radius as a fraction of ``radius`` (``> 0``).  A wider skin means fewer
+        rebuilds and more candidates to re-test per query (their number grows as
+        ``(1 + skin)^p``).
+
+    Attributes
+    ----------
+    queries, rebuilds : int
+        Counters (a rebuild is a full grid/dense search).
+    """
+
+    def __init__(self, skin: float = 0.25):
+        if not (isinstance(skin, (int, float)) and math.isfinite(skin) and skin > 0):
+            raise ValueError(f"skin must be a finite number > 0, got skin={skin!r}")
+        self.skin = float(skin)
+        self.queries = 0
+        self.rebuilds = 0
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the cached candidates (the next query rebuilds)."""
+        self._key = None
+        self._y0 = None
+        self._cand = None
+        self._last = None
+
+    def __call__(self, y, radius: float, *, strict: bool = False, method: str = "auto",
+                 include_self: bool = False) -> EdgeIndex:
+        """Same arguments, checks and result as :func:`radius_edges`."""
+        r = _check_radius(radius)
+        y = _prepare(y, method)
+        self.queries += 1
+        with torch.no_grad():
+            B, n, p = y.shape
+            if B == 0 or n == 0:
+                return EdgeIndex.empty(B, n, device=y.device)
+            key = (tuple(y.shape), y.device, r, bool(strict), method, bool(include_self))
+            last = self._last
+            if last is not None and last[0] == key and torch.equal(last[1], y):
+                return last[2]  # the same positions again (the filter, then the integrator's first stage)
+            skin = self.skin * r
+            if key != self._key or not _within(y, self._y0, 0.5 * skin):
+                rc = r + skin
+                if not math.isfinite(rc * rc):
+                    return _search(y, r, strict, method, include_self)
+                e = _search(y, rc, False, method, include_self)
+                self._cand = (e, e.dst_flat, e.src_flat)
+                self._y0 = y.clone()
+                self._key = key
+                self.rebuilds += 1
+            e, dst_flat, src_flat = self._cand
+            yf = y.reshape(B * n, p)
+            ok = _keep(_sq_dist(yf.index_select(0, dst_flat), yf.index_select(0, src_flat)), r * r, strict)
+            keep = ok.nonzero().squeeze(-1)
+            out = EdgeIndex(e.batch.index_select(0, keep), e.src.index_select(0, keep),
+                            e.dst.index_select(0, keep), B, n)
+            self._last = (key, y.clone(), out)
+            return out
+
+    def __getstate__(self):  # pickles/deep copies start with an empty cache
+        state = dict(self.__dict__)
+        state.update(_key=None, _y0=None, _cand=None, _last=None)
+        return state
+
+    def __repr__(self) -> str:
+        return f"NeighborCache(skin={self.skin}, queries={self.queries}, rebuilds={self.rebuilds})"
+
+
+def _within(y: torch.Tensor, y0, limit: float) -> bool:
+    """Every agent moved less than ``limit`` from ``y0`` (0.1 % margin for rounding)."""
+    if y0 is None or y0.shape != y.shape:
+        return False
+    d2 = _sq_dist(y, y0)
+    return bool(d2.max() <= (0.999 * limit) ** 2)
 
 
 def _dense(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
@@ -172,12 +273,12 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
         levels.append((m, uniq))
     num_cells = int(key.max()) + 1
     order = torch.argsort(key, stable=True)  # agents sorted by cell; work in sorted positions
-    skey = key[order]
+    skey = key.index_select(0, order)
     cell_count = torch.bincount(key, minlength=num_cells)
     cell_start = cell_count.cumsum(0) - cell_count
-    rep = order[cell_start]  # one agent per cell
-    ccomp, cbatch = comp[rep], batch[rep]
-    ys = y.reshape(N, p)[order]
+    rep = order.index_select(0, cell_start)  # one agent per cell
+    ccomp, cbatch = comp.index_select(0, rep), batch.index_select(0, rep)
+    ys = y.reshape(N, p).index_select(0, order)
     positions = torch.arange(N, device=dev)
 
     cache = {(): (cbatch, torch.ones(num_cells, dtype=torch.bool, device=dev))}
@@ -190,7 +291,7 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
             m, uniq = levels[d]
             code = q * m + (ccomp[:, d] + offset[d])
             pos = torch.searchsorted(uniq, code).clamp_(max=uniq.numel() - 1)
-            cache[offset] = (pos, valid & (uniq[pos] == code))
+            cache[offset] = (pos, valid & (uniq.index_select(0, pos) == code))
         return cache[offset]
 
     out = []
@@ -201,8 +302,8 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
             continue
         mirror = any(offset)
         q, valid = neighbour_cell(offset)
-        cnt = torch.where(valid, cell_count[q], 0)[skey]  # (N,) candidates per agent
-        start = cell_start[q][skey]
+        cnt = torch.where(valid, cell_count.index_select(0, q), 0).index_select(0, skey)  # (N,) candidates per agent
+        start = cell_start.index_select(0, q).index_select(0, skey)
         csum = cnt.cumsum(0)
         total = int(csum[-1])
         if total == 0:
@@ -217,10 +318,11 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
             dst = positions[a:b].repeat_interleave(c)
             first = torch.cumsum(c, 0) - c
             src = (start[a:b] - first).repeat_interleave(c) + torch.arange(dst.numel(), device=dev)
-            ok = _keep(_sq_dist(ys[dst], ys[src]), r2, strict)
+            ok = _keep(_sq_dist(ys.index_select(0, dst), ys.index_select(0, src)), r2, strict)
             if not (include_self or mirror):
                 ok &= src != dst
-            dst, src = order[dst[ok]], order[src[ok]]
+            keep = ok.nonzero().squeeze(-1)
+            dst, src = order.index_select(0, dst.index_select(0, keep)), order.index_select(0, src.index_select(0, keep))
             out.append((dst, src))
             if mirror:
                 out.append((src, dst))

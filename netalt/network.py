@@ -5,6 +5,7 @@ from typing import Sequence
 
 import torch
 
+from ._fast import constant_matrix, mat_vec
 from .agents.base import Agent
 from .certificates import Certificate
 from .couplings.base import Coupling
@@ -217,13 +218,19 @@ class Network:
                 fbar = fbar + agg
         if induced is not None:
             u_n = self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
-            fbar = fbar + (self.g(x) * u_n.unsqueeze(-2)).sum(-1)
+            fbar = fbar + self._g_times(x, u_n)
         return fbar
+
+    def _g_times(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)`` (no per-agent matrices for a constant g)."""
+        G = self.g(x)
+        G0, eye = constant_matrix(G)
+        return mat_vec(G, u, G0, eye)
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:
         """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``."""
         edges = self.edges(x) if edges is None else edges
-        return self.drift(x, edges) + torch.einsum("bndm,bnm->bnd", self.g(x), u)
+        return self.drift(x, edges) + self._g_times(x, u)
 
     def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
         """Validate a state tensor and return it as ``(B, n, d)`` in the network's dtype."""

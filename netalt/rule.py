@@ -15,6 +15,7 @@ from typing import Literal
 
 import torch
 
+from ._fast import dot, scale_rows
 from .cclf import q_c, scatter_nodes
 from .terms import LieTerms
 
@@ -104,7 +105,8 @@ class RuleRows:
 def relatedness(terms: LieTerms, weights: torch.Tensor) -> torch.Tensor:
     """``r_{src,dst} = w_dst / w_src`` per edge. ``weights: (B, n) -> (E,)``."""
     e = terms.edges
-    return weights[e.batch, e.dst] / weights[e.batch, e.src]
+    w = weights.reshape(-1)
+    return w.index_select(0, e.dst_flat) / w.index_select(0, e.src_flat)
 
 
 def rule_rows(
@@ -141,8 +143,10 @@ def rule_rows(
         # Only out-edges that are also in-edges (the reverse edge exists) are known to the source.
         r = r * _has_reverse(e).to(r.dtype)
     # Out-neighbour effects, collected at the source: sum_{j in N_i^-} r_ij a_ji(u_i).
-    p_out = scatter_nodes(r.unsqueeze(-1) * terms.cross_g, e.src_flat, B, n)
-    s_out = scatter_nodes(r * terms.cross_f, e.src_flat, B, n)
+    # One scatter of [r cross_g, r cross_f] (the same additions, in the same order, as two).
+    both = torch.cat([scale_rows(terms.cross_g, r), (r * terms.cross_f).unsqueeze(-1)], -1)
+    agg = scatter_nodes(both, e.src_flat, B, n)
+    p_out, s_out = agg[..., :m], agg[..., m]
     if options.accounting == "in_out":
         # In-neighbour effects on i, a_ij(u_j^prev), weighted like the out-terms by w_j / w_i.
         a_in = terms.cross_f + (terms.cross_g * u_prev[e.batch, e.src]).sum(-1)
@@ -154,9 +158,9 @@ def rule_rows(
     q, c = q_c(terms, sigma1, sigma2)
     inv_dt = 1.0 / dt
     if options.rate == "backward":
-        p_rate, s_rate = inv_dt * terms.LgV, -inv_dt * (terms.LgV * u_prev).sum(-1)
+        p_rate, s_rate = inv_dt * terms.LgV, -inv_dt * dot(terms.LgV, u_prev)
     else:
-        p_rate, s_rate = -inv_dt * terms.LgV, inv_dt * (terms.LgV * u_nom).sum(-1)
+        p_rate, s_rate = -inv_dt * terms.LgV, inv_dt * dot(terms.LgV, u_nom)
     if options.quadratic:
         H = 0.5 * (terms.Lg2V + terms.Lg2V.transpose(-1, -2))
     else:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from ._fast import constant_matrix, dot, vec_mat
 from .edges import EdgeIndex
 from .network import Network
 
@@ -105,15 +106,28 @@ def lie_terms(
     B, n, d = x.shape
     edges = net.edges(x) if edges is None else edges
     with torch.enable_grad():
-        X = x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)
+        # With a graph to keep (x depends on parameters), X is a copy of x and the per-edge
+        # source states are gathered from x itself: derivatives taken with respect to X and to
+        # the source copies stay separate (edge-local), and both stay connected to x
+        # (netalt.diff; without this, d/dx of the terms misses every neighbour's influence).
+        keep = create_graph and x.requires_grad
+        X = x.clone() if keep else x.detach().requires_grad_(True)
         V = net.V(X)
         (gradV,) = torch.autograd.grad(V.sum(), X, create_graph=True)
         G = net.g(X)
-        LgV = _vec_mat(gradV, G)
+        # A constant g (single integrators: one matrix broadcast over the agents) is never
+        # gathered per edge; the identity is not even multiplied by.
+        G0, eye = constant_matrix(G)
+        LgV = vec_mat(gradV, G, G0, eye)
         Xf = X.detach().reshape(B * n, d)
-        src_leaves = [Xf.index_select(0, e.src_flat).requires_grad_(True) for e in edges]
+        src_flat = [e.src_flat for e in edges]
+        if keep:
+            xf = x.reshape(B * n, d)
+            src_leaves = [xf.index_select(0, sf) for sf in src_flat]
+        else:
+            src_leaves = [Xf.index_select(0, sf).requires_grad_(True) for sf in src_flat]
         fbar = net.drift(X, edges, src_states=src_leaves)
-        LfV = (gradV * fbar).sum(-1)
+        LfV = dot(gradV, fbar)
 
         live = [leaf for leaf, e in zip(src_leaves, edges) if e.num_edges > 0]
         grads = torch.autograd.grad(
@@ -122,32 +136,33 @@ def lie_terms(
         dF_dxi = _zero_if_none(grads[0], X)
         fb = fbar if create_graph else fbar.detach()
         Gd = G if create_graph else G.detach()
-        Lf2V = (dF_dxi * fb).sum(-1)
-        LgLfV = _vec_mat(dF_dxi, Gd)
+        Lf2V = dot(dF_dxi, fb)
+        LgLfV = vec_mat(dF_dxi, Gd, G0, eye)
         fb_flat = fb.reshape(B * n, d)
-        G_flat = Gd.reshape(B * n, d, -1)
+        G_flat = Gd.reshape(B * n, d, -1) if G0 is None else None
 
         cross_f, cross_g = [], []
         k = 1
-        for leaf, e in zip(src_leaves, edges):
+        for leaf, e, sf in zip(src_leaves, edges, src_flat):
             if e.num_edges == 0:
                 continue
             dF_dxj = _zero_if_none(grads[k], leaf)
             k += 1
-            cross_f.append((dF_dxj * fb_flat.index_select(0, e.src_flat)).sum(-1))
-            cross_g.append(_vec_mat(dF_dxj, G_flat.index_select(0, e.src_flat)))
+            cross_f.append(dot(dF_dxj, fb_flat.index_select(0, sf)))
+            cross_g.append(vec_mat(dF_dxj, None if G_flat is None else G_flat.index_select(0, sf), G0, eye))
         m = G.shape[-1]
-        cf = torch.cat(cross_f) if cross_f else X.new_zeros(0)
-        cg = torch.cat(cross_g) if cross_g else X.new_zeros(0, m)
+        cf = cross_f[0] if len(cross_f) == 1 else torch.cat(cross_f) if cross_f else X.new_zeros(0)
+        cg = cross_g[0] if len(cross_g) == 1 else torch.cat(cross_g) if cross_g else X.new_zeros(0, m)
 
         LfLgV, Lg2V_rows = [], []
         for col in range(m):
             (dGk,) = torch.autograd.grad(
-                LgV[..., col].sum(), X, create_graph=create_graph, retain_graph=True, allow_unused=True
+                LgV[..., col].sum(), X, create_graph=create_graph, retain_graph=col < m - 1 or create_graph,
+                allow_unused=True,
             ) or (None,)
             dGk = _zero_if_none(dGk, X)
-            LfLgV.append((dGk * fb).sum(-1))
-            Lg2V_rows.append(_vec_mat(dGk, Gd))
+            LfLgV.append(dot(dGk, fb))
+            Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye))
         LfLgV_t = torch.stack(LfLgV, -1)
         Lg2V = torch.stack(Lg2V_rows, -2)
 

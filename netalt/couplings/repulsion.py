@@ -6,6 +6,7 @@ from typing import Literal
 
 import torch
 
+from .._fast import dot, scale_rows
 from ..edges import EdgeIndex
 from .base import Coupling
 
@@ -34,14 +35,23 @@ class Repulsion(Coupling):
     kind = "induced"
 
     def __init__(self, gamma: float = 0.1, delta: float = 0.5, *, cutoff: Literal["hard", "smooth"] = "hard", eps: float = 0.0):
-        for name, val in (("gamma", gamma), ("delta", delta)):
+        # gamma may be a 0-d tensor (e.g. with requires_grad, for netalt.diff): kept as is.
+        g_val = gamma.item() if isinstance(gamma, torch.Tensor) and gamma.ndim == 0 and gamma.is_floating_point() else gamma
+        for name, val in (("gamma", g_val), ("delta", delta)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise ValueError(f"Repulsion: {name} must be a finite number > 0, got {val!r}")
         if cutoff not in ("hard", "smooth"):
             raise ValueError(f"Repulsion: cutoff must be 'hard' or 'smooth', got {cutoff!r}")
         if not (eps >= 0 and math.isfinite(eps)):
             raise ValueError(f"Repulsion: eps must be a finite number >= 0, got {eps!r}")
-        self.gamma, self.delta, self.cutoff, self.eps = float(gamma), float(delta), cutoff, float(eps)
+        self.gamma = gamma if isinstance(gamma, torch.Tensor) else float(gamma)
+        self.delta, self.cutoff, self.eps = float(delta), cutoff, float(eps)
+        # A Verlet list: the neighbour search is rebuilt only when an agent moved more than
+        # half the skin (0.25 delta) since the last build; answers are bit-identical to a fresh
+        # radius_edges. Set ``self.neighbors = None`` to search afresh at every call.
+        from ..neighbors import NeighborCache
+
+        self.neighbors = NeighborCache(skin=0.25)
 
     def is_symmetric(self) -> bool:
         return True
@@ -50,20 +60,24 @@ class Repulsion(Coupling):
         from ..neighbors import radius_edges
 
         # The smooth field is zero at Delta itself, so pairs at exactly Delta carry nothing.
-        return radius_edges(y.detach(), self.delta, strict=self.cutoff == "smooth")
+        strict = self.cutoff == "smooth"
+        cache = getattr(self, "neighbors", None)
+        if cache is None:
+            return radius_edges(y.detach(), self.delta, strict=strict)
+        return cache(y.detach(), self.delta, strict=strict)
 
     def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
         diff = y_dst - y_src
-        r2 = (diff * diff).sum(-1, keepdim=True)
-        denom = r2 + self.eps**2
+        r2 = dot(diff, diff)
+        denom = r2 + self.eps**2 if self.eps else r2
         # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
         # NaN) and the clamp keeps the division and its gradient finite.
         inv = (denom > 0).to(diff.dtype) / denom.clamp(min=1e-300)
-        field = self.gamma * diff * inv
+        scale = self.gamma * inv
         if self.cutoff == "smooth":
             w = torch.clamp(1.0 - r2 / self.delta**2, min=0.0)
-            field = field * (w * w * w)
-        return field
+            scale = scale * (w * w * w)
+        return scale_rows(diff, scale)
 
     def __repr__(self) -> str:
-        return f"Repulsion(gamma={self.gamma}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
+        return f"Repulsion(gamma={float(self.gamma)}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"

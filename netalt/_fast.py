@@ -1,0 +1,153 @@
+"""Small-dimension contractions that are fast on the CPU (internal).
+
+``t.sum(-1)`` over a last axis of size 2 or 3 (an agent's state, input or output) is a
+reduction kernel with an inner loop of 2 or 3 elements: on a (600 000, 2) float64 tensor it
+costs ~10x an elementwise add.  :func:`rowsum` adds the columns as strided vectors instead,
+with a backward that is a free ``expand`` (and differentiable again, so ``create_graph``
+keeps working).  The results are those of ``t.sum(-1)`` (same left-to-right additions).
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["rowsum", "dot", "scale_rows", "vec_mat", "mat_vec", "constant_matrix"]
+
+_UNROLL = 4  # last-axis sizes up to this are unrolled
+
+
+def _rowsum_impl(t: torch.Tensor) -> torch.Tensor:
+    k = t.shape[-1]
+    if k == 0 or k > _UNROLL:
+        return t.sum(-1)
+    out = t[..., 0]
+    for j in range(1, k):
+        out = out + t[..., j]
+    return out if k > 1 else out.clone()
+
+
+class _RowSum(torch.autograd.Function):
+    @staticmethod
+    def forward(t):
+        return _rowsum_impl(t)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.shape = inputs[0].shape
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad.unsqueeze(-1).expand(ctx.shape)
+
+
+def rowsum(t: torch.Tensor) -> torch.Tensor:
+    """``t.sum(-1)``, fast for a short last axis; differentiable (any order)."""
+    if t.shape[-1] > _UNROLL or t.shape[-1] == 0:
+        return t.sum(-1)
+    if t.requires_grad and torch.is_grad_enabled():
+        return _RowSum.apply(t)
+    return _rowsum_impl(t)
+
+
+def _dot_impl(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    out = a[..., 0] * b[..., 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., j] * b[..., j]
+    return out
+
+
+def _scale_impl(v: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    if v.dim() == 2 and s.shape == v.shape[:1]:
+        out = torch.empty_like(v)
+        for j in range(v.shape[-1]):
+            torch.mul(v[:, j], s, out=out[:, j])
+        return out
+    return v * s.unsqueeze(-1)
+
+
+class _Dot(torch.autograd.Function):
+    @staticmethod
+    def forward(a, b):
+        return _dot_impl(a, b)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
+
+    @staticmethod
+    def backward(ctx, grad):
+        a, b = ctx.saved_tensors
+        ga = scale_rows(b, grad) if ctx.needs_input_grad[0] else None
+        gb = scale_rows(a, grad) if ctx.needs_input_grad[1] else None
+        return ga, gb
+
+
+class _Scale(torch.autograd.Function):
+    @staticmethod
+    def forward(v, s):
+        return _scale_impl(v, s)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
+
+    @staticmethod
+    def backward(ctx, grad):
+        v, s = ctx.saved_tensors
+        gv = scale_rows(grad, s) if ctx.needs_input_grad[0] else None
+        gs = dot(grad, v) if ctx.needs_input_grad[1] else None
+        return gv, gs
+
+
+def _simple(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.shape == b.shape and a.dtype == b.dtype and 0 < a.shape[-1] <= _UNROLL
+
+
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(a * b).sum(-1)`` for same-shape ``a, b``; differentiable (any order)."""
+    if not _simple(a, b):
+        return (a * b).sum(-1)
+    if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
+        return _Dot.apply(a, b)
+    return _dot_impl(a, b)
+
+
+def scale_rows(v: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """``v * s[..., None]``: ``(..., k), (...) -> (..., k)``; differentiable (any order)."""
+    if s.shape != v.shape[:-1] or s.dtype != v.dtype or not (0 < v.shape[-1] <= _UNROLL):
+        return v * s.unsqueeze(-1)
+    if torch.is_grad_enabled() and (v.requires_grad or s.requires_grad):
+        return _Scale.apply(v, s)
+    return _scale_impl(v, s)
+
+
+def vec_mat(v: torch.Tensor, M: torch.Tensor, M0: torch.Tensor | None = None, eye: bool = False) -> torch.Tensor:
+    """``v^T M`` over leading axes: ``(..., d), (..., d, m) -> (..., m)``.
+
+    ``M0: (d, m)``: every ``M[...]`` equals ``M0`` (a constant input matrix, see
+    :func:`constant_matrix`); ``eye``: ``M0`` is the identity, so the result is ``v``.
+    """
+    if M0 is not None:
+        return v if eye else v @ M0
+    return rowsum((v.unsqueeze(-1) * M).transpose(-1, -2))
+
+
+def mat_vec(M: torch.Tensor, u: torch.Tensor, M0: torch.Tensor | None = None, eye: bool = False) -> torch.Tensor:
+    """``M u`` over leading axes: ``(..., d, m), (..., m) -> (..., d)``."""
+    if M0 is not None:
+        return u if eye else u @ M0.transpose(0, 1)
+    return rowsum(M * u.unsqueeze(-2))
+
+
+def constant_matrix(M: torch.Tensor):
+    """``(M0, is_eye)`` if ``M: (..., d, m)`` is one constant matrix broadcast over its leading
+    axes (stride 0, no autograd history, as ``SingleIntegrator.g`` returns), else ``(None, False)``."""
+    if M.requires_grad or M.dim() < 2:
+        return None, False
+    if any(M.stride(k) != 0 for k in range(M.dim() - 2) if M.shape[k] > 1):
+        return None, False
+    M0 = M[(0,) * (M.dim() - 2)] if M.numel() else None
+    if M0 is None:
+        return None, False
+    d, m = M0.shape
+    eye = d == m and bool(torch.equal(M0, torch.eye(d, dtype=M0.dtype, device=M0.device)))
+    return M0, eye
