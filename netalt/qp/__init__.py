@@ -14,11 +14,12 @@ extra rows), ``'qpth'`` (batched qpth + cutting planes, every answer verified) a
 from __future__ import annotations
 
 import difflib
+import warnings
 
 import torch
 
 from ._common import Problem, validate
-from ._exact import solve_exact_problem, violation_minimiser
+from ._exact import attach_gradients, detached, solve_exact_problem, violation_minimiser, wants_grad
 from .types import (
     FALLBACK_EXACT,
     FALLBACK_INFEASIBLE,
@@ -80,7 +81,7 @@ class _Acc:
         return QPResult(
             u=self.u, feasible=self.feasible, rule_value=rv, solver=self.solver,
             fallback=self.fallback, convexified=P.convexified.clone(), primal_residual=res,
-            max_primal_residual=float(res.max()) if res.numel() else 0.0,
+            max_primal_residual=float(res.detach().max()) if res.numel() else 0.0,
             cutting_plane_iterations=self.cut_iters, qpth_calls=self.qpth_calls, info=self.info,
         )
 
@@ -89,7 +90,13 @@ def _run_exact(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float) -> None:
     if idx.numel() == 0:
         return
     Q = P.subset(idx)
-    u, feas, infeas, nb = solve_exact_problem(Q, tol)
+    if wants_grad(Q):
+        # Solve without a graph (same numbers), then attach the implicit derivative.
+        with torch.no_grad():
+            u, feas, infeas, nb = solve_exact_problem(detached(Q), tol)
+        u = attach_gradients(Q, u, feas, infeas)
+    else:
+        u, feas, infeas, nb = solve_exact_problem(Q, tol)
     acc.u[idx] = u
     acc.feasible[idx] = feas
     acc.solver[idx] = SOLVER_EXACT
@@ -115,6 +122,11 @@ def _run_qpth(P: Problem, idx: torch.Tensor, acc: _Acc, tol: float, max_iter: in
     if idx.numel() == 0:
         return
     Pq = P.subset(idx)
+    if wants_grad(Pq):
+        warnings.warn("netalt.qp: the qpth path is not differentiable; its answers carry no gradient "
+                      "(use solver='exact', i.e. H = h I and no extra rows, for gradients)",
+                      RuntimeWarning, stacklevel=4)
+        Pq = detached(Pq)
     n, m = Pq.N, Pq.m
     stats = Q_.QpthStats()
     eye = torch.eye(m, dtype=torch.float64, device=Pq.u_nom.device)

@@ -13,7 +13,8 @@ import torch
 
 from ._common import Problem
 
-__all__ = ["solve_exact_problem", "violation_minimiser", "BISECTION_ITERS"]
+__all__ = ["solve_exact_problem", "violation_minimiser", "attach_gradients", "wants_grad", "detached",
+           "BISECTION_ITERS"]
 
 BISECTION_ITERS = 200
 _MAX_DOUBLINGS = 2100  # lam up to 2**2100 would overflow: stop at ~1e300 anyway
@@ -177,3 +178,99 @@ def _norm_closed_form(P: Problem, u0: torch.Tensor, todo: torch.Tensor, tol: flo
     nrm = torch.linalg.vector_norm(u, dim=-1)
     u = u * torch.clamp(r / torch.clamp(nrm, min=1e-300), max=1.0).unsqueeze(-1)
     return u, ok
+
+
+# ---- differentiable answers (implicit function theorem) ---------------------------------
+
+def wants_grad(P: Problem) -> bool:
+    """True when autograd is on and some problem data carries a graph."""
+    if not torch.is_grad_enabled():
+        return False
+    return any(t is not None and t.requires_grad for t in (P.H, P.Hc, P.p, P.s, P.u_nom, P.h_scalar))
+
+
+def detached(P: Problem) -> Problem:
+    """``P`` with every tensor detached (same values, no graph)."""
+    def d(t):
+        return None if t is None else t.detach()
+
+    return Problem(H=d(P.H), Hc=d(P.Hc), p=d(P.p), s=d(P.s), u_nom=d(P.u_nom), kind=P.kind,
+                   lo=d(P.lo), hi=d(P.hi), r=d(P.r), A=d(P.A), b=d(P.b),
+                   convexified=P.convexified, h_scalar=d(P.h_scalar), is_scalar=P.is_scalar)
+
+
+def _multiplier(P: Problem, u: torch.Tensor):
+    """The rule's KKT multiplier ``lam >= 0`` at an optimum ``u`` on the rule's boundary, read
+    off ``u = Proj_U((u_nom - lam p/2)/(1 + lam h))`` (P detached).
+
+    Free coordinates/directions satisfy ``(u_nom - u) = lam (h u + p/2)``; on the sphere of a
+    norm bound only the part orthogonal to ``u`` of ``u_nom - lam p/2`` must vanish. Returns
+    ``(lam, vertex)``; ``vertex`` marks agents where ``u`` is pinned by the bounds alone (all box
+    coordinates clamped, or the norm sphere in 1-D / on the rule's axis): ``u`` is then locally
+    constant in the data.
+    """
+    h, p, u0 = P.h_scalar, P.p, P.u_nom
+    v = h.unsqueeze(-1) * u + 0.5 * p
+    d = u0 - u
+    N = u.shape[0]
+    vertex = torch.zeros(N, dtype=torch.bool, device=u.device)
+    if P.kind == "box":
+        free = ((u > P.lo) & (u < P.hi)).to(u.dtype)
+        num, den = (free * d * v).sum(-1), (free * v * v).sum(-1)
+        vertex = free.sum(-1) == 0
+    else:
+        num, den = (d * v).sum(-1), (v * v).sum(-1)
+    if P.kind == "norm":
+        un = torch.linalg.vector_norm(u, dim=-1)
+        sphere = un >= P.r * (1 - 1e-9)
+        e = u / torch.clamp(un, min=1e-300).unsqueeze(-1)
+        pp = p - (p * e).sum(-1, keepdim=True) * e
+        up = u0 - (u0 * e).sum(-1, keepdim=True) * e
+        num_s, den_s = 2 * (up * pp).sum(-1), (pp * pp).sum(-1)
+        degenerate = den_s <= 1e-24 * (1 + (p * p).sum(-1))
+        num = torch.where(sphere, num_s, num)
+        den = torch.where(sphere, den_s, den)
+        vertex = sphere & (degenerate | (P.m < 2))
+    lam = torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
+    return lam.clamp(min=0), vertex | (den <= 0)
+
+
+def attach_gradients(P: Problem, u_star: torch.Tensor, feasible: torch.Tensor,
+                     infeas: torch.Tensor) -> torch.Tensor:
+    """``u_star`` (the no-grad answer, returned bit for bit) carrying the implicit derivative
+    of the optimum with respect to the data of ``P`` (H, p, s, u_nom; bounds are constants).
+
+    Per agent, in the active set found at ``u_star``:
+
+    * rule inactive: ``u = Proj_U(u_nom)``;
+    * infeasible (fallback 1): the closed-form violation minimiser;
+    * rule active: ``u = u(lam) = Proj_U((u_nom - lam p/2)/(1 + lam h))`` at the multiplier
+      ``lam`` made differentiable by one Newton step on ``g(u(lam)) = 0`` with a detached
+      slope: ``lam_c = lam* - g(u(lam*)) / g'(lam*)``, so that ``d lam_c = -dg / g'`` is the
+      implicit function theorem's derivative (``g(u(lam*)) = 0`` at the optimum). The bound
+      pieces active at ``u_star`` (clamped box coordinates, the norm sphere) are differentiated
+      through ``Proj_U``.
+
+    Valid at generic points; at an active-set switch the one-sided derivative of the set
+    found is returned.
+    """
+    ud = u_star.detach()
+    with torch.no_grad():
+        Pd = detached(P)
+        g_in = _g(Pd, Pd.project_U(Pd.u_nom))
+        active = (g_in > 0) & feasible & ~infeas
+        lam0, vertex = _multiplier(Pd, ud)
+    with torch.enable_grad():
+        lam_leaf = lam0.clone().requires_grad_(True)
+        (slope,) = torch.autograd.grad(_g(Pd, _u_of_lam(Pd, lam_leaf)).sum(), lam_leaf, allow_unused=True)
+    slope = torch.zeros_like(lam0) if slope is None else slope.detach()
+    scale = 1 + torch.linalg.vector_norm(Pd.p, dim=-1) ** 2 + Pd.h_scalar
+    ok = slope.abs() > 1e-14 * scale  # g'(lam) < 0 where u(lam) moves
+    resid = _g(P, _u_of_lam(P, lam0))
+    lam_c = lam0 - torch.where(ok, resid / torch.where(ok, slope, torch.ones_like(slope)), torch.zeros_like(resid))
+    u_act = _u_of_lam(P, lam_c)
+    u_act = torch.where(vertex.unsqueeze(-1), ud, u_act)
+    u_in = P.project_U(P.u_nom)
+    u_v, _ = violation_minimiser(P)
+    u_rec = torch.where(infeas.unsqueeze(-1), u_v, torch.where(active.unsqueeze(-1), u_act, u_in))
+    return ud + (u_rec - u_rec.detach())
