@@ -25,5 +25,11 @@ print(headline(rows))
 # Exact accounting never violates on feasible steps (excess ~ -1e-14 at most).
 
 # %%
-os.makedirs("results", exist_ok=True)
-plot(rows, "results/directed_notebook.png")
+import tempfile
+
+from IPython.display import Image, display
+
+# The figure goes to a temporary folder and is shown inline (the notebook writes nothing else).
+png = os.path.join(tempfile.mkdtemp(), "directed_notebook.png")
+plot(rows, png)
+display(Image(filename=png))

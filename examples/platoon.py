@@ -25,5 +25,11 @@ print(format_table(rows))
 # (the wake moves faster) and not the gap that opens afterwards.
 
 # %%
-os.makedirs("results", exist_ok=True)
-plot(rows, "results/platoon_notebook.png")
+import tempfile
+
+from IPython.display import Image, display
+
+# The figure goes to a temporary folder and is shown inline (the notebook writes nothing else).
+png = os.path.join(tempfile.mkdtemp(), "platoon_notebook.png")
+plot(rows, png)
+display(Image(filename=png))
