@@ -89,7 +89,8 @@ def test_exact_qp_derivative_matches_finite_differences(name, h, p, s, u0, bound
     if expected == "inactive" and bounds.kind == "none":
         assert torch.equal(J[:, 4:6], I2)  # u = u_nom
     assert torch.isfinite(J).all()
-    torch.testing.assert_close(J, Jfd, rtol=1e-6, atol=1e-7)
+    # measured: max |J - Jfd| <= 1e-9 over these cases (FD truncation + rounding at eps = 1e-6)
+    torch.testing.assert_close(J, Jfd, rtol=1e-7, atol=1e-8)
 
 
 def test_exact_qp_derivative_batched_random():
@@ -116,7 +117,7 @@ def test_exact_qp_derivative_batched_random():
                 args[k] = base - e
                 um = solve(h[:, None, None] * I2, *args, bounds=bounds, solver="exact").u
                 fd.reshape(-1)[idx] = ((wts * (up - um)).sum() / 2e-6)
-            torch.testing.assert_close(gr, fd, rtol=1e-6, atol=1e-7)
+            torch.testing.assert_close(gr, fd, rtol=1e-7, atol=1e-8)  # measured <= 3.2e-10
 
 
 # ---- rollouts -----------------------------------------------------------------------------
@@ -137,7 +138,7 @@ def _run(w, s1, gamma, bounds, steps, integrator):
     (InputBounds("norm", radius=1.0), "euler", 30),
     (InputBounds(), "rk4", 20),
 ])
-def test_rollout_gradient_matches_finite_differences(bounds, integrator, steps):
+def test_rollout_gradient_matches_finite_differences(bounds, integrator, steps, monkeypatch):
     """d cost / d (w, sigma1, gamma) of a 3-agent swap through filter, exact QP and integrator."""
     theta0 = _t(1.0, 3.0, 2.0, 1.0, 0.1)  # w (3), sigma1, gamma
 
@@ -159,7 +160,16 @@ def test_rollout_gradient_matches_finite_differences(bounds, integrator, steps):
             e = torch.zeros_like(theta0)
             e[j] = hstep
             fd[j] = (cost(theta0 + e)[0] - cost(theta0 - e)[0]) / (2 * hstep)
-    torch.testing.assert_close(grad, fd, rtol=1e-4, atol=1e-8)
+    # measured: relative error <= 4e-10 (euler) and 3e-9 (rk4) at a relative step of 1e-6
+    torch.testing.assert_close(grad, fd, rtol=1e-7, atol=1e-9)
+    # The check has teeth: without the QP's implicit derivative (u treated as a constant of
+    # the data) the gradient is wrong by far more than the tolerance.
+    import netalt.qp
+
+    monkeypatch.setattr(netalt.qp, "attach_gradients", lambda P, u, feasible, infeas: u.detach())
+    th = theta0.clone().requires_grad_(True)
+    (cut,) = torch.autograd.grad(cost(th)[0], th)
+    assert float(((cut - fd).abs() / fd.abs()).max()) > 1e-2
 
 
 def test_lie_terms_keep_the_neighbours_influence():
