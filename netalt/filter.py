@@ -4,6 +4,7 @@ One call is the pipeline ``states -> edges -> fbar, g -> Lie terms -> rule rows 
 """
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 import torch
@@ -12,7 +13,8 @@ from .edges import EdgeIndex
 from .importance import Importance
 from .network import Network
 from .nominal import MinNormCLF, NominalController
-from .qp import InputBounds, QPResult, solve
+from .qp import SOLVERS, InputBounds, QPResult, solve
+from .qp._common import _as_tensor, _check_finite
 from .rule import RuleOptions, RuleRows, input_rate, rule_rows
 from .terms import LieTerms, lie_terms
 
@@ -61,6 +63,7 @@ class HamiltonFilter:
     bounds : InputBounds
         The input set ``U`` (default none).
     solver : {"auto", "exact", "qpth"}
+        A name in :data:`netalt.qp.SOLVERS`; checked here (``ValueError`` with a suggestion).
     objective : {"track", "min_norm"}
         ``min |u - u_nom|^2`` (default) or the problem statement's ``min |u|^2``.
     """
@@ -81,6 +84,7 @@ class HamiltonFilter:
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
         if objective not in ("track", "min_norm"):
             raise ValueError(f"objective must be 'track' or 'min_norm', got {objective!r}")
+        _check_solver(solver)
         _check_zero_admissible(bounds, net.m)
         self.net = net
         self.weights = weights if isinstance(weights, Importance) else Importance(weights)
@@ -136,14 +140,40 @@ def _project_bounds(u: torch.Tensor, bounds: InputBounds) -> torch.Tensor:
     return u * torch.clamp(r / torch.clamp(norm, min=1e-300), max=1.0)
 
 
+def _check_solver(solver) -> None:
+    """``solver`` must name a registered QP solver (checked at construction, not at step 0)."""
+    if not isinstance(solver, str) or solver not in SOLVERS:
+        names = list(SOLVERS)
+        close = difflib.get_close_matches(str(solver), names, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of {tuple(names)}{hint}")
+
+
 def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
     """The rule needs ``u = 0`` in ``U``: an agent at its goal with no neighbours has
     ``b_i = L_g V u'`` terms that only ``u = 0`` makes zero, and the rate estimate is anchored
-    at ``u^prev = 0`` before the first step. Reject bounds that exclude it."""
-    if bounds.kind != "box":
+    at ``u^prev = 0`` before the first step. Reject bounds that exclude it: a box with
+    ``lower > 0`` or ``upper < 0`` somewhere, an empty ball (``radius <= 0``), and bounds with
+    NaN/inf entries (which admit nothing). Shapes are checked by the QP layer at the first step."""
+    if not isinstance(bounds, InputBounds):
+        raise TypeError(f"Invalid type for bounds: got {type(bounds).__name__}, expected InputBounds")
+    if bounds.kind == "none":
         return
-    lo = torch.as_tensor(bounds.lower, dtype=torch.float64)
-    hi = torch.as_tensor(bounds.upper, dtype=torch.float64)
+    if bounds.kind == "norm":
+        r = _as_tensor("bounds.radius", bounds.radius).reshape(-1)
+        _check_finite("bounds.radius", r)
+        bad = r <= 0
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0])
+            raise ValueError(
+                f"Invalid value for bounds.radius: radius[{i}] = {r[i].item()}, expected > 0 (an empty ball "
+                "excludes u = 0, which the rule needs to be admissible)"
+            )
+        return
+    lo = _as_tensor("bounds.lower", bounds.lower)
+    hi = _as_tensor("bounds.upper", bounds.upper)
+    _check_finite("bounds.lower", lo)
+    _check_finite("bounds.upper", hi)
     if (lo > 0).any() or (hi < 0).any():
         raise ValueError(
             f"bounds exclude u = 0 (lower={lo.tolist()}, upper={hi.tolist()}); the rule needs 0 to be an "

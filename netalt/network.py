@@ -73,6 +73,7 @@ class Network:
                 raise TypeError(f"couplings must be netalt Coupling objects, got {type(c).__name__}")
             if c.kind not in ("induced", "natural"):
                 raise ValueError(f"{c!r}.kind must be 'induced' or 'natural', got {c.kind!r}")
+            c.check(len(per_agent), next(iter(ps)))
         self.agent_types = types
         self.type_index = torch.tensor(type_of, dtype=torch.int64, device=device)
         self.groups = [torch.nonzero(self.type_index == k).flatten() for k in range(len(types))]

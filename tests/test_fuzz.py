@@ -102,10 +102,6 @@ def test_fuzz_script_runs(capsys):
 
 
 # ----------------------------------------------------------------------------- fuzz findings
-@pytest.mark.xfail(strict=True, reason=(
-    "netalt/qp/_common.py::_as_tensor converts bounds given as Python numbers/lists with "
-    "torch.as_tensor (default dtype float32) before .to(float64): lower/upper/radius are rounded "
-    "to float32, so the applied input leaves U by up to ~3e-8 relative (fuzz seeds 4, 12, 41, ...)"))
 @pytest.mark.parametrize("kind", ["norm", "box"])
 def test_fuzz_finding_bounds_are_not_rounded_to_float32(kind):
     r = 0.24471254029334247  # not a float32

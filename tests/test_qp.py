@@ -81,6 +81,21 @@ def slsqp_reference(H, p, s, u0, b, i, A=None, bb=None):
     return None if best is None else best.x
 
 
+def _assert_matches_reference(H, p, s, u0, b, i, u, ref):
+    """``u`` equals the SLSQP reference to 1e-7; or, where SLSQP stopped on a constraint with
+    its ~1e-10 slack (seed 3623, m 3, box: 1.2e-7 apart), ``u`` is feasible, no worse than the
+    reference beyond that slack, and still within 1e-6 of it."""
+    d = np.linalg.norm(ref - u)
+    if d < 1e-7:
+        return
+    Hi, pi, si, ui = (np.asarray(x[i], dtype=float) for x in (H, p, s, u0))
+    rule = u @ Hi @ u + pi @ u + si
+    feas = rule <= 1e-12 and all(
+        (c["fun"](u) >= -1e-12).all() for c in _bounds_cons(b, i, u.size))
+    f_u, f_ref = (u - ui) @ (u - ui), (ref - ui) @ (ref - ui)
+    assert d < 1e-6 and feas and f_u <= f_ref + 1e-9, (i, ref, u, d, rule, f_u - f_ref)
+
+
 # ---------------------------------------------------------------- exact vs reference
 @HSET
 @given(seed=st.integers(0, 10_000), m=st.integers(1, 3), kind=st.sampled_from(["none", "box", "norm"]))
@@ -96,7 +111,7 @@ def test_exact_matches_slsqp_reference(seed, m, kind):
         ref = slsqp_reference(H, p, s, u0, b, i)
         if ref is None:
             continue
-        assert np.linalg.norm(ref - r.u[i].numpy()) < 1e-7, (i, ref, r.u[i])
+        _assert_matches_reference(H, p, s, u0, b, i, r.u[i].numpy(), ref)
         checked += 1
     assert checked >= N // 3
 

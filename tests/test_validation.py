@@ -276,16 +276,18 @@ def test_solver_name_suggestion_in_qp_layer():
         solve(torch.zeros(1, 2, 2), torch.zeros(1, 2), torch.zeros(1), torch.zeros(1, 2), solver="exakt")
 
 
-def test_solver_name_in_filter_rejected_at_first_step():
-    _first_step_error(_filt(solver="exakt"), r"Invalid value for solver: got 'exakt'.*did you mean 'exact'\?")
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "netalt/filter.py::HamiltonFilter.__init__ validates objective but not solver: solver='exakt' is "
-    "accepted and fails only at the first step, as a SimulationError (a RuntimeError, not ValueError)"))
 def test_solver_name_in_filter_rejected_at_construction():
-    with pytest.raises(ValueError, match=r"solver.*'exakt'.*did you mean 'exact'\?"):
+    """HamiltonFilter checks ``solver`` itself (not only the QP layer at the first step)."""
+    with pytest.raises(ValueError, match=r"Invalid value for solver: got 'exakt', expected one of "
+                                         r"\('exact', 'qpth', 'auto'\); did you mean 'exact'\?"):
         _filt(solver="exakt")
+
+
+@pytest.mark.parametrize("solver", ["gurobi", None, 3])
+def test_solver_name_without_close_match_rejected(solver):
+    with pytest.raises(ValueError, match=r"Invalid value for solver: got .*expected one of \('exact'") as info:
+        _filt(solver=solver)
+    assert "did you mean" not in str(info.value)
 
 
 def test_objective_name_rejected():
@@ -340,24 +342,26 @@ def test_formation_offsets_rejected(offsets, match):
         Formation(nx.Graph([(0, 1)]), offsets)
 
 
-def test_formation_for_another_team_size_rejected_at_first_step():
-    # Network does not ask its couplings for their size; Formation.edges() does, at step 0
-    net = Network(SingleIntegrator(), n=3, couplings=[Formation(nx.path_graph(2), torch.zeros(2, 2))],
-                  certificate=QuadraticGoal(torch.zeros(3, 2)))
-    _first_step_error(HamiltonFilter(net, weights=[1, 1, 1], dt=0.01),
-                      r"Formation was built for n = 2 agents, the network has 3",
-                      torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], dtype=DT))
+def test_formation_for_another_team_size_rejected_at_construction():
+    # Network asks every coupling whether it fits the team (Coupling.check) when it is built
+    with pytest.raises(ValueError, match=r"Formation was built for n = 2 agents, the network has 3"):
+        Network(SingleIntegrator(), n=3, couplings=[Formation(nx.path_graph(2), torch.zeros(2, 2))],
+                certificate=QuadraticGoal(torch.zeros(3, 2)))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "netalt/couplings/formation.py::Formation: offsets with p columns != the agents' output_dim are "
-    "not checked; the first step fails inside Formation.pair with torch's 'The size of tensor a (2) must "
-    "match the size of tensor b (3)' (a RuntimeError naming neither offsets nor the expected shape)"))
 def test_formation_offsets_of_the_wrong_width_named():
-    net = Network(SingleIntegrator(), n=2, couplings=[Formation(nx.path_graph(2), torch.zeros(2, 3))],
-                  certificate=QuadraticGoal(torch.zeros(2, 2)))
-    with pytest.raises((ValueError, SimulationError), match=r"offsets"):
-        simulate(HamiltonFilter(net, weights=[1, 1], dt=0.01), X0, steps=1)
+    with pytest.raises(ValueError, match=r"Invalid shape for Formation offsets: got \(2, 3\), expected \(n, p\) = \(2, 2\)"):
+        Network(SingleIntegrator(), n=2, couplings=[Formation(nx.path_graph(2), torch.zeros(2, 3))],
+                certificate=QuadraticGoal(torch.zeros(2, 2)))
+
+
+def test_formation_offsets_of_the_wrong_width_named_at_first_step_outside_a_network():
+    """A Formation evaluated without a Network (which would check it at construction) checks at ``edges``."""
+    form = Formation(nx.path_graph(2), torch.zeros(2, 3))
+    x = torch.zeros(1, 2, 2, dtype=DT)
+    with pytest.raises(ValueError, match=r"Invalid shape for Formation offsets: got \(2, 3\), expected \(n, p\) = \(2, 2\)"):
+        form.edges(x, x)
+    assert form.edges(x, torch.zeros(1, 2, 3, dtype=DT)).src.numel() == 2
 
 
 # ----------------------------------------------------------------------------- input bounds
@@ -373,21 +377,25 @@ def test_degenerate_box_containing_only_zero_accepted():
 
 
 @pytest.mark.parametrize("bounds, match", [
-    (InputBounds("norm", radius=-1.0), r"Invalid value for bounds.radius: radius\[0\] = -1.0, expected > 0"),
+    (InputBounds("norm", radius=-1.0), r"Invalid value for bounds.radius: radius\[0\] = -1.0, expected > 0 \(an empty ball excludes u = 0"),
+    (InputBounds("norm", radius=0.0), r"Invalid value for bounds.radius: radius\[0\] = 0.0, expected > 0"),
+    (InputBounds("norm", radius=[1.0, -2.0]), r"Invalid value for bounds.radius: radius\[1\] = -2.0, expected > 0"),
     (InputBounds("norm", radius=math.nan), r"Invalid value for bounds.radius: non-finite entry nan"),
-    (InputBounds("box", lower=[math.nan, -1.0], upper=[1.0, 1.0]), r"Invalid value for bounds.lower: non-finite entry nan"),
-    (InputBounds("box", lower=[-1.0] * 3, upper=[1.0] * 3), r"Invalid shape for bounds.lower: got \(3,\), not broadcastable to \(N, m\) = \(2, 2\)"),
+    (InputBounds("norm", radius=math.inf), r"Invalid value for bounds.radius: non-finite entry inf"),
+    (InputBounds("box", lower=[math.nan, -1.0], upper=[1.0, 1.0]), r"Invalid value for bounds.lower: non-finite entry nan at index \(0,\)"),
+    (InputBounds("box", lower=[-1.0, -1.0], upper=[1.0, math.inf]), r"Invalid value for bounds.upper: non-finite entry inf at index \(1,\)"),
 ])
-def test_bad_bounds_rejected_at_first_step(bounds, match):
-    _first_step_error(_filt(bounds=bounds), match)
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "netalt/filter.py::_check_zero_admissible only checks kind='box' with finite bounds: an empty "
-    "ball (radius <= 0) or a NaN box bound passes HamiltonFilter and is rejected only by the QP layer "
-    "at the first step (SimulationError)"))
-@pytest.mark.parametrize("bounds", [InputBounds("norm", radius=-1.0),
-                                    InputBounds("box", lower=[math.nan, -1.0], upper=[1.0, 1.0])])
-def test_bounds_excluding_zero_rejected_by_filter(bounds):
-    with pytest.raises(ValueError, match="bounds"):
+def test_bad_bounds_rejected_at_construction(bounds, match):
+    with pytest.raises(ValueError, match=match):
         _filt(bounds=bounds)
+
+
+def test_bounds_of_the_wrong_shape_rejected_at_first_step():
+    # the batch size (N = B * n agents) is known only at the first step
+    _first_step_error(_filt(bounds=InputBounds("box", lower=[-1.0] * 3, upper=[1.0] * 3)),
+                      r"Invalid shape for bounds.lower: got \(3,\), not broadcastable to \(N, m\) = \(2, 2\)")
+
+
+def test_bounds_not_an_inputbounds_rejected():
+    with pytest.raises(TypeError, match=r"Invalid type for bounds: got dict, expected InputBounds"):
+        _filt(bounds=dict(kind="norm", radius=1.0))

@@ -52,6 +52,13 @@ class Coupling(ABC):
         ``(E, d)`` (natural).
         """
 
+    def check(self, n: int, p: int) -> None:
+        """Check that the coupling fits a team of ``n`` agents with output size ``p``.
+
+        :class:`~netalt.network.Network` calls it at construction; raise ``ValueError``
+        naming the mismatched field. The default accepts every team.
+        """
+
     def is_symmetric(self) -> bool:
         """True when every edge ``(j, i)`` comes with ``(i, j)`` (an undirected graph)."""
         return False

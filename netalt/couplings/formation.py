@@ -25,7 +25,8 @@ class Formation(Coupling):
     graph : networkx.Graph or networkx.DiGraph
         Who pulls whom. Undirected graphs give both directions.
     offsets : (n, p) array
-        Formation shape ``o_i`` (only differences matter).
+        Formation shape ``o_i`` (only differences matter); ``p`` must be the agents'
+        output size (checked when the :class:`~netalt.network.Network` is built).
     nodelist : sequence
         The graph node of agent ``0, 1, ..., n-1`` (networkx insertion order is never used).
         Default ``range(n)``.
@@ -58,10 +59,20 @@ class Formation(Coupling):
     def is_symmetric(self) -> bool:
         return self.symmetric
 
-    def edges(self, x: torch.Tensor, y: torch.Tensor) -> EdgeIndex:
-        B, n = x.shape[:2]
+    def check(self, n: int, p: int) -> None:
+        """``offsets`` must be ``(n, p)``: one row per agent, ``p`` = the agents' output size."""
         if n != self.n:
             raise ValueError(f"Formation was built for n = {self.n} agents, the network has {n}")
+        if self.offsets.shape[1] != p:
+            raise ValueError(
+                f"Invalid shape for Formation offsets: got {tuple(self.offsets.shape)}, expected (n, p) = "
+                f"{(n, p)} (one row per agent, p = the agents' output_dim)"
+            )
+
+    def edges(self, x: torch.Tensor, y: torch.Tensor) -> EdgeIndex:
+        B, n = x.shape[:2]
+        # Network checks at construction (``check``); this covers a Formation used on its own
+        self.check(n, y.shape[-1])
         return EdgeIndex.from_pairs(self._src.to(x.device), self._dst.to(x.device), B, n)
 
     def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
