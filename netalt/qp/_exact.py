@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from .._fast import dot
 from ._common import Problem
 
 __all__ = ["solve_exact_problem", "violation_minimiser", "attach_gradients", "wants_grad", "detached",
@@ -42,7 +43,7 @@ def violation_minimiser(P: Problem):
                             -P.r.unsqueeze(-1) * p / torch.clamp(pn, min=1e-300).unsqueeze(-1),
                             P.project_U(u0))
     u = torch.where(pos.unsqueeze(-1), P.project_U(c), u_lin)
-    f = h * (u * u).sum(-1) + (p * u).sum(-1) + P.s
+    f = h * dot(u, u) + dot(p, u) + P.s
     if P.kind == "none":
         f = torch.where(~pos & (pn > 0), torch.full_like(f, -float("inf")), f)
     return u, f
@@ -55,11 +56,11 @@ def _proj_rule(P: Problem, u0: torch.Tensor) -> torch.Tensor:
     ``p`` (weights of 1e6 enter it) the textbook ``c + rho (u0 - c)/|u0 - c|`` loses ~10 digits.
     """
     h, p, s = P.h_scalar, P.p, P.s
-    g0 = h * (u0 * u0).sum(-1) + (p * u0).sum(-1) + s
+    g0 = h * dot(u0, u0) + dot(p, u0) + s
     grad = p + 2 * h.unsqueeze(-1) * u0
     gn = torch.linalg.vector_norm(grad, dim=-1)
     dirn = -grad / torch.clamp(gn, min=1e-300).unsqueeze(-1)
-    B = (grad * dirn).sum(-1)  # = -|grad| < 0
+    B = dot(grad, dirn)  # = -|grad| < 0
     disc = torch.sqrt(torch.clamp(B * B - 4 * h * torch.clamp(g0, min=0), min=0))
     tau = 2 * torch.clamp(g0, min=0) / torch.clamp(disc - B, min=1e-300)
     return u0 + tau.unsqueeze(-1) * dirn
@@ -71,7 +72,7 @@ def _u_of_lam(P: Problem, lam: torch.Tensor) -> torch.Tensor:
 
 
 def _g(P: Problem, u: torch.Tensor) -> torch.Tensor:
-    return P.h_scalar * (u * u).sum(-1) + (P.p * u).sum(-1) + P.s
+    return P.h_scalar * dot(u, u) + dot(P.p, u) + P.s
 
 
 def solve_exact_problem(P: Problem, tol: float):
@@ -155,27 +156,32 @@ def _norm_closed_form(P: Problem, u0: torch.Tensor, todo: torch.Tensor, tol: flo
     axis_len = pn
     e1 = -p / torch.clamp(pn, min=1e-300).unsqueeze(-1)
     a = (h * r * r + s) / torch.clamp(pn, min=1e-300)
-    w = u0 - (u0 * e1).sum(-1, keepdim=True) * e1
+    w = u0 - dot(u0, e1).unsqueeze(-1) * e1
     wn = torch.linalg.vector_norm(w, dim=-1)
     e2 = w / torch.clamp(wn, min=1e-300).unsqueeze(-1)
     if P.m >= 2:
-        # u0 on the axis: every direction is optimal by symmetry; take a fixed one.
-        ref = torch.zeros_like(e1)
-        ref[:, 0] = 1.0
-        ref = torch.where((e1[:, :1].abs() > 0.9), torch.roll(ref, 1, dims=-1), ref)
-        alt = ref - (ref * e1).sum(-1, keepdim=True) * e1
-        alt = alt / torch.clamp(torch.linalg.vector_norm(alt, dim=-1, keepdim=True), min=1e-300)
-        e2 = torch.where((wn <= 1e-14 * (1 + torch.linalg.vector_norm(u0, dim=-1))).unsqueeze(-1), alt, e2)
+        # u0 on the axis: every direction is optimal by symmetry; take a fixed one (computed
+        # for those agents only: row by row the same numbers as over all agents).
+        on_axis = wn <= 1e-14 * (1 + torch.linalg.vector_norm(u0, dim=-1))
+        if bool(on_axis.any()):
+            ia = on_axis.nonzero().squeeze(-1)
+            e1a = e1.index_select(0, ia)
+            ref = torch.zeros_like(e1a)
+            ref[:, 0] = 1.0
+            ref = torch.where((e1a[:, :1].abs() > 0.9), torch.roll(ref, 1, dims=-1), ref)
+            alt = ref - dot(ref, e1a).unsqueeze(-1) * e1a
+            alt = alt / torch.clamp(torch.linalg.vector_norm(alt, dim=-1, keepdim=True), min=1e-300)
+            e2 = e2.index_put((ia,), alt)
     b = torch.sqrt(torch.clamp(r * r - a * a, min=0))
     u_both = a.unsqueeze(-1) * e1 + b.unsqueeze(-1) * e2
     u = torch.where(inside.unsqueeze(-1), u_rule, u_both)
     valid = axis_len > 1e-300
     if P.m < 2:  # on a line the "plane" is the line itself: only the single-active case
         valid = valid & inside
-    scale = 1 + h * (u * u).sum(-1) + pn * torch.linalg.vector_norm(u, dim=-1) + s.abs()
-    ok = todo & valid & (_g(P, u) <= tol * scale) & (torch.linalg.vector_norm(u, dim=-1) <= r * (1 + 1e-12))
-    # The bound must hold exactly: scale back the rounding excess.
     nrm = torch.linalg.vector_norm(u, dim=-1)
+    scale = 1 + h * dot(u, u) + pn * nrm + s.abs()
+    ok = todo & valid & (_g(P, u) <= tol * scale) & (nrm <= r * (1 + 1e-12))
+    # The bound must hold exactly: scale back the rounding excess.
     u = u * torch.clamp(r / torch.clamp(nrm, min=1e-300), max=1.0).unsqueeze(-1)
     return u, ok
 
