@@ -48,11 +48,10 @@ from netalt.scenarios import ScenarioError, build as build_spec
 DT = torch.float64
 #: relative tolerance of the rule at the applied input (solver tol is 1e-9 absolute)
 RULE_RTOL = 1e-9
-#: relative tolerance of the input bounds. NOTE: netalt.qp rounds bounds given as Python
-#: numbers/lists to float32 (netalt/qp/_common.py::_as_tensor), so inputs can leave U by
-#: ~3e-8 relative; tests/test_fuzz.py uses BOUNDS_RTOL_KNOWN_BUG until that is fixed.
+#: relative tolerance of the input bounds. (netalt.qp used to round bounds given as Python
+#: numbers/lists to float32, so inputs left U by ~3e-8 relative; fixed, see
+#: tests/test_fuzz.py::test_fuzz_finding_bounds_are_not_rounded_to_float32.)
 BOUNDS_RTOL = 1e-9
-BOUNDS_RTOL_KNOWN_BUG = 1e-7
 #: fields that must be finite in an uncut run
 FINITE_FIELDS = ("u", "phi2", "rule_lhs", "sum_w_phi2")
 
@@ -429,8 +428,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="processes (each uses 1 torch thread)")
     ap.add_argument("--determinism", type=float, default=0.1, help="fraction of cases re-run for bit-identity")
     ap.add_argument("--bounds-rtol", type=float, default=BOUNDS_RTOL,
-                    help=f"relative tolerance of the input bounds (default {BOUNDS_RTOL}; "
-                         f"{BOUNDS_RTOL_KNOWN_BUG} hides the float32 rounding of bounds)")
+                    help=f"relative tolerance of the input bounds (default {BOUNDS_RTOL})")
     ap.add_argument("--max-steps", type=int, default=6, help="steps per case are drawn in 1..MAX_STEPS")
     ap.add_argument("--case", type=int, default=None, help="run only this seed and print it")
     ap.add_argument("--json", default=None, help="write every failure/rejection (case + errors) here")

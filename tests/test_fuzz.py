@@ -43,7 +43,7 @@ def _in_hypothesis() -> bool:
 def _run(case, **kw):
     if _in_hypothesis():
         note(json.dumps(case))
-    res = fuzz.run_case(case, bounds_rtol=fuzz.BOUNDS_RTOL_KNOWN_BUG, **kw)
+    res = fuzz.run_case(case, bounds_rtol=fuzz.BOUNDS_RTOL, **kw)
     assert res["status"] != "fail", (res["errors"], res.get("traceback"))
     # The generator only makes valid inputs: a rejection is a validation false positive.
     assert res["status"] == "pass", res["errors"]
@@ -96,7 +96,7 @@ def test_fuzz_theorem1_is_exercised():
 
 def test_fuzz_script_runs(capsys):
     """``scripts/fuzz.py`` prints the case count, the failures and a summary."""
-    rc = fuzz.main(["--minutes", "0.5", "--max-cases", "3", "--start", "5", "--bounds-rtol", "1e-7"])
+    rc = fuzz.main(["--minutes", "0.5", "--max-cases", "3", "--start", "5"])
     out = capsys.readouterr().out
     assert "3 cases" in out and "pass 3, fail 0, rejected 0" in out and rc == 0
 

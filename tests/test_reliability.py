@@ -124,3 +124,102 @@ def test_wrong_V_shape_rejected():
 
     with pytest.raises(ValueError, match=r"Invalid shape for V\(x, y\) of Bad"):
         Network(SingleIntegrator(), n=3, certificate=Bad()).V(torch.zeros(1, 3, 2, dtype=torch.float64))
+
+
+# ----------------------------------------------------------------------------- added with docs/reliability.md
+def test_qpth_non_convergence_falls_back_and_is_counted():
+    """qpth's cutting planes stopped after one iteration (max_iter=1) have not converged for most
+    agents: those fail the check and get the exact answer (fallback 2) where H = h I, or a safe
+    input that still meets the rule (fallback 3) elsewhere; QPResult.counts() reports them."""
+    from netalt import qp as Q
+
+    rng = np.random.default_rng(7)
+    N, m = 64, 2
+    p = torch.tensor(rng.normal(size=(N, m)) * 2.5)
+    s = torch.tensor(rng.normal(size=N) * 1.5)
+    u0 = torch.tensor(rng.normal(size=(N, m)) * 2.0)
+    b = InputBounds("norm", radius=1.0)
+    H = torch.eye(m, dtype=torch.float64).expand(N, m, m).clone()  # a ball rule: needs several cuts
+    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
+    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth", max_iter=1)
+    c = r.counts()
+    assert c["fallback:qpth_failed_exact"] > N // 4 and r.info["qpth_check_failed"] >= c["fallback:qpth_failed_exact"]
+    assert torch.equal(r.feasible, ex.feasible)
+    assert (r.u - ex.u).norm(dim=-1).max() < 1e-8
+    # H not h I (no exact solver): the safe fallback, and the rule holds wherever feasible
+    Hd = torch.diag(torch.tensor([1.0, 3.0], dtype=torch.float64)).expand(N, m, m).clone()
+    r2 = Q.solve(Hd, p, s, u0, bounds=b, solver="qpth", max_iter=1)
+    assert r2.counts()["fallback:qpth_failed_safe"] > 0
+    assert torch.isfinite(r2.u).all() and (r2.u.norm(dim=-1) <= 1.0 + 1e-9).all()
+    assert (r2.rule_value[r2.feasible] <= 1e-6).all()
+
+
+def test_degenerate_events_counted_in_metrics():
+    """Coincident agents, agents on their goals and the weight ratio are reported by compute_metrics."""
+    from netalt.metrics import compute_metrics
+
+    x0 = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.5, 0.0]], dtype=torch.float64)
+    goals = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.5, 0.0]], dtype=torch.float64)  # agent 2 on its goal
+    tr = simulate(_two(x0, goals, weights=[1.0, 1e12, 1.0]), x0, steps=3)
+    ev = compute_metrics(tr)["events"]
+    assert ev["coincident_pair_steps"] == 1  # only step 0: the repulsion pushes them apart
+    assert ev["at_goal_agent_steps"] >= 1
+    assert ev["weight_ratio_max"] == 1e12
+
+
+def test_sweep_resume_skips_finished_scenarios(monkeypatch):
+    """``sweep(..., done=...)`` (what ``netalt sweep --resume`` passes) runs only the missing
+    scenarios, and their rows equal those of an uninterrupted sweep."""
+    import netalt.sweep as S
+
+    base = apply_overrides(get_builtin("swap2"), ["steps=12"])
+    grid = {"agents.weights.1": [1.0, 10.0]}
+    full = {r["index"]: r for r in S.sweep(base, grid, seeds=[0, 1], progress=False)}
+    assert sorted(full) == [0, 1, 2, 3]
+    ran = []
+    real = S.run_batch
+
+    def counting(specs, points, **kw):
+        ran.extend(p["index"] for p in points)
+        return real(specs, points, **kw)
+
+    monkeypatch.setattr(S, "run_batch", counting)
+    rows = S.sweep(base, grid, seeds=[0, 1], progress=False, done={0, 2})
+    assert sorted(ran) == [1, 3] and sorted(r["index"] for r in rows) == [1, 3]
+    for r in rows:
+        assert json.dumps(r, sort_keys=True, default=str) == json.dumps(full[r["index"]], sort_keys=True, default=str)
+    ran.clear()
+    assert S.sweep(base, grid, seeds=[0, 1], progress=False, done={0, 1, 2, 3}) == [] and ran == []
+
+
+def test_cli_ctrl_c_then_resume_equals_uninterrupted(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during ``netalt run``: exit code 130, a valid trajectory file (finite, cut=True,
+    every completed step); ``--resume`` then gives exactly the uninterrupted run."""
+    from netalt.cli import main
+
+    args = ["swap2", "--quiet", "--no-figures", "--set", "steps=30"]
+    assert main(["run", *args, "--out", str(tmp_path / "full")]) == 0
+    full = Trajectory.load(tmp_path / "full" / "trajectory.npz")
+    real = HamiltonFilter.__call__
+    calls = {"n": 0}
+
+    def ctrl_c(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 12:
+            raise KeyboardInterrupt
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(HamiltonFilter, "__call__", ctrl_c)
+    assert main(["run", *args, "--out", str(tmp_path / "o")]) == 130
+    assert "run cut short: interrupted at step 11" in capsys.readouterr().err
+    part = Trajectory.load(tmp_path / "o" / "trajectory.npz")
+    assert part.cut and part.T == 11 and part.cut_reason == "interrupted at step 11"
+    assert np.isfinite(part.x).all() and part.x.shape[0] == 12
+    np.testing.assert_array_equal(part.x, full.x[:12])
+    monkeypatch.setattr(HamiltonFilter, "__call__", real)
+    assert main(["run", *args, "--out", str(tmp_path / "o"), "--resume"]) == 0
+    got = Trajectory.load(tmp_path / "o" / "trajectory.npz")
+    assert not got.cut and got.T == 30
+    np.testing.assert_array_equal(got.x, full.x)
+    for k in ("u", "phi2", "rule_lhs", "fallback"):
+        np.testing.assert_array_equal(got.steps[k], full.steps[k])
