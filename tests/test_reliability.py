@@ -223,3 +223,24 @@ def test_cli_ctrl_c_then_resume_equals_uninterrupted(tmp_path, monkeypatch, caps
     np.testing.assert_array_equal(got.x, full.x)
     for k in ("u", "phi2", "rule_lhs", "fallback"):
         np.testing.assert_array_equal(got.steps[k], full.steps[k])
+
+
+def test_cli_crash_saves_partial_outputs(tmp_path, monkeypatch, capsys):
+    """An exception mid-run in ``netalt run``: exit code 1, the completed steps saved (cut, with the reason)."""
+    from netalt.cli import main
+
+    real = HamiltonFilter.__call__
+    calls = {"n": 0}
+
+    def crash(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise RuntimeError("boom")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(HamiltonFilter, "__call__", crash)
+    assert main(["run", "swap2", "--quiet", "--no-figures", "--set", "steps=30", "--out", str(tmp_path / "o")]) == 1
+    assert "run failed, partial trajectory saved" in capsys.readouterr().err
+    part = Trajectory.load(tmp_path / "o" / "trajectory.npz")
+    assert part.cut and part.T == 5 and part.cut_reason == "error at step 5: RuntimeError: boom"
+    assert np.isfinite(part.x).all()
