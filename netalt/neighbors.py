@@ -45,8 +45,14 @@ def _check_radius(radius) -> float:
 
 def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``sum_d (a[..., d] - b[..., d])**2``, accumulated in a fixed order (shared by both methods)."""
-    out = torch.zeros(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=a.dtype, device=a.device)
-    for d in range(a.shape[-1]):
+    p = a.shape[-1]
+    if p == 0:
+        return torch.zeros(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]), dtype=a.dtype, device=a.device)
+    # Starting from the first square rather than from 0 + it: the same numbers (squares are
+    # never -0), one pass fewer.
+    diff = a[..., 0] - b[..., 0]
+    out = diff * diff
+    for d in range(1, p):
         diff = a[..., d] - b[..., d]
         out = out + diff * diff
     return out
@@ -131,7 +137,11 @@ def _search(y: torch.Tensor, r: float, strict: bool, method: str, include_self: 
         method = "dense" if n <= _DENSE_MAX_N else "grid"
     fn = _dense if method == "dense" else _grid
     batch, dst, src = fn(y, r * r, strict, include_self)
-    return EdgeIndex(batch, src, dst, B, n).sorted()
+    # EdgeIndex.sorted(), with index_select gathers (several times faster than a[order] on
+    # long index vectors).
+    key = dst * n + src if B == 1 else (batch * n + dst) * n + src
+    order = torch.sort(key, stable=True).indices
+    return EdgeIndex(batch.index_select(0, order), src.index_select(0, order), dst.index_select(0, order), B, n)
 
 
 class NeighborCache:
@@ -330,7 +340,10 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
         z = torch.zeros(0, dtype=torch.int64, device=dev)
         return z, z.clone(), z.clone()
     dst, src = (torch.cat(t) for t in zip(*out))
-    return dst // n, dst % n, src % n
+    if B == 1:  # flat index == agent index (and int64 division is slow)
+        return torch.zeros_like(dst), dst, src
+    agent = torch.arange(n, device=dev).repeat(B)  # flat -> (batch, agent) by table look-up
+    return batch.index_select(0, dst), agent.index_select(0, dst), agent.index_select(0, src)
 
 
 def fixed_edges_from_digraph(graph, nodelist: list, num_batch: int) -> EdgeIndex:
