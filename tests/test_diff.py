@@ -195,7 +195,7 @@ def test_lie_terms_keep_the_neighbours_influence():
         e[j] = 1e-6
         Jfd[:, j] = (terms((x0.reshape(-1) + e).reshape(1, 3, 2)) - terms((x0.reshape(-1) - e).reshape(1, 3, 2))).detach() / 2e-6
     assert bool((Jfd[:3, 2:].abs() > 0.1).any())  # neighbours matter here
-    torch.testing.assert_close(J, Jfd, rtol=1e-6, atol=1e-8)
+    torch.testing.assert_close(J, Jfd, rtol=1e-7, atol=1e-8)  # measured max |J - Jfd| 2.7e-10
 
 
 def test_importance_keeps_graph_and_values_match_simulate():
