@@ -18,6 +18,7 @@ MODULES = [
     ("netalt.rule", ["rule_rows", "input_rate", "RuleRows"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),
     ("netalt.qp", ["solve", "InputBounds", "QPResult"]),
+    ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
     ("netalt.neighbors", ["radius_edges", "fixed_edges_from_digraph"]),
     ("netalt.plots", ["plot_trajectories", "plot_phi2", "plot_comparison"]),
