@@ -7,6 +7,7 @@ i.e. ``x_src`` enters the dynamics of ``dst``.  In the paper's notation
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -40,15 +41,17 @@ class EdgeIndex:
     def num_edges(self) -> int:
         return int(self.src.shape[0])
 
-    @property
+    # Computed once per edge list (every step reads them several times); with one scenario
+    # the flat index is the agent index itself.  Do not modify the returned tensors in place.
+    @functools.cached_property
     def src_flat(self) -> torch.Tensor:
         """(E,) index of the source into a ``(B * n)`` flattened node axis."""
-        return self.batch * self.num_agents + self.src
+        return self.src if self.num_batch == 1 else self.batch * self.num_agents + self.src
 
-    @property
+    @functools.cached_property
     def dst_flat(self) -> torch.Tensor:
         """(E,) index of the destination into a ``(B * n)`` flattened node axis."""
-        return self.batch * self.num_agents + self.dst
+        return self.dst if self.num_batch == 1 else self.batch * self.num_agents + self.dst
 
     @staticmethod
     def empty(num_batch: int, num_agents: int, *, device=None) -> "EdgeIndex":
