@@ -240,6 +240,8 @@ def test_validate_spec_names_field_and_suggests(spec, match):
     (_spec(agents=dict(goals=[[0.0, 0.0]])), r"agents.goals has 1 rows but agents.initial has 2"),
     (_spec(couplings=[dict(type="formation", edges=[[0, 0]])]), r"graph has self-loops at nodes: \[0\]"),
     (_spec(couplings=[dict(type="formation", edges=[[0, 5]])]), r"graph nodes not in nodelist: \[5\]"),
+    (_spec(couplings=[dict(type="formation", edges=[[0, 1]], offsets=[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])]),
+     r"Invalid shape for Formation offsets: got \(2, 3\), expected \(n, p\) = \(2, 2\)"),
     (_spec(bounds=dict(kind="box", lower=[0.1, -1.0], upper=[1.0, 1.0])), r"bounds exclude u = 0"),
 ])
 def test_build_names_field(spec, match):
