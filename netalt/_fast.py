@@ -149,5 +149,16 @@ def constant_matrix(M: torch.Tensor):
     if M0 is None:
         return None, False
     d, m = M0.shape
-    eye = d == m and bool(torch.equal(M0, torch.eye(d, dtype=M0.dtype, device=M0.device)))
+    eye = d == m and bool(torch.equal(M0, _eye(d, M0.dtype, M0.device)))
     return M0, eye
+
+
+_EYES: dict = {}
+
+
+def _eye(d: int, dtype, device) -> torch.Tensor:
+    key = (d, dtype, str(device))
+    t = _EYES.get(key)
+    if t is None:
+        t = _EYES[key] = torch.eye(d, dtype=dtype, device=device)
+    return t

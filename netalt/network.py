@@ -134,7 +134,8 @@ class Network:
 
     def _nodes(self, fn_name: str, x: torch.Tensor, out_shape, *extra) -> torch.Tensor:
         B, n = x.shape[:2]
-        agent = torch.arange(n, device=x.device).repeat(B)
+        # The agent index of each row is only needed to split a heterogeneous team.
+        agent = None if self.homogeneous else torch.arange(n, device=x.device).repeat(B)
         flat = self._rows(fn_name, x.reshape(B * n, -1), agent, out_shape, *[e.reshape(B * n, *e.shape[2:]) for e in extra])
         return flat.reshape(B, n, *flat.shape[1:])
 
