@@ -5,13 +5,18 @@ side ``L = sqrt(n pi delta^2 / 6)`` (about 6 neighbours per agent on average), t
 
 * ``edges``    -- the neighbour search ``net.edges(x)`` alone;
 * ``autograd`` -- ``net.edges(x)`` + ``lie_terms(net, x, edges=...)``;
-* ``analytic`` -- ``net.edges(x)`` + ``analytic.repulsion_terms`` on the same edges.
+* ``analytic`` -- ``net.edges(x)`` + ``analytic.repulsion_terms`` on the same edges;
+* ``an_fast``  -- the same formulas hand-vectorized for speed (``benchmarks/_ref.py``: flat
+  ``index_select`` gathers, 2-term dots written out): the honest reference, because
+  ``netalt.analytic`` is written for clarity with two slow torch idioms (``x[b, i]`` gathers,
+  ``.sum(-1)`` over 2 coordinates).
 
 Both full columns include the edge search, so ``ratio = autograd / analytic`` is the ratio of
 the whole per-step term computation.  ``ag_terms`` / ``an_terms`` time the terms alone on a
-fixed edge list (``ratio_t``): the search is shared code, so this is the ratio that measures
-``terms.py``.  Each entry is the median of ``--reps`` repetitions after two warm-up calls,
-with the columns interleaved rep by rep.  ``us/agent`` is ``ag_terms`` per agent (flat =
+fixed edge list (``ratio_t``; ``ratio_f`` = ``ag_terms / an_fast``): the search is shared
+code, so these are the ratios that measure ``terms.py``.  Each entry is the median process CPU
+time (``time.process_time``, steadier than the wall clock on a shared machine) of ``--reps``
+repetitions after two warm-up calls, with the columns interleaved rep by rep.  ``us/agent`` is ``ag_terms`` per agent (flat =
 linear growth); ``rel.diff`` is the largest autograd/analytic difference over the term scale.
 
     python benchmarks/terms.py --sizes 64 512 4096 16384 --reps 7 [--profile 4096]
@@ -32,6 +37,15 @@ from netalt.couplings import Repulsion
 from netalt.network import Network
 from netalt.terms import lie_terms
 
+try:
+    from _ref import repulsion_terms as fast_repulsion_terms  # benchmarks/_ref.py
+except ImportError:  # run from elsewhere
+    import os as _os
+    import sys as _sys
+
+    _sys.path.insert(0, _os.path.dirname(_os.path.abspath(__file__)))
+    from _ref import repulsion_terms as fast_repulsion_terms
+
 GAMMA, DELTA = 0.1, 0.5
 
 
@@ -45,7 +59,7 @@ def setup(n: int, seed: int = 0):
 
 
 def interleaved_medians(fns: dict, reps: int) -> dict:
-    """Median wall time of each callable; the reps are interleaved (a, b, c, a, b, c, ...)
+    """Median process CPU time of each callable; the reps are interleaved (a, b, c, a, b, c, ...)
     so that a load change on a shared machine hits every column alike."""
     for fn in fns.values():  # warm-up
         fn()
@@ -53,9 +67,9 @@ def interleaved_medians(fns: dict, reps: int) -> dict:
     ts = {k: [] for k in fns}
     for _ in range(reps):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             fn()
-            ts[k].append(time.perf_counter() - t0)
+            ts[k].append(time.process_time() - t0)
     return {k: statistics.median(v) for k, v in ts.items()}
 
 
@@ -67,14 +81,15 @@ def bench(n: int, reps: int) -> dict:
         "edges": lambda: net.edges(x),
         "ag_terms": lambda: lie_terms(net, x, edges=edges),
         "an_terms": lambda: analytic.repulsion_terms(x, goals, edges[0], GAMMA),
+        "an_fast": lambda: fast_repulsion_terms(x, goals, edges[0], GAMMA),
         "autograd": lambda: lie_terms(net, x, edges=net.edges(x)),
         "analytic": lambda: analytic.repulsion_terms(x, goals, net.edges(x)[0], GAMMA),
     }
     # sanity: the two agree on this configuration (relative to the term magnitude)
-    a, b = fns["ag_terms"](), fns["an_terms"]()
+    a, b, c = fns["ag_terms"](), fns["an_terms"](), fns["an_fast"]()
     err = max(
-        float((getattr(a, k) - getattr(b, k)).abs().max()) / max(1.0, float(getattr(b, k).abs().max()))
-        for k in ("Lf2V", "LgLfV", "cross_f", "cross_g")
+        float((getattr(a, k) - getattr(r, k)).abs().max()) / max(1.0, float(getattr(r, k).abs().max()))
+        for k in ("V", "LfV", "LgV", "Lf2V", "LgLfV", "LfLgV", "Lg2V", "cross_f", "cross_g") for r in (b, c)
     )
     out = interleaved_medians(fns, reps)
     out.update(n=n, L=L, nbrs=E / n, err=err)
@@ -107,18 +122,18 @@ def main(argv=None) -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64 CPU; gamma={GAMMA}, delta={DELTA}")
     print("ms per step, median of interleaved reps. edges = neighbour search alone;")
     print("autograd / analytic = search + terms; *_terms = terms alone on the same fixed edges")
-    hdr = (f"{'n':>6} {'nbrs':>5} {'edges':>8} {'autograd':>9} {'analytic':>9} {'ratio':>6} "
-           f"{'ag_terms':>9} {'an_terms':>9} {'ratio_t':>7} {'us/agent':>8} {'rel.diff':>8}")
-    print(hdr)
-    print("-" * len(hdr))
+    cols = ["n", "nbrs", "edges", "autograd", "analytic", "ratio", "ag_terms", "an_terms", "ratio_t",
+            "an_fast", "ratio_f", "us/agent", "rel.diff"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "|".join("---:" for _ in cols) + "|")
     for n in args.sizes:
         r = bench(n, args.reps)
-        ms = {k: 1e3 * r[k] for k in ("edges", "autograd", "analytic", "ag_terms", "an_terms")}
-        print(
-            f"{n:>6} {r['nbrs']:>5.2f} {ms['edges']:>8.2f} {ms['autograd']:>9.2f} {ms['analytic']:>9.2f} "
-            f"{r['autograd'] / r['analytic']:>6.2f} {ms['ag_terms']:>9.2f} {ms['an_terms']:>9.2f} "
-            f"{r['ag_terms'] / r['an_terms']:>7.2f} {1e3 * ms['ag_terms'] / n:>8.2f} {r['err']:>8.1e}"
-        )
+        ms = {k: 1e3 * r[k] for k in ("edges", "autograd", "analytic", "ag_terms", "an_terms", "an_fast")}
+        vals = [f"{n}", f"{r['nbrs']:.2f}", f"{ms['edges']:.2f}", f"{ms['autograd']:.2f}", f"{ms['analytic']:.2f}",
+                f"{r['autograd'] / r['analytic']:.2f}", f"{ms['ag_terms']:.2f}", f"{ms['an_terms']:.2f}",
+                f"{r['ag_terms'] / r['an_terms']:.2f}", f"{ms['an_fast']:.2f}", f"{r['ag_terms'] / r['an_fast']:.2f}",
+                f"{1e3 * ms['ag_terms'] / n:.2f}", f"{r['err']:.1e}"]
+        print("| " + " | ".join(vals) + " |")
     if args.profile:
         profile(args.profile)
 
