@@ -5,6 +5,8 @@ reduction kernel with an inner loop of 2 or 3 elements: on a (600 000, 2) float6
 costs ~10x an elementwise add.  :func:`rowsum` adds the columns as strided vectors instead,
 with a backward that is a free ``expand`` (and differentiable again, so ``create_graph``
 keeps working).  The results are those of ``t.sum(-1)`` (same left-to-right additions).
+The autograd Functions use the ``forward(ctx, ...)`` form: with a separate ``setup_context``,
+``Function.apply`` calls ``inspect.signature`` on every call (~60 us, per-step overhead).
 """
 from __future__ import annotations
 
@@ -27,12 +29,9 @@ def _rowsum_impl(t: torch.Tensor) -> torch.Tensor:
 
 class _RowSum(torch.autograd.Function):
     @staticmethod
-    def forward(t):
+    def forward(ctx, t):
+        ctx.shape = t.shape
         return _rowsum_impl(t)
-
-    @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.shape = inputs[0].shape
 
     @staticmethod
     def backward(ctx, grad):
@@ -66,12 +65,9 @@ def _scale_impl(v: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
 
 class _Dot(torch.autograd.Function):
     @staticmethod
-    def forward(a, b):
+    def forward(ctx, a, b):
+        ctx.save_for_backward(a, b)
         return _dot_impl(a, b)
-
-    @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.save_for_backward(*inputs)
 
     @staticmethod
     def backward(ctx, grad):
@@ -81,14 +77,26 @@ class _Dot(torch.autograd.Function):
         return ga, gb
 
 
-class _Scale(torch.autograd.Function):
-    @staticmethod
-    def forward(v, s):
-        return _scale_impl(v, s)
+class _SqNorm(torch.autograd.Function):
+    """``dot(a, a)``: the backward is one ``scale_rows(a, 2 grad)`` instead of two products
+    and their sum (the same numbers: doubling is exact)."""
 
     @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.save_for_backward(*inputs)
+    def forward(ctx, a):
+        ctx.save_for_backward(a)
+        return _dot_impl(a, a)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (a,) = ctx.saved_tensors
+        return scale_rows(a, 2.0 * grad)
+
+
+class _Scale(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, v, s):
+        ctx.save_for_backward(v, s)
+        return _scale_impl(v, s)
 
     @staticmethod
     def backward(ctx, grad):
@@ -107,7 +115,7 @@ def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if not _simple(a, b):
         return (a * b).sum(-1)
     if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
-        return _Dot.apply(a, b)
+        return _SqNorm.apply(a) if a is b else _Dot.apply(a, b)
     return _dot_impl(a, b)
 
 
