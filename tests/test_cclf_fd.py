@@ -16,7 +16,9 @@ quantities leaves a margin of 100 or more; the omitted ``|u|^2`` of the linear v
 point 1) is far larger.  (A three-point stencil fails this tolerance for fast-turning
 unicycles: its ``h^2/12 |V''''|`` error was measured at ``2e-5`` relative.  The five-point
 error shrinks 16-fold per halving of ``h``; the worst case seen, lookahead 0.2, reached 0.36 of
-the tolerance, hence lookahead >= 0.3 below, where it is ~10 times smaller.)
+the tolerance, hence lookahead >= 0.3 below.  Hypothesis later found seed 1, n = 4, lookahead
+0.3125 at 4x the tolerance with h = 1e-3; halving h cut that error 16-fold twice (5.1e-4,
+3.1e-5, 2.0e-6: truncation, not a wrong term), so the unicycle test samples at h = 2.5e-4.)
 
 The repulsion uses ``cutoff="smooth"``: the hard cutoff makes ``V'`` jump when agents cross
 ``Delta`` (NOTES point 4), where no finite difference can agree with a Lie derivative.
@@ -26,7 +28,7 @@ from __future__ import annotations
 import math
 
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from netalt import cclf
@@ -94,18 +96,20 @@ def rk4(net: Network, x0: torch.Tensor, inputs: Sinusoids, dt: float, steps: int
     return torch.stack(xs, 0)
 
 
-def fd_and_phi(net, x0, inputs, s1, s2, *, quadratic=True, stride=10):
+def fd_and_phi(net, x0, inputs, s1, s2, *, quadratic=True, stride=10, step=STEP):
     """Finite-difference ``V'' + (s1+s2) V' + s1 s2 V`` and ``phi2`` at interior samples.
 
     Returns tensors over ``(K * B, n)``: the K samples of the B scenarios form one batch for
     ``lie_terms`` (which finds the neighbours itself, with the real radius search).
     """
     _, n, d = x0.shape
+    steps = int(round(STEPS * STEP / step))
+    stride = max(2, int(round(stride * STEP / step)))
     with torch.no_grad():
-        traj = rk4(net, x0, inputs, STEP, STEPS)  # (T, B, n, d)
+        traj = rk4(net, x0, inputs, step, steps)  # (T, B, n, d)
         V = net.V(traj.reshape(-1, n, d)).reshape(-1, x0.shape[0], n)
-    k = torch.arange(stride, STEPS - 1, stride)  # interior samples, >= 2 steps from either end
-    h = STEP
+    k = torch.arange(stride, steps - 1, stride)  # interior samples, >= 2 steps from either end
+    h = step
     Vd = (-V[k + 2] + 8 * V[k + 1] - 8 * V[k - 1] + V[k - 2]) / (12 * h)
     Vdd = (-V[k + 2] + 16 * V[k + 1] - 30 * V[k] + 16 * V[k - 1] - V[k - 2]) / (12 * h**2)
     lhs = (Vdd + (s1 + s2) * Vd + s1 * s2 * V[k]).reshape(-1, n)
@@ -187,16 +191,21 @@ def test_dropping_quadratic_term_breaks_the_match(seed, n):
     assert float(discrepancy.abs().max()) > 100 * tol
 
 
+UNI_STEP = 2.5e-4
+
+
 @settings(max_examples=5, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), lookahead=st.floats(0.3, 0.6))
+@example(seed=1, n=4, lookahead=0.3125)
 def test_phi2_matches_fd_unicycles(seed, n, lookahead):
     net, x0, inputs, s1, s2 = _uni_setup(seed, n, lookahead)
-    lhs, ph, terms, u = fd_and_phi(net, x0, inputs, s1, s2)
+    lhs, ph, terms, u = fd_and_phi(net, x0, inputs, s1, s2, step=UNI_STEP)
     tol = RTOL * _scale(lhs, ph.phi2)
     err = float((lhs - ph.phi2).abs().max())
     assert err <= tol, f"phi2 vs FD: {err:.3e} > {tol:.3e}"
     # the quadratic term (with its dg/dx part) matters for unicycles too
-    ph_lin = cclf.phi(terms, u, inputs.udot(torch.arange(10, STEPS - 1, 10).to(DT) * STEP).reshape(u.shape),
+    k = torch.arange(40, int(round(STEPS * STEP / UNI_STEP)) - 1, 40)
+    ph_lin = cclf.phi(terms, u, inputs.udot(k.to(DT) * UNI_STEP).reshape(u.shape),
                       s1.expand_as(terms.V), s2.expand_as(terms.V), quadratic=False)
     assert float((lhs - ph_lin.phi2).abs().max()) > 100 * tol
 
