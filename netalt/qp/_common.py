@@ -153,15 +153,31 @@ def convexify(H: torch.Tensor):
     N, m, _ = H.shape
     if N == 0:
         return H.clone(), torch.zeros(0, dtype=torch.bool, device=H.device)
-    evals, evecs = torch.linalg.eigh(H)
     scale = H.abs().flatten(1).amax(-1)
-    neg = evals.amin(-1) < -1e-13 * (1.0 + scale)
+    diag = torch.diagonal(H, dim1=-2, dim2=-1)
+    # Diagonal H (the identity for the paper's agents) needs no eigh: its eigenvalues are the
+    # diagonal, and clipping them is the exact PSD projection. At 1e5 agents eigh on every 2x2
+    # block was a third of the filter's time.
+    is_diag = (H - torch.diag_embed(diag)).abs().flatten(1).amax(-1) == 0
+    min_eval = diag.amin(-1)
+    rest = (~is_diag).nonzero().squeeze(-1)
+    evals = evecs = None
+    if rest.numel():
+        evals, evecs = torch.linalg.eigh(H.index_select(0, rest))
+        min_eval = min_eval.index_copy(0, rest, evals.amin(-1))
+    neg = min_eval < -1e-13 * (1.0 + scale)
     Hc = H.clone()
     if bool(neg.any()):
-        e = evals[neg].clamp(min=0)
-        V = evecs[neg]
-        Hn = V @ torch.diag_embed(e) @ V.transpose(-1, -2)
-        Hc[neg] = 0.5 * (Hn + Hn.transpose(-1, -2))
+        neg_diag = neg & is_diag
+        if bool(neg_diag.any()):
+            Hc[neg_diag] = torch.diag_embed(diag[neg_diag].clamp(min=0))
+        if evals is not None:
+            sel = neg.index_select(0, rest)
+            if bool(sel.any()):
+                e = evals[sel].clamp(min=0)
+                V = evecs[sel]
+                Hn = V @ torch.diag_embed(e) @ V.transpose(-1, -2)
+                Hc[rest[sel]] = 0.5 * (Hn + Hn.transpose(-1, -2))
     return Hc, neg
 
 
