@@ -265,6 +265,16 @@ def _block(rec):
     rec.disconnect()
 
 
+def _viewer_command() -> str:
+    """The ``rerun`` executable of this environment (a venv's ``bin/rerun`` is often not on PATH)."""
+    import shutil
+
+    local = os.path.join(os.path.dirname(sys.executable), "rerun")
+    if os.access(local, os.X_OK) and shutil.which("rerun") != local:
+        return local
+    return "rerun"
+
+
 def _finish(rr, rec, *, path, spawn, web, uri, web_port, open_browser, wait, quiet=False):
     rec.flush()
     if web:
@@ -272,7 +282,8 @@ def _finish(rr, rec, *, path, spawn, web, uri, web_port, open_browser, wait, qui
         if not quiet:
             print(f"netalt: Rerun web viewer on http://localhost:{web_port or 9090}/?url={uri}", file=sys.stderr)
     if path and not quiet:
-        print(f"netalt: Rerun recording in {path} (open it with `rerun {path}`)", file=sys.stderr)
+        print(f"netalt: Rerun recording in {path} (open it with `{_viewer_command()} {path}`, "
+              f"or `{_viewer_command()} --serve-web {path}` without a display)", file=sys.stderr)
     if web and wait:
         _block(rec)
     elif not (web or spawn):
