@@ -13,12 +13,7 @@ DT = torch.float64
 I2 = torch.eye(2, dtype=DT)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _t(*v):
