@@ -7,12 +7,18 @@ with a backward that is a free ``expand`` (and differentiable again, so ``create
 keeps working).  The results are those of ``t.sum(-1)`` (same left-to-right additions).
 The autograd Functions use the ``forward(ctx, ...)`` form: with a separate ``setup_context``,
 ``Function.apply`` calls ``inspect.signature`` on every call (~60 us, per-step overhead).
+
+:func:`gather_rows` / :func:`scatter_rows` are ``index_select`` / ``index_add`` along the first
+axis of an ``(N, k)`` tensor.  For ``k = 2`` (planar states) the rows are moved as single
+``complex`` elements (a reinterpretation of the same 16 bytes, no arithmetic on the gather; the
+sums of the scatter are those of ``index_add`` on each column, in the same order): about twice
+as fast as the row loop torch runs for a 2-wide last axis, and bit-identical.
 """
 from __future__ import annotations
 
 import torch
 
-__all__ = ["rowsum", "dot", "scale_rows", "vec_mat", "mat_vec", "constant_matrix"]
+__all__ = ["rowsum", "dot", "scale_rows", "vec_mat", "mat_vec", "constant_matrix", "gather_rows", "scatter_rows"]
 
 _UNROLL = 4  # last-axis sizes up to this are unrolled
 
@@ -170,3 +176,33 @@ def _eye(d: int, dtype, device) -> torch.Tensor:
     if t is None:
         t = _EYES[key] = torch.eye(d, dtype=dtype, device=device)
     return t
+
+
+_COMPLEX = (torch.float64, torch.float32)
+
+
+def _pairs(t: torch.Tensor) -> bool:
+    """``t: (N, 2)`` real, viewable as ``(N,)`` complex (``view_as_complex``)."""
+    return (
+        t.dim() == 2 and t.shape[1] == 2 and t.dtype in _COMPLEX and t.stride(1) == 1
+        and t.stride(0) % 2 == 0 and t.storage_offset() % 2 == 0
+    )
+
+
+def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x.index_select(0, idx)`` for ``x: (N, ...)``, ``idx: (E,)`` int64.
+
+    Differentiable to any order (plain torch ops: ``view_as_complex``, ``index_select`` and
+    ``view_as_real`` are all differentiable, and the backward is a complex ``index_add``)."""
+    if _pairs(x):
+        return torch.view_as_real(torch.view_as_complex(x).index_select(0, idx))
+    return x.index_select(0, idx)
+
+
+def scatter_rows(v: torch.Tensor, idx: torch.Tensor, N: int) -> torch.Tensor:
+    """``zeros(N, ...).index_add(0, idx, v)`` for ``v: (E, ...)``: row ``e`` of ``v`` added to row
+    ``idx[e]``.  Differentiable to any order (the backward is a gather)."""
+    if v.dim() == 2 and v.shape[1] == 2 and v.dtype in _COMPLEX:
+        vc = torch.view_as_complex(v if _pairs(v) else v.contiguous())
+        return torch.view_as_real(vc.new_zeros(N).index_add(0, idx, vc))
+    return v.new_zeros((N, *v.shape[1:])).index_add(0, idx, v)

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from ._fast import constant_matrix, mat_vec
+from ._fast import constant_matrix, gather_rows, mat_vec, scatter_rows
 from .agents.base import Agent
 from .certificates import Certificate
 from .couplings.base import Coupling
@@ -202,8 +202,8 @@ class Network:
             # Gathers along one flattened axis: their backward is an index_add, much cheaper
             # than the accumulating index_put of two-tensor advanced indexing.
             xf = x.reshape(B * n, d)
-            x_dst = xf.index_select(0, e.dst_flat)
-            x_src = xf.index_select(0, e.src_flat) if src_states is None else src_states[k]
+            x_dst = gather_rows(xf, e.dst_flat)
+            x_src = gather_rows(xf, e.src_flat) if src_states is None else src_states[k]
             y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
             y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
             val = c.pair(x_dst, x_src, y_dst, y_src, e)
@@ -213,7 +213,7 @@ class Network:
                 raise ValueError(
                     f"Invalid shape for pair() of {c!r}: got {tuple(val.shape)}, expected {sym} = {(e.num_edges, width)}"
                 )
-            agg = val.new_zeros(B * n, width).index_add(0, e.dst_flat, val).reshape(B, n, width)
+            agg = scatter_rows(val, e.dst_flat, B * n).reshape(B, n, width)
             if c.kind == "induced":
                 induced = agg if induced is None else induced + agg
             else:

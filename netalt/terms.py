@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ._fast import constant_matrix, dot, vec_mat
+from ._fast import constant_matrix, dot, gather_rows, vec_mat
 from .edges import EdgeIndex
 from .network import Network
 
@@ -123,9 +123,9 @@ def lie_terms(
         src_flat = [e.src_flat for e in edges]
         if keep:
             xf = x.reshape(B * n, d)
-            src_leaves = [xf.index_select(0, sf) for sf in src_flat]
+            src_leaves = [gather_rows(xf, sf) for sf in src_flat]
         else:
-            src_leaves = [Xf.index_select(0, sf).requires_grad_(True) for sf in src_flat]
+            src_leaves = [gather_rows(Xf, sf).requires_grad_(True) for sf in src_flat]
         fbar = net.drift(X, edges, src_states=src_leaves)
         LfV = dot(gradV, fbar)
 
@@ -148,8 +148,8 @@ def lie_terms(
                 continue
             dF_dxj = _zero_if_none(grads[k], leaf)
             k += 1
-            cross_f.append(dot(dF_dxj, fb_flat.index_select(0, sf)))
-            cross_g.append(vec_mat(dF_dxj, None if G_flat is None else G_flat.index_select(0, sf), G0, eye))
+            cross_f.append(dot(dF_dxj, gather_rows(fb_flat, sf)))
+            cross_g.append(vec_mat(dF_dxj, None if G_flat is None else gather_rows(G_flat, sf), G0, eye))
         m = G.shape[-1]
         cf = cross_f[0] if len(cross_f) == 1 else torch.cat(cross_f) if cross_f else X.new_zeros(0)
         cg = cross_g[0] if len(cross_g) == 1 else torch.cat(cross_g) if cross_g else X.new_zeros(0, m)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, simulate
-from netalt._fast import dot, rowsum, scale_rows, vec_mat, mat_vec, constant_matrix
+from netalt._fast import dot, rowsum, scale_rows, vec_mat, mat_vec, constant_matrix, gather_rows, scatter_rows
 from netalt.neighbors import NeighborCache, radius_edges
 
 
@@ -101,3 +101,24 @@ def test_fast_contractions_match_torch():
     M0, eye = constant_matrix(E)
     assert eye and torch.equal(M0, torch.eye(2, dtype=torch.float64))
     assert constant_matrix(M)[0] is None
+
+
+def test_gather_scatter_rows_match_index_ops():
+    """The complex-view gather / scatter of 2-wide rows are bit-identical to index_select /
+    index_add, values and gradients, and differentiable twice."""
+    gen = torch.Generator().manual_seed(0)
+    for k in (1, 2, 3):
+        x = torch.randn(20, k, generator=gen, dtype=torch.float64, requires_grad=True)
+        v = torch.randn(90, k, generator=gen, dtype=torch.float64, requires_grad=True)
+        idx = torch.randint(0, 20, (90,), generator=gen)
+        assert torch.equal(gather_rows(x, idx), x.index_select(0, idx))
+        assert torch.equal(scatter_rows(v, idx, 20), v.new_zeros(20, k).index_add(0, idx, v))
+        vt = torch.randn(k, 90, generator=gen, dtype=torch.float64).t()  # not contiguous
+        assert torch.equal(scatter_rows(vt, idx, 20), vt.new_zeros(20, k).index_add(0, idx, vt))
+        w, w2 = torch.randn(90, k, generator=gen, dtype=torch.float64), torch.randn(20, k, generator=gen, dtype=torch.float64)
+        assert torch.equal(torch.autograd.grad((gather_rows(x, idx) * w).sum(), x)[0],
+                           torch.autograd.grad((x.index_select(0, idx) * w).sum(), x)[0])
+        assert torch.equal(torch.autograd.grad((scatter_rows(v, idx, 20) * w2).sum(), v)[0],
+                           torch.autograd.grad((v.new_zeros(20, k).index_add(0, idx, v) * w2).sum(), v)[0])
+        torch.autograd.gradgradcheck(lambda t: gather_rows(t, idx) ** 2, (x,))
+        torch.autograd.gradgradcheck(lambda t: scatter_rows(t, idx, 20) ** 3, (v,))
