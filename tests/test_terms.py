@@ -11,7 +11,7 @@ import math
 import networkx as nx
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from netalt import analytic
@@ -257,6 +257,7 @@ def _assert_edge_local(terms, dF, n):
 
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_si=st.integers(1, 3), n_uni=st.integers(1, 3), cutoff=st.sampled_from(["hard", "smooth"]))
+@example(seed=14625, n_si=2, n_uni=2, cutoff="hard")
 def test_heterogeneous_team(seed, n_si, n_uni, cutoff):
     gen = torch.Generator().manual_seed(seed)
     n = n_si + n_uni
@@ -267,11 +268,17 @@ def test_heterogeneous_team(seed, n_si, n_uni, cutoff):
         certificate=QuadraticGoal(goals),
     )
     assert (net.d, net.m, net.p) == (3, 2, 2)
-    # positions well separated in output space, random headings; SI padding coordinate 0
+    # outputs (the unicycles' look-ahead points) well separated, random headings; SI padding
+    # coordinate 0. Separating the unicycles' positions instead left look-ahead points almost
+    # coincident (Lf2V ~ 6e4 at seed 14625), where the FD reference's O(h^2) error exceeds the
+    # tolerance.
     y = separated_points(gen, 1, n, 2, box=0.9, min_dist=0.15)
+    th = torch.rand(n_uni, generator=gen, dtype=DT) * 2 * math.pi
     x = torch.zeros(1, n, 3, dtype=DT)
     x[..., :2] = y
-    x[0, n_si:, 2] = torch.rand(n_uni, generator=gen, dtype=DT) * 2 * math.pi
+    x[0, n_si:, 2] = th
+    x[0, n_si:, :2] -= 0.2 * torch.stack([torch.cos(th), torch.sin(th)], -1)
+    assert torch.allclose(net.output(x), y, atol=1e-12)
     edges = net.edges(x)
     terms, ref, dF = fd_terms(net, x, edges)
     for name in FIELDS:
