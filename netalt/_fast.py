@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["rowsum", "dot", "scale_rows", "vec_mat", "mat_vec", "constant_matrix", "gather_rows", "scatter_rows"]
+__all__ = ["rowsum", "dot", "scale_rows", "vec_mat", "mat_vec", "constant_matrix", "gather_rows", "scatter_rows", "vjp", "ones"]
 
 _UNROLL = 4  # last-axis sizes up to this are unrolled
 
@@ -54,6 +54,10 @@ def rowsum(t: torch.Tensor) -> torch.Tensor:
 
 
 def _dot_impl(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    if a.shape[-1] == 2:
+        # One product and a matrix-vector product with (1, 1): two calls instead of seven, and
+        # the same number (each row's result is the single rounding of p0 + p1).
+        return torch.matmul(a * b, _ones(2, a.dtype, a.device))
     out = a[..., 0] * b[..., 0]
     for j in range(1, a.shape[-1]):
         out = out + a[..., j] * b[..., j]
@@ -61,6 +65,10 @@ def _dot_impl(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _scale_impl(v: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    if v.shape[-1] == 2 and _complex_view(v):
+        # Each row (v0, v1) as one complex number times the real s: (v0 s, v1 s) exactly (the
+        # product with a zero imaginary part adds nothing), in one vectorized call.
+        return torch.view_as_real(torch.view_as_complex(v) * s)
     if v.dim() == 2 and s.shape == v.shape[:1]:
         out = torch.empty_like(v)
         for j in range(v.shape[-1]):
@@ -168,6 +176,16 @@ def constant_matrix(M: torch.Tensor):
 
 
 _EYES: dict = {}
+_ONES: dict = {}
+
+
+def _ones(k, dtype, device) -> torch.Tensor:
+    """Cached ``torch.ones(k)`` (``k = ()``: a scalar); remade if it was ever written to."""
+    key = (k, dtype, device)
+    t = _ONES.get(key)
+    if t is None or t._version:
+        t = _ONES[key] = torch.ones(k, dtype=dtype, device=device)
+    return t
 
 
 def _eye(d: int, dtype, device) -> torch.Tensor:
@@ -181,12 +199,16 @@ def _eye(d: int, dtype, device) -> torch.Tensor:
 _COMPLEX = (torch.float64, torch.float32)
 
 
+def _complex_view(t: torch.Tensor) -> bool:
+    """``t: (..., 2)`` real, viewable as ``(...)`` complex (``view_as_complex``)."""
+    if t.dtype not in _COMPLEX or t.stride(-1) != 1 or t.storage_offset() % 2:
+        return False
+    return all(st % 2 == 0 for st in t.stride()[:-1])
+
+
 def _pairs(t: torch.Tensor) -> bool:
     """``t: (N, 2)`` real, viewable as ``(N,)`` complex (``view_as_complex``)."""
-    return (
-        t.dim() == 2 and t.shape[1] == 2 and t.dtype in _COMPLEX and t.stride(1) == 1
-        and t.stride(0) % 2 == 0 and t.storage_offset() % 2 == 0
-    )
+    return t.dim() == 2 and t.shape[1] == 2 and _complex_view(t)
 
 
 def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -206,3 +228,35 @@ def scatter_rows(v: torch.Tensor, idx: torch.Tensor, N: int) -> torch.Tensor:
         vc = torch.view_as_complex(v if _pairs(v) else v.contiguous())
         return torch.view_as_real(vc.new_zeros(N).index_add(0, idx, vc))
     return v.new_zeros((N, *v.shape[1:])).index_add(0, idx, v)
+
+
+def ones(shape, like: torch.Tensor) -> torch.Tensor:
+    """A read-only tensor of ones of ``shape`` (an expanded cached scalar: no allocation)."""
+    return _ones((), like.dtype, like.device).expand(shape)
+
+
+def vjp(outputs, grad_outputs, inputs, *, retain_graph: bool, create_graph: bool):
+    """``torch.autograd.grad(outputs, inputs, grad_outputs, retain_graph, create_graph,
+    allow_unused=True)`` (tuples; ``None`` for an input the outputs do not depend on).
+
+    On the CPU the autograd engine is called directly: ``torch.autograd.grad``'s argument
+    handling costs about as much as a small backward pass itself (~50 us a call on the
+    benchmark machine, four calls per :func:`netalt.terms.lie_terms`).
+    """
+    if _ENGINE is not None and all(t.device.type == "cpu" for t in outputs) and not torch.overrides.has_torch_function(
+        tuple(outputs) + tuple(inputs)
+    ):
+        return _ENGINE.run_backward(tuple(outputs), tuple(grad_outputs), retain_graph, create_graph, tuple(inputs), True, False)
+    return torch.autograd.grad(
+        outputs, inputs, grad_outputs, retain_graph=retain_graph, create_graph=create_graph, allow_unused=True
+    )
+
+
+try:  # the engine torch.autograd.grad itself calls (torch/autograd/graph.py)
+    from torch.autograd import Variable as _Variable
+
+    _ENGINE = _Variable._execution_engine
+    if not hasattr(_ENGINE, "run_backward"):
+        _ENGINE = None
+except Exception:  # pragma: no cover - a torch without it: the public API
+    _ENGINE = None

@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ._fast import constant_matrix, dot, gather_rows, vec_mat
+from ._fast import _eye, constant_matrix, dot, gather_rows, ones, vec_mat, vjp
 from .edges import EdgeIndex
 from .network import Network
 
@@ -113,7 +113,11 @@ def lie_terms(
         keep = create_graph and x.requires_grad
         X = x.clone() if keep else x.detach().requires_grad_(True)
         V = net.V(X)
-        (gradV,) = torch.autograd.grad(V.sum(), X, create_graph=True)
+        # Backward passes call the engine directly (netalt._fast.vjp) with ones as the output
+        # gradient: the same as differentiating the sum, without the sum.
+        (gradV,) = vjp((V,), (ones(V.shape, V),), (X,), retain_graph=True, create_graph=True)
+        if gradV is None:
+            raise RuntimeError(f"the certificate V of {type(net.certificate).__name__} does not depend on the state")
         G = net.g(X)
         # A constant g (single integrators: one matrix broadcast over the agents) is never
         # gathered per edge; the identity is not even multiplied by.
@@ -130,9 +134,7 @@ def lie_terms(
         LfV = dot(gradV, fbar)
 
         live = [leaf for leaf, e in zip(src_leaves, edges) if e.num_edges > 0]
-        grads = torch.autograd.grad(
-            LfV.sum(), [X] + live, create_graph=create_graph, retain_graph=True, allow_unused=True
-        )
+        grads = vjp((LfV,), (ones(LfV.shape, LfV),), [X] + live, retain_graph=True, create_graph=create_graph)
         dF_dxi = _zero_if_none(grads[0], X)
         fb = fbar if create_graph else fbar.detach()
         Gd = G if create_graph else G.detach()
@@ -156,10 +158,14 @@ def lie_terms(
 
         LfLgV, Lg2V_rows = [], []
         for col in range(m):
-            (dGk,) = torch.autograd.grad(
-                LgV[..., col].sum(), X, create_graph=create_graph, retain_graph=col < m - 1 or create_graph,
-                allow_unused=True,
-            ) or (None,)
+            retain = col < m - 1 or create_graph
+            if G0 is not None:
+                # Constant g: L_g V = gradV G0, so d(L_gk V)/dx is the vector-Jacobian product of
+                # gradV with the column G0[:, k] (exactly what the backward of the product gives).
+                c = _eye(d, X.dtype, X.device)[col] if eye else G0[:, col]
+                (dGk,) = vjp((gradV,), (c.expand(gradV.shape),), (X,), retain_graph=retain, create_graph=create_graph)
+            else:
+                (dGk,) = vjp((LgV[..., col].sum(),), (ones((), LgV),), (X,), retain_graph=retain, create_graph=create_graph)
             dGk = _zero_if_none(dGk, X)
             LfLgV.append(dot(dGk, fb))
             Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye))

@@ -122,3 +122,28 @@ def test_gather_scatter_rows_match_index_ops():
                            torch.autograd.grad((v.new_zeros(20, k).index_add(0, idx, v) * w2).sum(), v)[0])
         torch.autograd.gradgradcheck(lambda t: gather_rows(t, idx) ** 2, (x,))
         torch.autograd.gradgradcheck(lambda t: scatter_rows(t, idx, 20) ** 3, (v,))
+
+
+def test_fused_hard_repulsion_is_the_composite():
+    """Repulsion.pair's fused hard-cutoff node gives the composite field's values and first
+    derivatives bit for bit, falls back to the composite for coincident agents, and stays
+    twice differentiable (create_graph)."""
+    from netalt.couplings import Repulsion
+    from netalt.couplings.repulsion import _hard_field
+
+    gen = torch.Generator().manual_seed(0)
+    for eps in (0.0, 0.05):
+        rep = Repulsion(0.3, 0.5, eps=eps)
+        diff = torch.randn(200, 2, generator=gen, dtype=torch.float64).requires_grad_(True)
+        w = torch.randn(200, 2, generator=gen, dtype=torch.float64)
+        fused = rep.pair(None, None, diff, torch.zeros_like(diff), None)
+        comp = rep._field(diff)
+        assert fused.grad_fn is not None and type(fused.grad_fn).__name__.startswith("_HardField")
+        assert torch.equal(fused, comp)
+        assert torch.equal(torch.autograd.grad((fused * w).sum(), diff)[0], torch.autograd.grad((comp * w).sum(), diff)[0])
+        torch.autograd.gradgradcheck(lambda t: rep.pair(None, None, t, torch.zeros_like(t), None), (diff[:6].detach().requires_grad_(True),))
+    z = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)  # coincident: composite (mask)
+    assert _hard_field(z, 0.3, 0.0) is None
+    out = Repulsion(0.3, 0.5).pair(None, None, z, torch.zeros_like(z), None)
+    assert torch.equal(out, torch.zeros(3, 2, dtype=torch.float64))
+    assert torch.equal(torch.autograd.grad(out.sum(), z)[0], torch.zeros(3, 2, dtype=torch.float64))

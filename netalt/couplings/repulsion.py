@@ -6,7 +6,7 @@ from typing import Literal
 
 import torch
 
-from .._fast import dot, scale_rows
+from .._fast import _dot_impl, _scale_impl, dot, scale_rows
 from ..edges import EdgeIndex
 from .base import Coupling
 
@@ -68,6 +68,14 @@ class Repulsion(Coupling):
 
     def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
         diff = y_dst - y_src
+        if self.cutoff == "hard" and not isinstance(self.gamma, torch.Tensor) and diff.numel():
+            out = _hard_field(diff, float(self.gamma), self.eps**2)
+            if out is not None:
+                return out
+        return self._field(diff)
+
+    def _field(self, diff: torch.Tensor) -> torch.Tensor:
+        """The field as composite torch ops (any cutoff, tensor ``gamma``; autograd derives it)."""
         r2 = dot(diff, diff)
         denom = r2 + self.eps**2 if self.eps else r2
         # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
@@ -81,3 +89,46 @@ class Repulsion(Coupling):
 
     def __repr__(self) -> str:
         return f"Repulsion(gamma={float(self.gamma)}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
+
+
+def _hard_field(diff: torch.Tensor, gamma: float, eps2: float) -> torch.Tensor | None:
+    """``Repulsion._field`` for the hard cutoff and a float ``gamma``, as one autograd node;
+    ``None`` when some ``|diff|^2 + eps^2 < 1e-300`` (coincident agents: the composite's mask and
+    clamp decide).  Otherwise no mask or clamp is active, and the forward and first-order
+    backward below are the composite's operations in the composite's order: bit-identical
+    values, in fewer calls and kernels."""
+    with torch.no_grad():
+        r2 = _dot_impl(diff, diff)
+        denom = r2 + eps2 if eps2 else r2
+        if not float(denom.min()) >= 1e-300:
+            return None
+    if torch.is_grad_enabled() and diff.requires_grad:
+        return _HardField.apply(diff, denom, gamma, eps2)
+    return _scale_impl(diff, torch.reciprocal(denom) * gamma)
+
+
+class _HardField(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, diff, denom, gamma, eps2):
+        inv = torch.reciprocal(denom)  # = mask / clamp(denom) of the composite, bit for bit
+        scale = inv * gamma
+        ctx.save_for_backward(diff, denom, inv, scale)
+        ctx.gamma, ctx.eps2 = gamma, eps2
+        return _scale_impl(diff, scale)
+
+    @staticmethod
+    def backward(ctx, grad):
+        diff, denom, inv, scale = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            # create_graph (netalt.diff): differentiate the composite, so that the backward is
+            # itself differentiable; the same numbers as without the fused node.
+            with torch.enable_grad():
+                out = Repulsion(ctx.gamma, 1.0, eps=math.sqrt(ctx.eps2))._field(diff)
+                (g,) = torch.autograd.grad(out, diff, grad, create_graph=True)
+            return g, None, None, None
+        # The composite's backward: _Scale (gv, gs), gamma * inv (Mul), mask / clamp (Div: the
+        # gradient of the denominator is -grad * ((mask / c) / c)), clamp (inactive), _SqNorm.
+        gv = _scale_impl(grad, scale)
+        gs = _dot_impl(grad, diff)
+        t = -(gs * ctx.gamma) * (inv / denom)
+        return gv + _scale_impl(diff, 2.0 * t), None, None, None
