@@ -167,6 +167,13 @@ def constant_matrix(M: torch.Tensor):
         return None, False
     if any(M.stride(k) != 0 for k in range(M.dim() - 2) if M.shape[k] > 1):
         return None, False
+    d, m = M.shape[-2:]
+    if d == m and M.numel():
+        # The cached identity itself, broadcast (SingleIntegrator.g), never written to: no
+        # element comparison needed.
+        I = _eye(d, M.dtype, M.device)
+        if M.data_ptr() == I.data_ptr() and M.stride()[-2:] == I.stride() and not I._version:
+            return I, True
     M0 = M[(0,) * (M.dim() - 2)] if M.numel() else None
     if M0 is None:
         return None, False
@@ -189,9 +196,10 @@ def _ones(k, dtype, device) -> torch.Tensor:
 
 
 def _eye(d: int, dtype, device) -> torch.Tensor:
-    key = (d, dtype, str(device))
+    """Cached ``torch.eye(d)``; remade if it was ever written to."""
+    key = (d, dtype, device)
     t = _EYES.get(key)
-    if t is None:
+    if t is None or t._version:
         t = _EYES[key] = torch.eye(d, dtype=dtype, device=device)
     return t
 

@@ -5,6 +5,8 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from ._fast import _ones
+
 __all__ = ["Certificate", "QuadraticGoal", "LookaheadGoal"]
 
 
@@ -81,7 +83,7 @@ class QuadraticGoal(Certificate):
 
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         e = self.goals.to(dtype=y.dtype, device=y.device) - y
-        return 0.5 * (e * e).sum(-1)
+        return 0.5 * _sqsum(e)
 
 
 class LookaheadGoal(QuadraticGoal):
@@ -100,4 +102,12 @@ class LookaheadGoal(QuadraticGoal):
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         p = y.shape[-1]
         e = self.goals.to(dtype=x.dtype, device=x.device) - (x[..., :p] + self.tau * x[..., p : 2 * p])
-        return 0.5 * (e * e).sum(-1)
+        return 0.5 * _sqsum(e)
+
+
+def _sqsum(e: torch.Tensor) -> torch.Tensor:
+    """``(e * e).sum(-1)``; for a last axis of 2 as a product with (1, 1) (the same numbers: one
+    rounding of the two squares' sum), which is much faster than the short reduction."""
+    if e.shape[-1] == 2:
+        return torch.matmul(e * e, _ones(2, e.dtype, e.device))
+    return (e * e).sum(-1)

@@ -115,7 +115,7 @@ class Network:
         """
         if self.homogeneous:
             t = self.agent_types[0]
-            return getattr(t, fn_name)(x[:, : t.state_dim], *extra)
+            return getattr(t, fn_name)(x if x.shape[1] == t.state_dim else x[:, : t.state_dim], *extra)
         tid = self.type_index[agent]
         out = None
         for k, t in enumerate(self.agent_types):

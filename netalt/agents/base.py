@@ -49,7 +49,7 @@ class Agent(ABC):
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """The agent's position-like output. ``x: (N, d) -> (N, p)``; default ``x[:, :p]``."""
-        return x[:, : self.output_dim]
+        return x if x.shape[1] == self.output_dim else x[:, : self.output_dim]
 
     def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """The input that moves :meth:`output` with velocity ``v`` (induced couplings use it).

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from .._fast import _eye
 from .base import Agent
 
 __all__ = ["SingleIntegrator"]
@@ -20,5 +21,5 @@ class SingleIntegrator(Agent):
         return torch.zeros_like(x)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
-        eye = torch.eye(self.state_dim, dtype=x.dtype, device=x.device)
-        return eye.expand(x.shape[0], -1, -1)
+        # A cached identity (netalt._fast), broadcast: no allocation per call.
+        return _eye(self.state_dim, x.dtype, x.device).expand(x.shape[0], -1, -1)
