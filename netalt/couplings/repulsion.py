@@ -128,7 +128,6 @@ class _HardField(torch.autograd.Function):
             return g, None, None, None
         # The composite's backward: _Scale (gv, gs), gamma * inv (Mul), mask / clamp (Div: the
         # gradient of the denominator is -grad * ((mask / c) / c)), clamp (inactive), _SqNorm.
-        gv = _scale_impl(grad, scale)
-        gs = _dot_impl(grad, diff)
-        t = -(gs * ctx.gamma) * (inv / denom)
-        return gv + _scale_impl(diff, 2.0 * t), None, None, None
+        # (In place on fresh temporaries: the same operations, fewer edge-sized allocations.)
+        t = _dot_impl(grad, diff).mul_(ctx.gamma).neg_().mul_(inv / denom).mul_(2.0)
+        return _scale_impl(grad, scale).add_(_scale_impl(diff, t)), None, None, None
