@@ -172,12 +172,18 @@ def lie_terms(
         LfLgV_t = torch.stack(LfLgV, -1)
         Lg2V = torch.stack(Lg2V_rows, -2)
 
-    terms = LieTerms(
-        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV_t, Lg2V=Lg2V,
-        cross_f=cf, cross_g=cg, edges=_join([e for e in edges if e.num_edges > 0], B, n, x.device),
-        fbar=fbar, g=G,
+    terms = dict(
+        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV_t, Lg2V=Lg2V, cross_f=cf, cross_g=cg,
+        fbar=fbar if create_graph else fb, g=G if create_graph else Gd,
     )
-    return terms if create_graph else terms.detach()
+    if not create_graph:
+        # (Only V, LfV and LgV carry a graph: the other terms came out of backward passes without one.)
+        terms = {k: _detach(v) for k, v in terms.items()}
+    return LieTerms(**terms, edges=_join([e for e in edges if e.num_edges > 0], B, n, x.device))
+
+
+def _detach(t: torch.Tensor) -> torch.Tensor:
+    return t.detach() if t.requires_grad else t
 
 
 def _vec_mat(v: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
