@@ -55,9 +55,13 @@ def rowsum(t: torch.Tensor) -> torch.Tensor:
 
 def _dot_impl(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if a.shape[-1] == 2:
-        # One product and a matrix-vector product with (1, 1): two calls instead of seven, and
-        # the same number (each row's result is the single rounding of p0 + p1).
-        return torch.matmul(a * b, _ones(2, a.dtype, a.device))
+        # One product, then p0 + p1 per row (the same single rounding as the loop below): a
+        # matrix-vector product with (1, 1) for small tensors (two calls instead of seven), a
+        # strided add for large ones (where gemv is the slower kernel).
+        p = a * b
+        if p.numel() <= 16384:
+            return torch.matmul(p, _ones(2, a.dtype, a.device))
+        return p[..., 0] + p[..., 1]
     out = a[..., 0] * b[..., 0]
     for j in range(1, a.shape[-1]):
         out = out + a[..., j] * b[..., j]
