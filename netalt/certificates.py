@@ -82,7 +82,8 @@ class QuadraticGoal(Certificate):
         return self.goals
 
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        e = self.goals.to(dtype=y.dtype, device=y.device) - y
+        # y - y* rather than y* - y: the same squares, and a gradient without a negation.
+        e = y - self.goals.to(dtype=y.dtype, device=y.device)
         return 0.5 * _sqsum(e)
 
 
@@ -101,7 +102,7 @@ class LookaheadGoal(QuadraticGoal):
 
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         p = y.shape[-1]
-        e = self.goals.to(dtype=x.dtype, device=x.device) - (x[..., :p] + self.tau * x[..., p : 2 * p])
+        e = (x[..., :p] + self.tau * x[..., p : 2 * p]) - self.goals.to(dtype=x.dtype, device=x.device)
         return 0.5 * _sqsum(e)
 
 
