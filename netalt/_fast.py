@@ -258,17 +258,25 @@ def vjp(outputs, grad_outputs, inputs, *, retain_graph: bool, create_graph: bool
     if _ENGINE is not None and all(t.device.type == "cpu" for t in outputs) and not torch.overrides.has_torch_function(
         tuple(outputs) + tuple(inputs)
     ):
-        return _ENGINE.run_backward(tuple(outputs), tuple(grad_outputs), retain_graph, create_graph, tuple(inputs), True, False)
+        return _ENGINE.run_backward(tuple(outputs), tuple(grad_outputs), retain_graph, create_graph, tuple(inputs),
+                                    True, False)
     return torch.autograd.grad(
         outputs, inputs, grad_outputs, retain_graph=retain_graph, create_graph=create_graph, allow_unused=True
     )
 
 
-try:  # the engine torch.autograd.grad itself calls (torch/autograd/graph.py)
-    from torch.autograd import Variable as _Variable
+def _private_engine():
+    """The engine ``torch.autograd.grad`` itself calls (torch/autograd/graph.py), if this torch
+    has it with the expected signature and answer; else ``None`` (the public API is used)."""
+    try:
+        from torch.autograd import Variable
 
-    _ENGINE = _Variable._execution_engine
-    if not hasattr(_ENGINE, "run_backward"):
-        _ENGINE = None
-except Exception:  # pragma: no cover - a torch without it: the public API
-    _ENGINE = None
+        engine = Variable._execution_engine
+        a = torch.tensor([1.5, -2.0], dtype=torch.float64, requires_grad=True)
+        (ga,) = engine.run_backward((a * a,), (torch.ones(2, dtype=torch.float64),), False, False, (a,), True, False)
+        return engine if torch.equal(ga, 2 * a.detach()) else None
+    except Exception:  # a private entry point: any change in a torch release disables it
+        return None
+
+
+_ENGINE = _private_engine()

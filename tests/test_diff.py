@@ -44,7 +44,7 @@ def _solve(h, p, s, u0, bounds):
 
 def _active_set(res, bounds):
     u = res.u[0].detach()
-    on_rule = abs(float(res.rule_value[0])) <= 1e-9
+    on_rule = abs(float(res.rule_value[0].detach())) <= 1e-9
     if bounds.kind == "norm":
         on_bound = abs(float(u.norm()) - float(bounds.radius)) <= 1e-9
     elif bounds.kind == "box":

@@ -147,3 +147,31 @@ def test_fused_hard_repulsion_is_the_composite():
     out = Repulsion(0.3, 0.5).pair(None, None, z, torch.zeros_like(z), None)
     assert torch.equal(out, torch.zeros(3, 2, dtype=torch.float64))
     assert torch.equal(torch.autograd.grad(out.sum(), z)[0], torch.zeros(3, 2, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("engine", ["private", "public"])
+@pytest.mark.parametrize("create_graph", [False, True])
+def test_vjp_equals_autograd_grad(engine, create_graph, monkeypatch):
+    """netalt._fast.vjp (the engine called directly, or the public fallback) gives
+    torch.autograd.grad's answer, None for an unused input, and a graph under create_graph."""
+    import netalt._fast as F
+
+    if engine == "public":
+        monkeypatch.setattr(F, "_ENGINE", None)
+    elif F._ENGINE is None:
+        pytest.skip("this torch has no usable private engine entry point")
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    unused = torch.randn(3, dtype=torch.float64, requires_grad=True)
+    out = (a * a * b).sum(-1)
+    go = torch.randn(5, generator=gen, dtype=torch.float64)
+    want = torch.autograd.grad(out, (a, b, unused), go, retain_graph=True, create_graph=create_graph, allow_unused=True)
+    got = F.vjp((out,), (go,), (a, b, unused), retain_graph=True, create_graph=create_graph)
+    assert got[2] is None and want[2] is None
+    for g, w in zip(got[:2], want[:2]):
+        assert torch.equal(g, w)
+        assert g.requires_grad == create_graph
+    if create_graph:  # second order through the returned gradient
+        (h,) = torch.autograd.grad(got[0].sum(), b)
+        assert torch.allclose(h, 2 * a.detach() * go[:, None], rtol=0, atol=1e-14)
