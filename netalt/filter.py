@@ -88,6 +88,7 @@ class HamiltonFilter:
         _check_zero_admissible(bounds, net.m)
         self.net = net
         self.weights = weights if isinstance(weights, Importance) else Importance(weights)
+        self.weights.check_agents(net.n)
         self.dt = float(dt)
         self.rule = rule
         self.nominal = nominal if nominal is not None else MinNormCLF()

@@ -51,6 +51,17 @@ class Importance:
         except RuntimeError:
             raise ValueError(f"weights of shape {tuple(w.shape)} do not fit (B, n) = ({B}, {n})") from None
 
+    def check_agents(self, n: int) -> None:
+        """Raise ``ValueError`` if a constant or scheduled weight cannot fit ``n`` agents (its last
+        axis must be ``n`` or 1, at most 2 axes). Callables are checked at each call."""
+        entries = [("weights", self._const)] if self._const is not None else []
+        if self._schedule is not None:
+            entries = [(f"weights schedule entry at t={t}", w) for t, w in self._schedule]
+        for name, w in entries:
+            if w.ndim > 2 or w.shape[-1] not in (1, n):
+                raise ValueError(f"Invalid shape for {name}: got {tuple(w.shape)}, expected (n,), (B, n) or (1,) "
+                                 f"with n = {n} agents")
+
     def describe(self):
         if self._const is not None:
             return self._const.tolist()

@@ -151,9 +151,24 @@ def test_bad_weights_rejected(weights, match):
 
 
 def test_bad_weights_at_run_time():
-    # a callable is only evaluated while running, the wrong size only checked against (B, n) then
+    # a callable is only evaluated while running, and its size only checked against (B, n) then
     _first_step_error(_filt(weights=lambda t: [1.0, math.nan]), r"weights\(0.0\) must be finite, got \[1.0, nan\]")
-    _first_step_error(_filt(weights=[1.0, 2.0, 3.0]), r"weights of shape \(3,\) do not fit \(B, n\) = \(1, 2\)")
+    _first_step_error(_filt(weights=lambda t: [1.0, 2.0, 3.0]), r"weights of shape \(3,\) do not fit \(B, n\) = \(1, 2\)")
+    # a batch of weights that does not match the batch of states
+    _first_step_error(_filt(weights=[[1.0, 2.0]] * 3), r"weights of shape \(3, 2\) do not fit \(B, n\) = \(1, 2\)")
+
+
+@pytest.mark.parametrize("weights, name", [
+    ([1.0, 2.0, 3.0], r"weights: got \(3,\)"),
+    ([[1.0, 2.0, 3.0]], r"weights: got \(1, 3\)"),
+    ([(0.0, [1.0, 2.0]), (1.0, [1.0, 2.0, 3.0])], r"weights schedule entry at t=1.0: got \(3,\)"),
+])
+def test_weights_of_the_wrong_size_rejected_at_construction(weights, name):
+    with pytest.raises(ValueError, match=r"Invalid shape for " + name + r", expected \(n,\), \(B, n\) or \(1,\) with n = 2 agents"):
+        _filt(weights=weights)
+    _filt(weights=[1.0, 2.0])  # the right size (and a scalar, and a batch) are accepted
+    _filt(weights=3.0)
+    _filt(weights=[[1.0, 2.0], [2.0, 1.0]])
 
 
 # ----------------------------------------------------------------------------- dt, steps, gains
