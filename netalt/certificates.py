@@ -5,7 +5,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
-from ._fast import _ones
+from ._fast import dot
 
 __all__ = ["Certificate", "QuadraticGoal", "LookaheadGoal"]
 
@@ -84,7 +84,7 @@ class QuadraticGoal(Certificate):
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         # y - y* rather than y* - y: the same squares, and a gradient without a negation.
         e = y - self.goals.to(dtype=y.dtype, device=y.device)
-        return 0.5 * _sqsum(e)
+        return 0.5 * dot(e, e)
 
 
 class LookaheadGoal(QuadraticGoal):
@@ -103,12 +103,5 @@ class LookaheadGoal(QuadraticGoal):
     def V(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         p = y.shape[-1]
         e = (x[..., :p] + self.tau * x[..., p : 2 * p]) - self.goals.to(dtype=x.dtype, device=x.device)
-        return 0.5 * _sqsum(e)
+        return 0.5 * dot(e, e)
 
-
-def _sqsum(e: torch.Tensor) -> torch.Tensor:
-    """``(e * e).sum(-1)``; for a last axis of 2 as a product with (1, 1) (the same numbers: one
-    rounding of the two squares' sum), which is much faster than the short reduction."""
-    if e.shape[-1] == 2:
-        return torch.matmul(e * e, _ones(2, e.dtype, e.device))
-    return (e * e).sum(-1)

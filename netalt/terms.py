@@ -186,11 +186,5 @@ def _detach(t: torch.Tensor) -> torch.Tensor:
     return t.detach() if t.requires_grad else t
 
 
-def _vec_mat(v: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
-    """``v^T M`` over leading axes: ``(..., d), (..., d, m) -> (..., m)``; a broadcast
-    multiply-sum, faster than einsum's batched matmul for the tiny d, m of agents."""
-    return (v.unsqueeze(-1) * M).sum(-2)
-
-
 def _zero_if_none(t, like):
     return torch.zeros_like(like) if t is None else t

@@ -129,7 +129,7 @@ def test_fused_hard_repulsion_is_the_composite():
     derivatives bit for bit, falls back to the composite for coincident agents, and stays
     twice differentiable (create_graph)."""
     from netalt.couplings import Repulsion
-    from netalt.couplings.repulsion import _hard_field
+    from netalt.couplings.repulsion import _field, _hard_field
 
     gen = torch.Generator().manual_seed(0)
     for eps in (0.0, 0.05):
@@ -137,7 +137,7 @@ def test_fused_hard_repulsion_is_the_composite():
         diff = torch.randn(200, 2, generator=gen, dtype=torch.float64).requires_grad_(True)
         w = torch.randn(200, 2, generator=gen, dtype=torch.float64)
         fused = rep.pair(None, None, diff, torch.zeros_like(diff), None)
-        comp = rep._field(diff)
+        comp = _field(diff, 0.3, eps**2, None)
         assert fused.grad_fn is not None and type(fused.grad_fn).__name__.startswith("_HardField")
         assert torch.equal(fused, comp)
         assert torch.equal(torch.autograd.grad((fused * w).sum(), diff)[0], torch.autograd.grad((comp * w).sum(), diff)[0])

@@ -61,10 +61,9 @@ class Repulsion(Coupling):
 
         # The smooth field is zero at Delta itself, so pairs at exactly Delta carry nothing.
         strict = self.cutoff == "smooth"
-        cache = getattr(self, "neighbors", None)
-        if cache is None:
+        if self.neighbors is None:
             return radius_edges(y.detach(), self.delta, strict=strict)
-        return cache(y.detach(), self.delta, strict=strict)
+        return self.neighbors(y.detach(), self.delta, strict=strict)
 
     def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
         diff = y_dst - y_src
@@ -72,27 +71,29 @@ class Repulsion(Coupling):
             out = _hard_field(diff, float(self.gamma), self.eps**2)
             if out is not None:
                 return out
-        return self._field(diff)
-
-    def _field(self, diff: torch.Tensor) -> torch.Tensor:
-        """The field as composite torch ops (any cutoff, tensor ``gamma``; autograd derives it)."""
-        r2 = dot(diff, diff)
-        denom = r2 + self.eps**2 if self.eps else r2
-        # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
-        # NaN) and the clamp keeps the division and its gradient finite.
-        inv = (denom > 0).to(diff.dtype) / denom.clamp(min=1e-300)
-        scale = self.gamma * inv
-        if self.cutoff == "smooth":
-            w = torch.clamp(1.0 - r2 / self.delta**2, min=0.0)
-            scale = scale * (w * w * w)
-        return scale_rows(diff, scale)
+        return _field(diff, self.gamma, self.eps**2, self.delta if self.cutoff == "smooth" else None)
 
     def __repr__(self) -> str:
         return f"Repulsion(gamma={float(self.gamma)}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
 
 
+def _field(diff: torch.Tensor, gamma, eps2: float, smooth_delta: float | None) -> torch.Tensor:
+    """The field as composite torch ops (any cutoff, tensor ``gamma``; autograd derives it).
+    ``smooth_delta``: the radius of the smooth cutoff, ``None`` for the hard one."""
+    r2 = dot(diff, diff)
+    denom = r2 + eps2 if eps2 else r2
+    # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
+    # NaN) and the clamp keeps the division and its gradient finite.
+    inv = (denom > 0).to(diff.dtype) / denom.clamp(min=1e-300)
+    scale = gamma * inv
+    if smooth_delta is not None:
+        w = torch.clamp(1.0 - r2 / smooth_delta**2, min=0.0)
+        scale = scale * (w * w * w)
+    return scale_rows(diff, scale)
+
+
 def _hard_field(diff: torch.Tensor, gamma: float, eps2: float) -> torch.Tensor | None:
-    """``Repulsion._field`` for the hard cutoff and a float ``gamma``, as one autograd node;
+    """:func:`_field` for the hard cutoff and a float ``gamma``, as one autograd node;
     ``None`` when some ``|diff|^2 + eps^2 < 1e-300`` (coincident agents: the composite's mask and
     clamp decide).  Otherwise no mask or clamp is active, and the forward and first-order
     backward below are the composite's operations in the composite's order: bit-identical
@@ -123,7 +124,7 @@ class _HardField(torch.autograd.Function):
             # create_graph (netalt.diff): differentiate the composite, so that the backward is
             # itself differentiable; the same numbers as without the fused node.
             with torch.enable_grad():
-                out = Repulsion(ctx.gamma, 1.0, eps=math.sqrt(ctx.eps2))._field(diff)
+                out = _field(diff, ctx.gamma, ctx.eps2, None)
                 (g,) = torch.autograd.grad(out, diff, grad, create_graph=True)
             return g, None, None, None
         # The composite's backward: _Scale (gv, gs), gamma * inv (Mul), mask / clamp (Div: the

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 
 from .types import InputBounds
@@ -15,26 +16,11 @@ def _shape(t) -> tuple:
     return tuple(t.shape)
 
 
-def _is_complex_or_bool(x) -> bool:
-    """True if ``x`` (a number, nested list or array) holds complex or bool values."""
-    try:
-        import numpy as np
-
-        a = np.asarray(x)
-        return a.dtype.kind in "cb" or (a.dtype == object)
-    except Exception:  # pragma: no cover
-        return False
-
-
 def _as_tensor(name: str, x, device=None) -> torch.Tensor:
     try:
-        if isinstance(x, torch.Tensor):
-            t = torch.as_tensor(x, device=device)
-        else:
-            # Python numbers/lists/NumPy arrays: convert straight to float64 (the default dtype,
-            # float32, would round e.g. a radius of 0.2447125402933425 before the cast)
-            t = torch.as_tensor(x, device=device, dtype=DTYPE) if not _is_complex_or_bool(x) \
-                else torch.as_tensor(x, device=device)
+        # Python numbers and lists go through NumPy, which keeps Python floats as float64
+        # (torch.as_tensor would make them float32 and round e.g. a radius before the cast).
+        t = torch.as_tensor(x if isinstance(x, torch.Tensor) else np.asarray(x), device=device)
     except Exception as exc:  # pragma: no cover - exotic inputs
         raise TypeError(f"Invalid value for {name}: cannot convert {type(x).__name__} to a tensor ({exc})")
     if t.is_complex():
