@@ -16,6 +16,7 @@ from .nominal import MinNormCLF, NominalController
 from .qp import SOLVERS, InputBounds, QPResult, solve
 from .qp._common import _as_tensor, _check_finite
 from .rule import RuleOptions, RuleRows, input_rate, rule_rows
+from .team import TeamResult, team_inputs
 from .terms import LieTerms, lie_terms
 
 __all__ = ["HamiltonFilter", "FilterOutput"]
@@ -35,6 +36,8 @@ class FilterOutput:
     qp : QPResult over the ``B * n`` agents, or None for the baseline
     weights : (B, n)
     edges : list of EdgeIndex, one per coupling
+    team : TeamResult or None
+        What the team rule did (``RuleOptions(team=...)``); None with the paper's filter.
     """
 
     u: torch.Tensor
@@ -45,6 +48,7 @@ class FilterOutput:
     qp: QPResult | None
     weights: torch.Tensor
     edges: list[EdgeIndex]
+    team: TeamResult | None = None
 
 
 class HamiltonFilter:
@@ -123,9 +127,14 @@ class HamiltonFilter:
             bounds=self.bounds,
             solver=self.solver,
         )
-        u = res.u.reshape(B, n, m) * mask
+        u = res.u.reshape(B, n, m)
+        team = None
+        if self.rule.team != "off":
+            team = team_inputs(rows, w, target, u, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)
+            u = team.u
+        u = u * mask
         udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges)
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team)
 
 
 def _project_bounds(u: torch.Tensor, bounds: InputBounds) -> torch.Tensor:

@@ -25,6 +25,7 @@ _CHOICES = {
     "order": ("second", "first"),
     "rate": ("backward", "nominal"),
     "accounting": ("out", "in_out", "in"),
+    "team": ("off", "global", "connected"),
 }
 
 
@@ -57,6 +58,14 @@ class RuleOptions:
         ``r_ij a_ji(u_i)`` exactly, but only on the ``j in N_i^+ cap N_i^-``; an out-edge
         ``i -> j`` whose reverse ``j -> i`` is missing is unknown to it and dropped.  Equal to
         ``"out"`` on undirected graphs; on a directed chain every agent ignores its follower.
+    team : {"off", "global", "connected"}
+        ``"off"``: the paper's filter, each agent alone (default).  ``"global"``: the team rule
+        of :mod:`netalt.team`: where some agents cannot meet their own rule, the others meet a
+        shared budget so that ``sum_i w_i phi2_i <= max(0, sum_i w_i m_i)`` (``m_i`` the least
+        value agent ``i``'s rule can take in ``U``); identical to ``"off"`` on steps where every
+        rule is feasible.  ``"connected"``: one budget per connected component of the step's
+        interaction graph (budget moves only along edges).  Needs ``L_g^2 V = h I`` (single and
+        double integrators, riders) and ``enabled=True``.
     """
 
     enabled: bool = True
@@ -64,6 +73,7 @@ class RuleOptions:
     quadratic: bool = True
     rate: Literal["backward", "nominal"] = "backward"
     accounting: Literal["out", "in_out", "in"] = "out"
+    team: Literal["off", "global", "connected"] = "off"
 
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
@@ -75,6 +85,8 @@ class RuleOptions:
         for key in ("enabled", "quadratic"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"rule.{key} must be true or false, got {getattr(self, key)!r}")
+        if self.team != "off" and not self.enabled:
+            raise ValueError(f"rule.team={self.team!r} needs rule.enabled=true (the baseline has no rule to share)")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -16,6 +16,7 @@ MODULES = [
     ("netalt.sweep", ["sweep", "expand_grid", "build_batch", "run_batch", "load_sweep"]),
     ("netalt.scenarios", ["load_scenario", "build", "validate_spec", "apply_overrides", "get_builtin"]),
     ("netalt.rule", ["rule_rows", "input_rate", "RuleRows"]),
+    ("netalt.team", ["team_inputs", "capability", "connected_components", "TeamResult"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),
     ("netalt.qp", ["solve", "InputBounds", "QPResult"]),
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),

@@ -11,7 +11,7 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
     [certificate] type = "quadratic" | "lookahead", sigma1, sigma2, tau
     [[couplings]] type = "repulsion", gamma, delta, cutoff, eps
                   type = "formation", gain, offsets, edges = [[src, dst], ...], directed
-    [rule]     enabled, order, quadratic, rate, accounting
+    [rule]     enabled, order, quadratic, rate, accounting, team
     [nominal]  type = "clf" | "goto", gain, vmax
     [bounds]   kind = "none" | "box" | "norm", radius, lower, upper
     solver = "auto" | "exact" | "qpth";  objective = "track" | "min_norm"
@@ -58,7 +58,7 @@ DEFAULTS = {
     "agents": {"type": "single_integrator", "lookahead": 0.1, "groups": [], "initial": None, "goals": None, "weights": None, "jitter": 0.0},
     "certificate": {"type": "quadratic", "sigma1": 1.0, "sigma2": 1.0, "tau": 0.5, "speeds": None},
     "couplings": [],
-    "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out"},
+    "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out", "team": "off"},
     "nominal": {"type": "clf", "gain": 1.0, "vmax": 1.0},
     "bounds": {"kind": "none", "radius": None, "lower": None, "upper": None},
 }

@@ -1,0 +1,286 @@
+"""The team rule: a shared budget that keeps a guarantee when some agents cannot meet their own rule.
+
+Agent ``i``'s rule row is ``l_i(u) = u^T H_i u + p_i.u + s_i <= 0`` (:mod:`netalt.rule`); with
+exact accounting ``sum_i w_i phi2_i = sum_i w_i l_i(u_i)`` at the applied inputs (the algebra of
+Theorem 1, docs/theory.md).  An agent's *capability* is ``m_i = min_{u in U_i} l_i(u)``; the
+*deficit set* is ``D = {i : m_i > tol}``, the agents whose own rule is infeasible.  Where ``D`` is
+empty the paper's filter already gives ``sum_i w_i phi2_i <= 0``.  Where it is not, the team
+rule lets the others pay for the deficit::
+
+    i in D:      u_i = argmin_{U_i} l_i                        (as the paper's filter does)
+    i not in D:  min sum_i |u_i - u_nom_i|^2
+                 s.t. l_i(u_i) <= 0, u_i in U_i,
+                      sum_{i not in D} w_i l_i(u_i) <= - sum_{i in D} w_i m_i     (the budget)
+
+so that ``sum_i w_i phi2_i <= max(0, sum_i w_i m_i)`` on every step.  That bound is the best any
+input can guarantee: every input has ``sum_i w_i l_i(u_i) >= sum_i w_i m_i``.  Where
+``sum_i w_i m_i > 0`` the budget is infeasible too; then every agent applies ``argmin_U l_i``
+(which meets the bound with equality) and the step is reported (``budget_feasible``).
+
+One price ``mu >= 0`` on the budget makes the problem separable: agent ``i``'s answer is the
+one-row answer with multiplier ``max(mu w_i, lambda_i)`` (``lambda_i`` its own rule's), i.e.
+``u_i(mu) = u(mu w_i)`` where that meets the own rule and the paper filter's answer otherwise,
+with ``u(lam) = Proj_U((u_nom - lam p / 2) / (1 + lam h))`` for ``H = h I``.  The budget is
+nonincreasing in ``mu``, so the smallest ``mu`` meeting it is found by bisection, batched over
+all budget groups at once.  Groups whose deficit is already covered by the paper filter's
+inputs, and groups without deficit, keep those inputs bit for bit.
+
+Modes (``RuleOptions(team=...)``): ``"global"``, one budget per scenario (needs every agent's
+``l_i``: a centralised team); ``"connected"``, one budget per connected component of the step's
+interaction graph (budget moves only along edges, what a distributed team could agree on); its
+guarantee is ``sum_C max(0, sum_{i in C} w_i m_i) >= max(0, sum_i w_i m_i)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .edges import EdgeIndex
+from .qp import InputBounds
+from .qp._common import Problem, validate
+from .qp._exact import violation_minimiser
+from .rule import RuleRows
+
+__all__ = ["TEAM_MODES", "TeamResult", "team_inputs", "capability", "connected_components"]
+
+#: ``RuleOptions.team`` values: the paper's filter, one budget per scenario, one per component.
+TEAM_MODES = ("off", "global", "connected")
+
+_BISECTION_ITERS = 300
+_MU_MAX = 1e300
+
+
+@dataclass
+class TeamResult:
+    """What the team rule did on one step (batch first).
+
+    Attributes
+    ----------
+    u : (B, n, m) the team's inputs
+    capability : (B, n) ``m_i = min_{u in U_i} l_i(u)`` (``-inf`` for an unbounded half-space)
+    deficit : (B, n) bool, ``i in D`` (``m_i > tol``)
+    bound : (B,) ``max(0, sum_i w_i m_i)``, the best guarantee any input gives
+    guarantee : (B,) what this mode guarantees (``bound`` for ``"global"``; the sum over
+        components of their bounds for ``"connected"``)
+    price : (B, n) the budget price ``mu`` of agent ``i``'s group (0 where not binding)
+    budget_feasible : (B,) bool, every group's budget could be met (``sum_C w m <= 0``)
+    group : (B, n) int64 budget group of each agent (flat ids)
+    moved : (B, n) bool, the team changed agent ``i``'s input from the paper filter's
+    iterations : int, bisection iterations run (0 when no budget was binding)
+    """
+
+    u: torch.Tensor
+    capability: torch.Tensor
+    deficit: torch.Tensor
+    bound: torch.Tensor
+    guarantee: torch.Tensor
+    price: torch.Tensor
+    budget_feasible: torch.Tensor
+    group: torch.Tensor
+    moved: torch.Tensor
+    iterations: int = 0
+
+
+def _problem(rows: RuleRows, target: torch.Tensor, bounds: InputBounds, tol: float) -> Problem:
+    B, n, m = target.shape
+    return validate(rows.H.reshape(B * n, m, m), rows.p.reshape(B * n, m), rows.s.reshape(B * n),
+                    target.reshape(B * n, m), bounds, None, None, tol, 50)
+
+
+def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol: float = 1e-9):
+    """Every agent's capability ``m_i = min_{u in U_i} l_i(u)`` and a minimiser (closest to ``target``).
+
+    Closed form where ``H = h I`` (after convexification); elsewhere the qpth violation
+    minimiser of :mod:`netalt.qp` (an upper bound on ``m_i`` within its tolerance).
+
+    Parameters
+    ----------
+    rows : RuleRows with ``H: (B, n, m, m)``, ``p: (B, n, m)``, ``s: (B, n)``
+    target : (B, n, m) the input the minimiser is chosen closest to
+    bounds : InputBounds
+    tol : float
+
+    Returns
+    -------
+    m_i : (B, n); u_min : (B, n, m)
+    """
+    B, n, m = target.shape
+    with torch.no_grad():
+        P = _problem(rows, target.detach(), bounds, tol)
+        u, f = violation_minimiser(P)
+        other = ~P.exact_mask()
+        if bool(other.any()):
+            from .qp._qpth import QpthStats, violation_minimiser_qpth
+
+            idx = other.nonzero().squeeze(-1)
+            uq, fq = violation_minimiser_qpth(P.subset(idx), tol, 50, QpthStats())
+            u, f = u.clone(), f.clone()
+            u[idx], f[idx] = uq, fq
+    return f.reshape(B, n), u.reshape(B, n, m)
+
+
+def connected_components(edges: EdgeIndex) -> torch.Tensor:
+    """Component label of every agent in the undirected version of the graph, ``(B, n)`` int64.
+
+    Labels are flat node ids (the smallest id in the component): agents of different
+    scenarios never share one.
+    """
+    B, n = edges.num_batch, edges.num_agents
+    lab = torch.arange(B * n, dtype=torch.int64)
+    if edges.num_edges == 0:
+        return lab.reshape(B, n)
+    s, d = edges.src_flat, edges.dst_flat
+    for _ in range(B * n):
+        new = lab.scatter_reduce(0, d, lab[s], reduce="amin").scatter_reduce(0, s, lab[d], reduce="amin")
+        new = new[new]  # pointer jumping: label of the label
+        if torch.equal(new, lab):
+            break
+        lab = new
+    return lab.reshape(B, n)
+
+
+def _u_of_lam(P: Problem, lam: torch.Tensor) -> torch.Tensor:
+    """``argmin_{u in U} |u - u_nom|^2 + lam l(u)`` for ``H = h I``: ``(N,) -> (N, m)``."""
+    x = (P.u_nom - 0.5 * lam.unsqueeze(-1) * P.p) / (1 + lam * P.h_scalar).unsqueeze(-1)
+    return P.project_U(x)
+
+
+def _rule(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    return P.h_scalar * (u * u).sum(-1) + (P.p * u).sum(-1) + P.s
+
+
+def _group_sum(v: torch.Tensor, gid: torch.Tensor, G: int) -> torch.Tensor:
+    return v.new_zeros(G).index_add(0, gid, v)
+
+
+def _price_bisection(P: Problem, w: torch.Tensor, u_own: torch.Tensor, gid: torch.Tensor, G: int,
+                     beta: torch.Tensor, todo: torch.Tensor):
+    """Smallest price per group meeting its budget, for the groups in ``todo`` (G,) bool.
+
+    ``P``, ``w``, ``u_own``, ``gid`` are restricted to the non-deficit agents of those groups.
+    Returns ``(u, mu_agent, met, iterations)``: ``met`` (G,) is False where even
+    ``mu = 1e300`` does not meet the budget (the limit ``argmin l`` is then used by the caller).
+    """
+    def inputs(mu_g):
+        lam = mu_g[gid] * w
+        u = _u_of_lam(P, lam)
+        return torch.where((_rule(P, u) <= 0).unsqueeze(-1), u, u_own)
+
+    def meets(mu_g):
+        u = inputs(mu_g)
+        return _group_sum(w * _rule(P, u), gid, G) <= beta, u
+
+    lo = torch.zeros(G, dtype=w.dtype)
+    hi = torch.ones(G, dtype=w.dtype)
+    ok, _ = meets(hi)
+    ok = ok | ~todo
+    while not bool(ok.all()):
+        lo = torch.where(ok, lo, hi)
+        hi = torch.where(ok, hi, hi * 4)
+        now, _ = meets(hi)
+        ok = ok | now | (hi >= _MU_MAX)
+    met, _ = meets(hi)
+    met = met | ~todo
+    it = 0
+    for it in range(1, _BISECTION_ITERS + 1):
+        mid = 0.5 * (lo + hi)
+        okm, _ = meets(mid)
+        okm = okm & met
+        hi = torch.where(okm, mid, hi)
+        lo = torch.where(okm | ~met, lo, mid)
+        if bool((((hi - lo) <= 1e-15 * hi) | ~todo | ~met).all()):
+            break
+    return inputs(hi), hi[gid], met, it
+
+
+def team_inputs(
+    rows: RuleRows,
+    weights: torch.Tensor,
+    target: torch.Tensor,
+    u_own: torch.Tensor,
+    *,
+    bounds: InputBounds,
+    mode: str = "global",
+    edges: EdgeIndex | None = None,
+    tol: float = 1e-9,
+) -> TeamResult:
+    """Apply the team rule on one step.
+
+    Parameters
+    ----------
+    rows : RuleRows, every agent's rule (``H: (B, n, m, m)``, which must be ``h I``)
+    weights : (B, n) importance ``w_i > 0``
+    target : (B, n, m) the input each agent tracks (``u_nom``, or 0 for ``objective="min_norm"``)
+    u_own : (B, n, m) the paper filter's answer (each agent's one-row problem, exact solver)
+    bounds : InputBounds, keyword-only
+    mode : {"global", "connected"}, keyword-only
+    edges : EdgeIndex, needed for ``"connected"``
+    tol : float, the solver's feasibility tolerance
+
+    Returns
+    -------
+    TeamResult
+    """
+    if mode not in TEAM_MODES[1:]:
+        raise ValueError(f"Invalid value for mode: got {mode!r}, expected one of {TEAM_MODES[1:]}")
+    with torch.no_grad():
+        res = _team(rows, weights, target, u_own, bounds=bounds, mode=mode, edges=edges, tol=tol)
+    # Unmoved agents keep the paper filter's tensor itself (bit for bit, and its graph if any).
+    res.u = torch.where(res.moved.unsqueeze(-1), res.u.to(u_own.dtype), u_own)
+    return res
+
+
+def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResult:
+    B, n, m = target.shape
+    P = _problem(rows, target.detach(), bounds, tol)
+    if not bool(P.exact_mask().all()):
+        i = int((~P.exact_mask()).nonzero()[0])
+        raise ValueError(
+            f"rule.team={mode!r} needs every agent's L_g^2 V to be h I (h >= 0); agent {i % n} of "
+            f"scenario {i // n} has H = {P.H[i].tolist()}; use rule.team='off' or rule.quadratic=false")
+    w = weights.detach().reshape(-1).to(P.p.dtype)
+    u_min, mcap = violation_minimiser(P)
+    deficit = mcap > tol
+    if mode == "global":
+        gid = torch.arange(B, dtype=torch.int64).repeat_interleave(n)
+    else:
+        if edges is None:
+            raise ValueError("rule.team='connected' needs the step's edges")
+        gid = connected_components(edges).reshape(-1)
+    _, gid = torch.unique(gid, return_inverse=True)
+    G = int(gid.max()) + 1 if gid.numel() else 0
+    wm = w * mcap
+    total = _group_sum(wm, gid, G)  # -inf where some agent is unbounded below
+    beta = -_group_sum(torch.where(deficit, wm, torch.zeros_like(wm)), gid, G)
+    has_def = _group_sum(deficit.to(w.dtype), gid, G) > 0
+    feasible_g = total <= 0
+    u0 = u_own.detach().reshape(B * n, m).to(P.p.dtype)
+    spent = _group_sum(torch.where(deficit, torch.zeros_like(wm), w * _rule(P, u0)), gid, G)
+    todo = has_def & feasible_g & (spent > beta)
+    u = u0.clone()
+    price = torch.zeros(B * n, dtype=w.dtype)
+    iters = 0
+    give_up = has_def & ~feasible_g
+    if bool(todo.any()):
+        sel = (~deficit & todo[gid]).nonzero().squeeze(-1)
+        us, mu, met, iters = _price_bisection(P.subset(sel), w[sel], u0[sel], gid[sel], G, beta, todo)
+        u[sel] = us
+        price[sel] = mu
+        give_up = give_up | (todo & ~met)
+    # Budget infeasible (or met only in the limit mu -> inf): everyone applies argmin_U l_i.
+    lim = give_up[gid]
+    u = torch.where(lim.unsqueeze(-1), u_min, u)
+    price = torch.where(lim, torch.full_like(price, float("inf")), price)
+    # Every agent of a group is in the same scenario: writing each agent's scenario is exact.
+    scen = torch.zeros(G, dtype=torch.int64).index_put((gid,), torch.arange(B, dtype=torch.int64).repeat_interleave(n))
+    bound_g = total.clamp(min=0)
+    guarantee = w.new_zeros(B).index_add(0, scen, bound_g)
+    bound = w.new_zeros(B).index_add(0, torch.arange(B).repeat_interleave(n), wm).clamp(min=0)
+    bfeas = torch.ones(B, dtype=torch.bool).index_put((scen[~feasible_g],), torch.tensor(False))
+    moved = (u != u0).any(-1)
+    return TeamResult(
+        u=u.reshape(B, n, m), capability=mcap.reshape(B, n), deficit=deficit.reshape(B, n), bound=bound,
+        guarantee=guarantee, price=price.reshape(B, n), budget_feasible=bfeas, group=gid.reshape(B, n),
+        moved=moved.reshape(B, n), iterations=iters,
+    )

@@ -1,0 +1,219 @@
+"""The team rule (netalt.team): the bound, equality with the paper's filter, optimality."""
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, RuleOptions,
+                    SingleIntegrator)
+from netalt.cclf import phi
+from netalt.edges import EdgeIndex
+from netalt.qp import solve
+from netalt.rule import RuleRows, input_rate
+from netalt.team import capability, connected_components, team_inputs
+
+TOL = 1e-9
+
+
+def _rows(seed, B, n, m, deficit_frac):
+    """Random scalar rules ``h |u|^2 + p.u + s`` with some rules infeasible in the unit ball."""
+    g = torch.Generator().manual_seed(seed)
+    h = torch.rand(B, n, generator=g, dtype=torch.float64) * 2 * (torch.rand(B, n, generator=g) > 0.3)
+    p = torch.randn(B, n, m, generator=g, dtype=torch.float64) * 3
+    # s: below or above the rule's least value in the ball, so that D is a random subset.
+    pn = p.norm(dim=-1)
+    least = torch.where(h > 0, torch.where(pn / (2 * h.clamp(min=1e-12)) <= 1, -pn ** 2 / (4 * h.clamp(min=1e-12)), h - pn), -pn)
+    bad = torch.rand(B, n, generator=g, dtype=torch.float64) < deficit_frac
+    gap = torch.rand(B, n, generator=g, dtype=torch.float64) * 2
+    s = torch.where(bad, -least + gap, -least - gap - 0.1)
+    H = h[..., None, None] * torch.eye(m, dtype=torch.float64)
+    w = torch.exp(torch.randn(B, n, generator=g, dtype=torch.float64) * 2.5)
+    u_nom = torch.randn(B, n, m, generator=g, dtype=torch.float64)
+    return RuleRows(H=H, p=p, s=s, r=torch.zeros(0, dtype=torch.float64)), w, u_nom
+
+
+def _paper(rows, u_nom, bounds):
+    B, n, m = u_nom.shape
+    res = solve(rows.H.reshape(-1, m, m), rows.p.reshape(-1, m), rows.s.reshape(-1), u_nom.reshape(-1, m),
+                bounds=bounds, solver="exact", tol=TOL)
+    return res.u.reshape(B, n, m), res.feasible.reshape(B, n)
+
+
+def _cvx_team(rows, w, u_nom, deficit, mcap, r, b):
+    """The team QP of scenario b by cvxpy + Clarabel (an independent solver): its optimal value."""
+    idx = [i for i in range(w.shape[1]) if not bool(deficit[b, i])]
+    beta = -float(sum(float(w[b, i] * mcap[b, i]) for i in range(w.shape[1]) if bool(deficit[b, i])))
+    m = u_nom.shape[-1]
+    U = cp.Variable((len(idx), m))
+    cons, spend, obj = [], 0, 0
+    for k, i in enumerate(idx):
+        h, p, s = float(rows.H[b, i, 0, 0]), rows.p[b, i].numpy(), float(rows.s[b, i])
+        li = h * cp.sum_squares(U[k]) + p @ U[k] + s
+        cons += [li <= 0, cp.norm(U[k]) <= r]
+        spend = spend + float(w[b, i]) * li
+        obj = obj + cp.sum_squares(U[k] - u_nom[b, i].numpy())
+    cons.append(spend <= beta)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    except cp.error.SolverError:
+        return "error", None, idx, None
+    return prob.status, prob.value, idx, U.value
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(2, 7), m=st.sampled_from([1, 2, 3]),
+       frac=st.sampled_from([0.0, 0.2, 0.5]), r=st.sampled_from([0.5, 1.0, 2.0]))
+def test_team_bound_equality_and_optimality(seed, n, m, frac, r):
+    B = 3
+    rows, w, u_nom = _rows(seed, B, n, m, frac)
+    bounds = InputBounds("norm", radius=r)
+    u_own, feas = _paper(rows, u_nom, bounds)
+    res = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="global", tol=TOL)
+    u = res.u
+    lval = rows.value(u)
+    mcap, _ = capability(rows, u_nom, bounds=bounds, tol=TOL)
+    torch.testing.assert_close(res.capability, mcap, rtol=0, atol=0)
+    assert torch.equal(res.deficit, ~feas)
+    # Bounds and own rules (the deficit agents apply argmin l, whose value is m_i).
+    assert bool((u.norm(dim=-1) <= r * (1 + 1e-12)).all())
+    scale = 1 + (w * (lval.abs() + rows.p.norm(dim=-1) * u.norm(dim=-1) + rows.s.abs())).sum(-1)
+    assert bool((lval[~res.deficit] <= TOL * (1 + rows.p.norm(dim=-1) + rows.s.abs())[~res.deficit]).all())
+    torch.testing.assert_close(lval[res.deficit], mcap[res.deficit], rtol=1e-12, atol=1e-12)
+    # The bound, on every scenario; with equality where the budget is infeasible.
+    total = (w * lval).sum(-1)
+    bound = (w * mcap).sum(-1).clamp(min=0)
+    torch.testing.assert_close(res.bound, bound)
+    assert bool((total <= bound + 1e-10 * scale).all()), (total, bound)
+    nofeas = ~res.budget_feasible
+    torch.testing.assert_close(total[nofeas], bound[nofeas], rtol=1e-10, atol=1e-10 * float(scale.max()))
+    for b in range(B):
+        if not bool(res.deficit[b].any()):
+            assert torch.equal(u[b], u_own[b])  # bit for bit the paper's filter
+            assert float(res.price[b].abs().max()) == 0.0
+        elif bool(res.budget_feasible[b]):
+            status, val, idx, _ = _cvx_team(rows, w, u_nom, res.deficit, mcap, r, b)
+            if status != cp.OPTIMAL:
+                continue  # Clarabel could not certify (the budget is met only in a limit)
+            ours = float(((u[b, idx] - u_nom[b, idx]) ** 2).sum())
+            # ours is feasible (checked above); optimal to the independent solver's accuracy
+            assert ours <= val + 1e-6 * (1 + abs(val)), (ours, val)
+            assert ours >= val - 1e-6 * (1 + abs(val)), (ours, val)
+
+
+def test_team_matches_clarabel_where_the_budget_binds():
+    """Fixed draws, so that the comparison is not vacuous: the budget binds (price > 0) on many
+    scenarios, and there the team's inputs are Clarabel's optimum (unique: strictly convex)."""
+    compared = binding = 0
+    for seed in range(30):
+        n, m, r = 2 + seed % 6, 1 + seed % 3, [0.5, 1.0, 2.0][seed % 3]
+        rows, w, u_nom = _rows(seed, 3, n, m, 0.5)
+        bounds = InputBounds("norm", radius=r)
+        u_own, _ = _paper(rows, u_nom, bounds)
+        res = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="global", tol=TOL)
+        for b in range(3):
+            if not bool(res.deficit[b].any()) or not bool(res.budget_feasible[b]):
+                continue
+            status, val, idx, U = _cvx_team(rows, w, u_nom, res.deficit, res.capability, r, b)
+            if status != cp.OPTIMAL:
+                continue
+            compared += 1
+            binding += int(bool((res.price[b] > 0).any()))
+            ours = res.u[b, idx]
+            assert abs(float(((ours - u_nom[b, idx]) ** 2).sum()) - val) <= 1e-8 * (1 + abs(val))
+            np.testing.assert_allclose(ours.numpy(), U, atol=1e-4)
+    assert compared >= 20 and binding >= 10, (compared, binding)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(3, 8))
+def test_connected_budget_per_component(seed, n):
+    """Each connected component meets its own bound; with one component it equals the global rule."""
+    B, m = 2, 2
+    rows, w, u_nom = _rows(seed, B, n, m, 0.4)
+    bounds = InputBounds("norm", radius=1.0)
+    u_own, _ = _paper(rows, u_nom, bounds)
+    g = torch.Generator().manual_seed(seed + 1)
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j and torch.rand(1, generator=g).item() < 0.3]
+    src = torch.tensor([a for a, _ in pairs], dtype=torch.int64)
+    dst = torch.tensor([c for _, c in pairs], dtype=torch.int64)
+    edges = EdgeIndex.from_pairs(src, dst, B, n)
+    res = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="connected", edges=edges, tol=TOL)
+    lab = connected_components(edges)
+    lval = rows.value(res.u)
+    guarantee = torch.zeros(B, dtype=torch.float64)
+    for b in range(B):
+        for c in lab[b].unique():
+            sel = lab[b] == c
+            tot = float((w[b, sel] * lval[b, sel]).sum())
+            bnd = max(0.0, float((w[b, sel] * res.capability[b, sel]).sum()))
+            sc = 1 + float((w[b, sel] * (lval[b, sel].abs() + rows.p[b, sel].norm(dim=-1) + rows.s[b, sel].abs())).sum())
+            assert tot <= bnd + 1e-10 * sc
+            guarantee[b] += bnd
+    torch.testing.assert_close(res.guarantee, guarantee)
+    assert bool((res.guarantee >= res.bound - 1e-12).all())
+    full = EdgeIndex.from_pairs(torch.arange(n).repeat_interleave(n), torch.arange(n).repeat(n), B, n)
+    one = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="connected", edges=full, tol=TOL)
+    glob = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="global", tol=TOL)
+    assert torch.equal(one.u, glob.u)
+
+
+def test_connected_components_labels():
+    edges = EdgeIndex(torch.tensor([0, 0, 1]), torch.tensor([0, 3, 1]), torch.tensor([1, 2, 2]), 2, 4)
+    lab = connected_components(edges)
+    assert lab.tolist() == [[0, 0, 2, 2], [4, 5, 5, 7]]
+
+
+def _scene(seed, n=6, B=2):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(B, n, 2, generator=g, dtype=torch.float64) * 1.0
+    goals = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 0.5
+    w = torch.exp(torch.randn(B, n, generator=g, dtype=torch.float64) * 3)
+    u_prev = torch.randn(B, n, 2, generator=g, dtype=torch.float64)
+    net = Network(SingleIntegrator(), n=n, couplings=[Repulsion(0.1, 0.6)],
+                  certificate=QuadraticGoal(goals, sigma1=0.7, sigma2=1.3))
+    return net, x, w, u_prev
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 100_000), radius=st.sampled_from([0.3, 1.0, 3.0]))
+def test_filter_team_rule_bounds_sum_w_phi2(seed, radius):
+    """Through HamiltonFilter on a repulsion scene: sum_i w_i phi2_i <= max(0, sum_i w_i m_i) on
+    every scenario, and the paper's filter bit for bit where no rule is infeasible."""
+    net, x, w, u_prev = _scene(seed)
+    bounds = InputBounds("norm", radius=radius)
+    kw = dict(weights=w, dt=0.01, bounds=bounds)
+    paper = HamiltonFilter(net, rule=RuleOptions(), **kw)(x, u_prev)
+    team = HamiltonFilter(net, rule=RuleOptions(team="global"), **kw)(x, u_prev)
+    s1, s2 = net.certificate.gains(*w.shape)
+    parts = phi(team.terms, team.u, team.udot, s1, s2)
+    total = (w * parts.phi2).sum(-1)
+    t = team.team
+    lhs = team.rows.value(team.u)
+    scale = 1 + (w * (parts.phi2.abs() + lhs.abs() + team.rows.p.norm(dim=-1) * team.u.norm(dim=-1)
+                      + team.rows.s.abs())).sum(-1)
+    assert bool((total <= t.bound + 1e-9 * scale).all()), (total, t.bound)
+    for b in range(w.shape[0]):
+        if not bool(t.deficit[b].any()):
+            assert torch.equal(team.u[b], paper.u[b])
+
+
+def test_team_rule_rejects_non_scalar_H():
+    from netalt import Unicycle
+
+    goals = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+    net = Network(Unicycle(), n=2, couplings=[Repulsion(0.1, 0.6)], certificate=QuadraticGoal(goals))
+    f = HamiltonFilter(net, weights=[1.0, 2.0], dt=0.01, rule=RuleOptions(team="global"))
+    x = torch.tensor([[[0.0, 0.0, 0.3], [0.2, 0.1, 1.0]]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="rule.team='global' needs every agent's L_g\\^2 V to be h I"):
+        f(x, torch.zeros(1, 2, 2, dtype=torch.float64))
+
+
+def test_team_option_validation():
+    with pytest.raises(ValueError, match="rule.team must be one of"):
+        RuleOptions(team="globl")
+    with pytest.raises(ValueError, match="needs rule.enabled=true"):
+        RuleOptions(team="global", enabled=False)
