@@ -26,6 +26,7 @@ nav:
   - User guide:
       - Your own dynamics: custom_dynamics.md
       - The rule and the trajectory file: rule.md
+      - Recorders: recorders.md
       - QP solvers: solvers.md
       - Scenarios and the CLI: scenarios.md
       - Watching a run in Rerun: rerun.md

@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import torch
 
-from .cclf import phi as phi_fn
 from .filter import HamiltonFilter
-from .integrators import INTEGRATORS
+from .step import Step, check_run, take_step
 
 __all__ = ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]
 
@@ -60,10 +59,7 @@ def rollout(
         ``feasible (T, B, n)`` bool and ``fallback (T, B, n)`` int8 (no graph; all ``True`` /
         ``0`` for the baseline).
     """
-    if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
-        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
+    integrate = check_run(steps, integrator)
     net = filt.net
     x = net.check_state(x0, "x0")
     B, n, _ = x.shape
@@ -72,30 +68,15 @@ def rollout(
         u_prev = torch.zeros(B, n, m, dtype=x.dtype, device=x.device)
     else:
         u_prev = torch.as_tensor(u_init, dtype=x.dtype, device=x.device).expand(B, n, m)
-    step_fn = INTEGRATORS[integrator]
     dt = filt.dt
-    keys = ("u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "fallback")
-    rec: dict[str, list] = {k: [] for k in keys}
+    rec: dict[str, list] = {k: [] for k in _FIELDS}
     xs = [x]
     with torch.enable_grad():
         for k in range(steps):
-            t = t0 + k * dt
-            out = filt(x, u_prev, t, create_graph=True)
-            s1, s2 = net.certificate.gains(B, n, dtype=x.dtype, device=x.device)
-            parts = phi_fn(out.terms, out.u, out.udot, s1, s2, quadratic=True)
-            if out.qp is not None:
-                feas = out.qp.feasible.reshape(B, n)
-                fb = out.qp.fallback.reshape(B, n).to(torch.int8)
-            else:
-                feas = torch.ones(B, n, dtype=torch.bool, device=x.device)
-                fb = torch.zeros(B, n, dtype=torch.int8, device=x.device)
-            for key, val in (("u", out.u), ("u_nom", out.u_nom), ("udot", out.udot),
-                             ("phi0", parts.phi0), ("phi1", parts.phi1), ("phi2", parts.phi2),
-                             ("rule_lhs", out.rows.value(out.u)), ("weights", out.weights),
-                             ("feasible", feas), ("fallback", fb)):
+            s = take_step(filt, x, u_prev, k, t0 + k * dt, integrate=integrate, create_graph=True)
+            for key, val in _fields(s):
                 rec[key].append(val)
-            x = step_fn(net, x, out.u, dt)
-            u_prev = out.u
+            x, u_prev = s.x_new, s.out.u
             xs.append(x)
         xt = torch.stack(xs)
         V = torch.stack([net.V(xk) for xk in xs])
@@ -104,6 +85,17 @@ def rollout(
     run["V"] = V
     run["t"] = t0 + dt * torch.arange(steps + 1, dtype=x.dtype, device=x.device)
     return run
+
+
+_FIELDS = ("u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "fallback")
+
+
+def _fields(s: Step):
+    """The per-step values a rollout keeps, on the graph (statuses carry none)."""
+    out, p = s.out, s.parts
+    return (("u", out.u), ("u_nom", out.u_nom), ("udot", out.udot), ("phi0", p.phi0), ("phi1", p.phi1),
+            ("phi2", p.phi2), ("rule_lhs", s.lhs), ("weights", out.weights), ("feasible", s.feasible),
+            ("fallback", s.fallback))
 
 
 def _weights_like(weights, V: torch.Tensor) -> torch.Tensor:

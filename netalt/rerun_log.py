@@ -520,7 +520,7 @@ class RerunLogger:
     """Log a run step by step (row-oriented ``rec.log``; slower than :func:`log_run`).
 
     ``log_step(k, t, x, ...)`` logs step ``k`` (state ``x (n, d)`` at time ``t`` and any of the
-    step fields, named as in :data:`netalt.trajectory.STEP_FIELDS`, plus ``edges=(src, dst)``).
+    step fields, named as in :data:`netalt.recorders.STEP_FIELDS`, plus ``edges=(src, dst)``).
     ``update(traj)`` logs the steps of a (growing) trajectory not yet logged, so it can be
     passed as ``simulate(..., checkpoint=logger.update, checkpoint_every=10)`` for live viewing.
     Call :meth:`close` at the end (also a context manager).

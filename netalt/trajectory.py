@@ -7,14 +7,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Trajectory", "load_trajectory", "STEP_FIELDS"]
+__all__ = ["Trajectory", "load_trajectory"]
 
-#: Per-step arrays, each with leading axis T (steps) then B (scenarios).
-STEP_FIELDS = (
-    "u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
-    "solver", "fallback", "sum_w_phi2", "theorem1_checked", "theorem1_violation", "num_edges",
-    "min_separation", "undirected", "coincident_pairs", "vanishing_normal", "at_goal",
-)
+#: Keys of ``trajectory.npz`` that are not per-step fields (those are whatever the run's
+#: recorders declared, see :mod:`netalt.recorders`).
+_FILE_KEYS = frozenset(("t", "x", "goals", "edges_t", "edges_src", "edges_dst", "cut", "meta"))
 
 
 @dataclass
@@ -22,7 +19,7 @@ class Trajectory:
     """Everything recorded in a (batched) run.
 
     Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, per-step
-    fields ``(T, B, n[, m])`` (see :data:`STEP_FIELDS`), ``goals (B, n, p)``.  ``meta`` holds
+    fields ``(T, B, n[, m])`` (the recorders' fields, see :mod:`netalt.recorders`), ``goals (B, n, p)``.  ``meta`` holds
     every parameter needed to recompute ``phi2``.  ``cut`` is True when the run stopped early
     (interrupt, error, or non-finite state) and ``cut_reason`` says why.
     """
@@ -89,7 +86,7 @@ class Trajectory:
         """Read a ``trajectory.npz`` back as a one-scenario Trajectory (e.g. to resume it)."""
         z = load_trajectory(path)
         T = z["x"].shape[0] - 1
-        steps = {k: z[k][:, None] for k in STEP_FIELDS if k in z}
+        steps = {k: v[:, None] for k, v in z.items() if k not in _FILE_KEYS}
         edges = []
         for k in range(T):
             sel = z["edges_t"] == k

@@ -19,6 +19,8 @@ MODULES = [
     ("netalt.team", ["team_inputs", "capability", "connected_components", "TeamResult"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),
     ("netalt.qp", ["solve", "InputBounds", "QPResult"]),
+    ("netalt.recorders", ["Recorder", "Run", "default_recorders", "StepFields", "Theorem1Monitor", "EventCounts", "EdgeLog", "Checkpoint", "Progress"]),
+    ("netalt.step", ["Step", "take_step"]),
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
     ("netalt.neighbors", ["radius_edges", "fixed_edges_from_digraph"]),

@@ -1,0 +1,328 @@
+"""Recorders: each takes what a step computed and keeps what it needs.
+
+A recorder is any object with
+
+- ``fields``: tuple of the per-step arrays it saves in the trajectory (may be empty);
+- ``start(run)``: called once before the first step with the :class:`Run`;
+- ``step(k, s)``: called after every completed step ``k`` with the :class:`netalt.step.Step`;
+  returns ``None`` or a dict ``{field: value}`` with one value per declared field, each with
+  the scenario axis first (``(B, ...)``); may call ``run.cut(reason)`` to end the run;
+- ``finish()``: called once at the end (also after an interrupt or an error).
+
+The trajectory's per-step fields are the union of the recorders' ``fields`` (the field
+``"edges"`` is the interaction-graph log, :attr:`Trajectory.edges`). Subclassing
+:class:`Recorder` is optional; it supplies do-nothing methods.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .cclf import q_c, scatter_nodes
+from .edges import EdgeIndex
+from .qp.types import FALLBACK_NONE
+from .trajectory import Trajectory
+
+__all__ = [
+    "Recorder", "Run", "StepFields", "Theorem1Monitor", "EventCounts", "EdgeLog", "Checkpoint", "Progress",
+    "theorem1_scale", "default_recorders", "STEP_FIELDS",
+]
+
+
+class Recorder:
+    """Base class of recorders (optional): no fields, methods that do nothing."""
+
+    fields: tuple[str, ...] = ()
+
+    def start(self, run: "Run") -> None:
+        """Called once before the first step."""
+
+    def step(self, k: int, s) -> dict | None:
+        """Called after step ``k`` with the :class:`netalt.step.Step` ``s``."""
+        return None
+
+    def finish(self) -> None:
+        """Called once when the run ends (finished, stopped, cut or failed)."""
+
+
+class Run:
+    """A run in progress, as its recorders see it.
+
+    Attributes
+    ----------
+    filt : HamiltonFilter
+    net : Network
+    B, n, d, m : int
+        Scenarios, agents, state and input dimensions.
+    dt, t0 : float
+    steps : int
+        Steps asked for in all; ``first`` is the first step this call runs (> 0 on resume).
+    integrator : str
+    meta : dict
+        Written to ``Trajectory.meta``; a recorder may add its own keys in ``start``.
+    resume : Trajectory or None
+    """
+
+    def __init__(self, filt, x, u_prev, *, steps: int, t0: float, integrator: str, meta: dict, goals, resume=None):
+        self.filt, self.net = filt, filt.net
+        self.B, self.n, self.d = x.shape
+        self.m = filt.net.m
+        self.dt, self.t0, self.steps, self.integrator = filt.dt, t0, steps, integrator
+        self.meta, self.goals, self.resume = meta, goals, resume
+        self.first = 0 if resume is None else resume.T
+        self.x, self.u_prev = x, u_prev
+        self.cut_reason = ""
+        self._xs = [x.clone()] if resume is None else [torch.as_tensor(v) for v in resume.x]
+        self._store: dict[str, list] = {}
+        self._recorders: list = []
+
+    def cut(self, reason: str) -> None:
+        """End the run after the current step, ``cut=True`` with ``reason`` (the first reason wins)."""
+        if not self.cut_reason:
+            self.cut_reason = reason
+
+    @property
+    def is_cut(self) -> bool:
+        return bool(self.cut_reason)
+
+    def start(self, recorders) -> None:
+        """Declare every recorder's fields (seeded from ``resume``), then start each recorder."""
+        for rec in recorders:
+            for name in rec.fields:
+                if name in self._store:
+                    raise ValueError(f"field {name!r} is declared by two recorders")
+                self._store[name] = self._seed(name, rec)
+        self._recorders = list(recorders)
+        for rec in self._recorders:
+            rec.start(self)
+
+    def _seed(self, name: str, rec) -> list:
+        if self.resume is None or self.resume.T == 0:
+            return []
+        if name == "edges":
+            return list(self.resume.edges)
+        if name not in self.resume.steps:
+            raise ValueError(f"cannot resume: the saved trajectory has no field {name!r} (recorded by {rec!r})")
+        return list(self.resume.steps[name])
+
+    def record(self, s) -> None:
+        """Keep step ``s``: its new state, then each recorder's values, in order; all or nothing
+        (a recorder that raises leaves the run as it was before the step)."""
+        T = len(self._xs) - 1
+        self._xs.append(s.x_new.detach().clone())
+        try:
+            for rec in self._recorders:
+                self._keep(rec, rec.step(s.k, s))
+        except BaseException:
+            del self._xs[T + 1:]
+            for v in self._store.values():
+                del v[T:]
+            raise
+        self.x, self.u_prev = s.x_new.detach(), s.out.u.detach()
+
+    def _keep(self, rec, vals) -> None:
+        for name, v in (vals or {}).items():
+            if name not in self._store:
+                raise ValueError(f"recorder {rec!r} returned field {name!r}, which it does not declare in .fields")
+            self._store[name].append(v if name == "edges" else _numpy(v))
+
+    def finish(self) -> None:
+        for rec in self._recorders:
+            rec.finish()
+
+    def trajectory(self) -> Trajectory:
+        """The trajectory so far (every completed step; every field cut to the same length)."""
+        T = min([len(self._xs) - 1] + [len(v) for v in self._store.values()])
+        t = self.t0 + self.dt * np.arange(T + 1)
+        steps = {k: np.stack(v[:T]) if T else np.zeros((0, self.B)) for k, v in self._store.items() if k != "edges"}
+        return Trajectory(t=t, x=torch.stack(self._xs[: T + 1]).numpy(), steps=steps, goals=self.goals,
+                          meta=dict(self.meta, steps_done=T), edges=list(self._store.get("edges", [])[:T]),
+                          cut=self.is_cut, cut_reason=self.cut_reason)
+
+    @property
+    def steps_done(self) -> int:
+        return len(self._xs) - 1
+
+
+def _numpy(v) -> np.ndarray:
+    if isinstance(v, torch.Tensor):
+        return v.detach().cpu().numpy().copy()
+    return np.array(v, copy=True)
+
+
+class StepFields(Recorder):
+    """The inputs, CCLF values, rule residuals, weights, solver statuses, graph size and the
+    closest pair: ``u, u_nom, udot (B, n, m)``; ``phi0, phi1, phi2, rule_lhs, weights, feasible,
+    active, solver, fallback (B, n)``; ``num_edges, min_separation (B,)``."""
+
+    fields = ("u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
+              "solver", "fallback", "num_edges", "min_separation")
+
+    def step(self, k, s):
+        out, p = s.out, s.parts
+        active = (out.u - out.u_nom).norm(dim=-1) > 1e-9 * (1 + out.u_nom.norm(dim=-1))
+        return dict(u=out.u, u_nom=out.u_nom, udot=out.udot, phi0=p.phi0, phi1=p.phi1, phi2=p.phi2,
+                    rule_lhs=s.lhs, weights=out.weights, feasible=s.feasible, active=active, solver=s.solver,
+                    fallback=s.fallback, num_edges=torch.bincount(out.terms.edges.batch, minlength=s.x.shape[0]),
+                    min_separation=_min_separation(s.y, out.terms.edges))
+
+
+def theorem1_scale(out, parts, sigma1: torch.Tensor, sigma2: torch.Tensor) -> torch.Tensor:
+    """``1 + sum_i w_i (sum of |each term of b_i| + sum_j |a_ij|)`` per scenario, ``(B,)``.
+
+    ``sum_i w_i phi2_i <= 0`` is a cancellation of these terms, so round-off in it scales
+    with their size, not with ``|b_i|`` (which is 0 for an active rule).
+    """
+    B, n = out.weights.shape
+    t, u, udot = out.terms, out.u, out.udot
+    q, c = q_c(t, sigma1, sigma2)
+    size = (
+        torch.einsum("bnk,bnkl,bnl->bn", u.abs(), t.Lg2V.abs(), u.abs())
+        + (q.abs() * u.abs()).sum(-1) + (t.LgV.abs() * udot.abs()).sum(-1) + c.abs()
+        + t.Lf2V.abs() + (sigma1 + sigma2) * t.LfV.abs() + sigma1 * sigma2 * t.V.abs()
+    )
+    e = t.edges
+    a_size = t.cross_f.abs() + (t.cross_g.abs() * u[e.batch, e.src].abs()).sum(-1)
+    size = size + scatter_nodes(a_size, e.dst_flat, B, n)
+    return 1.0 + (out.weights * size).sum(-1)
+
+
+class Theorem1Monitor(Recorder):
+    """Theorem 1 on every step: ``sum_w_phi2, theorem1_checked, theorem1_violation, undirected (B,)``.
+
+    A violation is ``sum_i w_i phi2_i > sum_i w_i max(lhs_i, 0) + tol * scale`` (``scale`` from
+    :func:`theorem1_scale`), checked where the graph is undirected and every agent's rule was
+    feasible and solved without fallback, for the second-order quadratic rule with out-accounting.
+    """
+
+    fields = ("sum_w_phi2", "theorem1_checked", "theorem1_violation", "undirected")
+
+    def __init__(self, tol: float = 1e-9):
+        self.tol = tol
+        self.on = False
+
+    def start(self, run):
+        r = run.filt.rule
+        self.on = r.enabled and r.order == "second" and r.quadratic and r.accounting == "out"
+        run.meta["theorem_tol"] = self.tol
+
+    def step(self, k, s):
+        w = s.out.weights
+        sum_w = (w * s.parts.phi2).sum(-1)
+        und = _undirected(s.out.terms.edges)
+        checked = und & s.feasible.all(-1) & (s.fallback == FALLBACK_NONE).all(-1) & self.on
+        # The solver meets each rule to its tolerance, not exactly: Theorem 1 then bounds the
+        # sum by the weighted residuals, which are tiny but can be multiplied by w = 1e6.
+        slack = (w * torch.clamp(s.lhs, min=0.0)).sum(-1)
+        viol = checked & (sum_w > slack + self.tol * theorem1_scale(s.out, s.parts, s.sigma1, s.sigma2))
+        return dict(sum_w_phi2=sum_w, theorem1_checked=checked, theorem1_violation=viol, undirected=und)
+
+
+class EventCounts(Recorder):
+    """Per-step counts of degenerate situations, each ``(B,)``: ``coincident_pairs`` (interacting
+    pairs closer than 1e-12), ``vanishing_normal`` (rules with ``p = 0`` and ``H = 0``),
+    ``at_goal`` (agents exactly on their goals)."""
+
+    fields = ("coincident_pairs", "vanishing_normal", "at_goal")
+
+    def step(self, k, s):
+        e = s.out.terms.edges
+        y = s.y
+        B = y.shape[0]
+        gap = (y[e.batch, e.src] - y[e.batch, e.dst]).norm(dim=-1)
+        coincident = torch.zeros(B, dtype=torch.int64).index_add(0, e.batch, (gap <= 1e-12).to(torch.int64))
+        rows = s.out.rows
+        flat = (rows.p.norm(dim=-1) <= 1e-12 * (1 + rows.s.abs())) & (rows.H.flatten(2).abs().amax(-1) <= 1e-12)
+        return dict(coincident_pairs=coincident, vanishing_normal=flat.sum(-1), at_goal=(s.out.terms.V <= 1e-24).sum(-1))
+
+
+class EdgeLog(Recorder):
+    """Every step's interaction graph ``(batch, src, dst)`` (memory grows with the edges)."""
+
+    fields = ("edges",)
+
+    def step(self, k, s):
+        e = s.out.terms.edges
+        return {"edges": (e.batch.numpy().copy(), e.src.numpy().copy(), e.dst.numpy().copy())}
+
+
+class Checkpoint(Recorder):
+    """Call ``fn(trajectory)`` with the partial trajectory every ``every`` steps (0: never) and
+    once more if the run is cut, so that an interrupted run loses nothing. Put it after the
+    recorders whose fields it should save."""
+
+    def __init__(self, fn, every: int = 0):
+        self.fn, self.every, self.run = fn, every, None
+
+    def start(self, run):
+        self.run = run
+
+    def step(self, k, s):
+        if self.every and (k + 1) % self.every == 0:
+            self.fn(self.run.trajectory())
+
+    def finish(self):
+        if self.run is not None and self.run.is_cut:
+            self.fn(self.run.trajectory())
+
+
+class Progress(Recorder):
+    """A tqdm progress bar over the run's steps."""
+
+    def __init__(self):
+        self.bar = None
+
+    def start(self, run):
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=run.steps, initial=run.first, desc="netalt", unit="step")
+
+    def step(self, k, s):
+        self.bar.update(1)
+
+    def finish(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def default_recorders(*, theorem_tol: float = 1e-9, record_edges: bool = True) -> list:
+    """The recorders :func:`netalt.simulate` always uses (in order), before the user's own."""
+    recs = [StepFields(), Theorem1Monitor(theorem_tol), EventCounts()]
+    return recs + [EdgeLog()] if record_edges else recs
+
+
+#: Per-step arrays of a default run, each with leading axis T (steps) then B (scenarios).
+STEP_FIELDS = tuple(f for r in default_recorders(record_edges=False) for f in r.fields)
+
+
+def _undirected(edges: EdgeIndex) -> torch.Tensor:
+    """(B,) bool: every edge (j, i) of scenario b has its reverse (i, j)."""
+    B, n = edges.num_batch, edges.num_agents
+    if edges.num_edges == 0:
+        return torch.ones(B, dtype=torch.bool)
+    fwd = (edges.batch * n + edges.src) * n + edges.dst
+    rev = (edges.batch * n + edges.dst) * n + edges.src
+    fs = torch.sort(fwd).values
+    pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
+    has_rev = fs[pos] == rev
+    bad = torch.zeros(B, dtype=torch.bool).index_put((edges.batch[~has_rev],), torch.tensor(True))
+    return ~bad
+
+
+def _min_separation(y: torch.Tensor, edges: EdgeIndex) -> torch.Tensor:
+    """Closest pair per scenario, ``(B,)`` (inf for one agent)."""
+    B, n, p = y.shape
+    if n < 2:
+        return torch.full((B,), math.inf, dtype=y.dtype)
+    if n <= 1024:
+        dist = torch.cdist(y, y)
+        dist = dist + torch.diag(torch.full((n,), math.inf, dtype=y.dtype))
+        return dist.amin(dim=(-1, -2))
+    # Large teams: the closest pair is within the interaction radius whenever it matters.
+    if edges.num_edges == 0:
+        return torch.full((B,), math.inf, dtype=y.dtype)
+    d = (y[edges.batch, edges.src] - y[edges.batch, edges.dst]).norm(dim=-1)
+    out = torch.full((B,), math.inf, dtype=y.dtype)
+    return out.scatter_reduce(0, edges.batch, d, reduce="amin")

@@ -1,0 +1,106 @@
+"""One step of a run: filter, evaluate the CCLF functions at the applied input, integrate.
+
+:func:`take_step` is the single step used by :func:`netalt.simulate` (which hands the result to
+its recorders) and by :func:`netalt.diff.rollout` (which keeps the autograd graph through it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import torch
+
+from .cclf import Phi, phi as phi_fn
+from .filter import FilterOutput, HamiltonFilter
+from .integrators import INTEGRATORS
+
+__all__ = ["Step", "take_step", "check_run"]
+
+
+@dataclass
+class Step:
+    """Everything one step computed (batch first; ``B`` scenarios, ``n`` agents).
+
+    Attributes
+    ----------
+    k : int
+        Step index (the step runs from ``t`` to ``t + dt``).
+    t : float
+    x : (B, n, d)
+        State at ``t``.
+    u_prev : (B, n, m)
+        Input applied over the previous step (the rate estimate's anchor).
+    out : FilterOutput
+        The filter's answer at ``x``: ``u``, ``u_nom``, ``udot``, ``terms``, ``rows``, ``qp``,
+        ``weights``, ``edges``.
+    parts : Phi
+        ``phi0, phi1, phi2 (B, n)`` at the applied input, always with the quadratic term.
+    lhs : (B, n)
+        The rule's left-hand side at the applied input (``<= 0``: the rule holds).
+    feasible : (B, n) bool
+    solver, fallback : (B, n) int8
+        QP codes; ``-1`` / ``0`` when there is no QP (the baseline).
+    sigma1, sigma2 : (B, n)
+        Certificate gains.
+    x_new : (B, n, d)
+        State at ``t + dt`` (zero-order hold on ``u``).
+    net : Network
+        The network (``y`` below uses its outputs).
+    """
+
+    k: int
+    t: float
+    x: torch.Tensor
+    u_prev: torch.Tensor
+    out: FilterOutput
+    parts: Phi
+    lhs: torch.Tensor
+    feasible: torch.Tensor
+    solver: torch.Tensor
+    fallback: torch.Tensor
+    sigma1: torch.Tensor
+    sigma2: torch.Tensor
+    x_new: torch.Tensor
+    net: object = field(repr=False)
+
+    @cached_property
+    def y(self) -> torch.Tensor:
+        """Outputs at ``x``, ``(B, n, p)`` (computed once, on first use)."""
+        return self.net.output(self.x)
+
+
+def _statuses(out: FilterOutput, B: int, n: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    if out.qp is None:
+        return (torch.ones(B, n, dtype=torch.bool, device=device),
+                torch.full((B, n), -1, dtype=torch.int8, device=device),
+                torch.zeros(B, n, dtype=torch.int8, device=device))
+    q = out.qp
+    return (q.feasible.reshape(B, n), q.solver.reshape(B, n).to(torch.int8),
+            q.fallback.reshape(B, n).to(torch.int8))
+
+
+def take_step(filt: HamiltonFilter, x: torch.Tensor, u_prev: torch.Tensor, k: int, t: float, *,
+              integrate, create_graph: bool = False) -> Step:
+    """One step from state ``x: (B, n, d)`` with previous inputs ``u_prev: (B, n, m)``.
+
+    ``integrate(net, x, u, dt) -> x_new`` is an entry of :data:`netalt.integrators.INTEGRATORS`.
+    With ``create_graph`` the filter keeps the graph of its Lie terms (differentiable runs).
+    """
+    net = filt.net
+    B, n, _ = x.shape
+    out = filt(x, u_prev, t, create_graph=create_graph)
+    s1, s2 = net.certificate.gains(B, n, dtype=x.dtype, device=x.device)
+    parts = phi_fn(out.terms, out.u, out.udot, s1, s2, quadratic=True)
+    lhs = out.rows.value(out.u)
+    feas, solver, fb = _statuses(out, B, n, x.device)
+    x_new = integrate(net, x, out.u, filt.dt)
+    return Step(k, t, x, u_prev, out, parts, lhs, feas, solver, fb, s1, s2, x_new, net)
+
+
+def check_run(steps, integrator: str):
+    """Check a run's ``steps`` (int >= 1) and ``integrator`` name; return the integrator."""
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
+    return INTEGRATORS[integrator]
