@@ -16,32 +16,12 @@ import os
 from typing import Iterable, Sequence
 
 import numpy as np
-import torch
 
-from .certificates import LookaheadGoal, QuadraticGoal
-from .filter import HamiltonFilter
 from .metrics import compute_metrics
-from .network import Network
-from .scenarios.spec import ScenarioError, _array, build, initial_states, validate_spec
+from .scenarios import BATCHABLE, ScenarioError, build, set_path, structure_key, validate_spec
 from .simulate import simulate
 
-__all__ = ["expand_grid", "build_batch", "run_batch", "sweep", "BATCHABLE"]
-
-#: Fields that may differ between scenarios of one batch.
-BATCHABLE = (("agents", "initial"), ("agents", "goals"), ("agents", "weights"), ("agents", "jitter"),
-             ("seed",), ("certificate", "sigma1"), ("certificate", "sigma2"), ("name",), ("description",), ("colors",))
-
-
-def _set(spec: dict, key: str, value):
-    node = spec
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node = node[int(p)] if isinstance(node, list) else node.setdefault(p, {})
-    last = parts[-1]
-    if isinstance(node, list):
-        node[int(last)] = value
-    else:
-        node[last] = value
+__all__ = ["expand_grid", "build_batch", "run_batch", "sweep", "plan", "BATCHABLE", "load_sweep", "write_rows", "read_done"]
 
 
 def expand_grid(base: dict, grid: dict[str, Sequence] | None = None, seeds: Iterable[int] = (0,)) -> list[tuple[dict, dict]]:
@@ -72,70 +52,22 @@ def expand_grid(base: dict, grid: dict[str, Sequence] | None = None, seeds: Iter
             spec = copy.deepcopy(base)
             point = dict(zip(keys, combo))
             for k, v in point.items():
-                try:
-                    # "a,b" sets several fields to one value (e.g. a start and its goal).
-                    for sub in k.split(","):
-                        _set(spec, sub.strip(), copy.deepcopy(v))
-                except (IndexError, ValueError, KeyError, TypeError):
-                    raise ScenarioError(f"grid key {k!r} does not address a field of the base scenario") from None
+                # "a,b" sets several fields to one value (e.g. a start and its goal).
+                for sub in k.split(","):
+                    set_path(spec, sub.strip(), copy.deepcopy(v), where=f"grid key {k!r}")
             spec["seed"] = int(seed)
             point["seed"] = int(seed)
             out.append((spec, point))
     return out
 
 
-def _structure_key(full: dict) -> str:
-    s = copy.deepcopy(full)
-    for path in BATCHABLE:
-        node = s
-        for p in path[:-1]:
-            node = node[p]
-        node.pop(path[-1], None)
-    w = full["agents"]["weights"]
-    if w is not None and w and isinstance(w[0], (list, tuple)):
-        s["agents"]["weights_schedule"] = w  # schedules are not batched
-    return json.dumps(s, sort_keys=True, default=str)
-
-
 def build_batch(specs: Sequence[dict]):
-    """One batched :class:`~netalt.scenarios.spec.Built` for specs of one structure.
-
-    Returns ``(built, fulls)``: ``built.x0`` is ``(B, n, d)``; goals, weights and gains are per
-    scenario.
+    """One batched :class:`~netalt.scenarios.Built` for specs of one structure:
+    ``build(specs, batched=True)``, returned as ``(built, full_specs)``. ``built.x0`` is
+    ``(B, n, d)``; goals ``(B, n, p)``, weights and gains ``(B, n)``, per scenario.
     """
-    fulls = [validate_spec(s) for s in specs]
-    keys = {_structure_key(f) for f in fulls}
-    if len(keys) != 1:
-        raise ScenarioError("build_batch needs scenarios that differ only in batchable fields "
-                            f"{['.'.join(p) for p in BATCHABLE]}")
-    b0 = build(fulls[0])
-    n = b0.net.n
-    x0 = np.stack([initial_states(f) for f in fulls])
-    goals = np.stack([_array(f["agents"]["goals"], "agents.goals", 2) for f in fulls])
-    if any(f["agents"]["weights"] is not None and f["agents"]["weights"] and isinstance(f["agents"]["weights"][0], (list, tuple)) for f in fulls):
-        weights = b0.filter.weights
-    else:
-        weights = np.stack([np.broadcast_to(np.asarray(f["agents"]["weights"] if f["agents"]["weights"] is not None else [1.0] * n, dtype=np.float64), (n,)) for f in fulls])
-
-    def gain(name):
-        return np.stack([np.broadcast_to(np.asarray(f["certificate"][name], dtype=np.float64), (n,)) for f in fulls])
-
-    c = fulls[0]["certificate"]
-    if c["type"] == "quadratic":
-        cert = QuadraticGoal(goals, sigma1=gain("sigma1"), sigma2=gain("sigma2"))
-    else:
-        cert = LookaheadGoal(goals, tau=c["tau"], sigma1=gain("sigma1"), sigma2=gain("sigma2"))
-    team = [(t, len(g)) for t, g in zip(b0.net.agent_types, b0.net.groups)]
-    if b0.net.homogeneous:
-        net = Network(b0.net.agent_types[0], n=n, couplings=b0.net.couplings, certificate=cert)
-    else:
-        net = Network([b0.net.agent_types[int(k)] for k in b0.net.type_index], couplings=b0.net.couplings, certificate=cert)
-    del team
-    f0 = b0.filter
-    filt = HamiltonFilter(net, weights=weights, dt=f0.dt, rule=f0.rule, nominal=f0.nominal, bounds=f0.bounds,
-                          solver=f0.solver, objective=f0.objective)
-    b0.net, b0.filter, b0.x0 = net, filt, torch.as_tensor(x0)
-    return b0, fulls
+    built = build(specs, batched=True)
+    return built, built.specs
 
 
 def _scalar_metrics(m: dict, n: int) -> dict:
@@ -180,6 +112,52 @@ def _chunks(items, size):
         yield items[i : i + size]
 
 
+def _point_label(point: dict) -> str:
+    vals = ", ".join(f"{k} = {v!r}" for k, v in point.items() if k != "index")
+    return f"grid point {point.get('index', '?')} ({vals})"
+
+
+def plan(base: dict, grid: dict | None = None, *, seeds: Iterable[int] = (0,), chunk: int = 256,
+         done: set | None = None) -> tuple[list, int]:
+    """The batches a sweep will run, every scenario validated and every batch built first.
+
+    Returns ``(tasks, n_todo)``: ``tasks`` is a list of chunks, each a list of ``(spec, point)``.
+    Raises :class:`ScenarioError` naming the first bad grid point before anything runs.
+    """
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
+        raise ScenarioError(f"chunk must be an integer >= 1, got {chunk!r}")
+    seeds = list(seeds)
+    if not seeds or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds):
+        raise ScenarioError(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    items = expand_grid(base, grid, seeds)
+    for i, (spec, point) in enumerate(items):
+        point["index"] = i
+    todo = [it for it in items if not done or it[1]["index"] not in done]
+    groups: dict[str, list] = {}
+    for spec, point in todo:
+        try:
+            key = structure_key(validate_spec(spec))
+        except ScenarioError as exc:
+            raise ScenarioError(f"{_point_label(point)}: {exc}") from None
+        groups.setdefault(key, []).append((spec, point))
+    tasks = [c for g in groups.values() for c in _chunks(g, chunk)]
+    for c in tasks:  # what only the built objects can check (sizes), before any run
+        try:
+            build([s for s, _ in c], batched=True)
+        except ScenarioError as exc:
+            bad = next((p for s, p in c if not _builds(s)), c[0][1])
+            raise ScenarioError(f"{_point_label(bad)}: {exc}") from None
+    return tasks, len(todo)
+
+
+def _builds(spec: dict) -> bool:
+    try:
+        build(spec)
+        return True
+    except ScenarioError:
+        return False
+
+
 def sweep(base: dict, grid: dict | None = None, *, seeds: Iterable[int] = (0,), chunk: int = 256,
           scheduler: str | None = None, traj_dir: str | None = None, progress: bool = True,
           done: set | None = None, on_rows=None) -> list[dict]:
@@ -201,22 +179,13 @@ def sweep(base: dict, grid: dict | None = None, *, seeds: Iterable[int] = (0,), 
     on_rows : callable, optional
         Called with each finished chunk's rows (e.g. to append them to a file).
     """
-    if not (isinstance(chunk, int) and chunk >= 1):
-        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
-    items = expand_grid(base, grid, seeds)
-    for i, (spec, point) in enumerate(items):
-        point["index"] = i
-    todo = [it for it in items if not done or it[1]["index"] not in done]
-    groups: dict[str, list] = {}
-    for spec, point in todo:
-        groups.setdefault(_structure_key(validate_spec(spec)), []).append((spec, point))
-    tasks = [c for g in groups.values() for c in _chunks(g, chunk)]
+    tasks, n_todo = plan(base, grid, seeds=seeds, chunk=chunk, done=done)
     rows: list[dict] = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(todo), desc="sweep", unit="scenario")
+        bar = tqdm(total=n_todo, desc="sweep", unit="scenario")
 
     def collect(r):
         rows.extend(r)
@@ -253,13 +222,19 @@ def load_sweep(path: str) -> dict:
     import tomllib
 
     from .scenarios import load_scenario
-    from .scenarios.spec import _suggest
+    from .scenarios.errors import suggest as _suggest
 
     try:
         with open(path, "rb") as fh:
             cfg = tomllib.load(fh)
     except FileNotFoundError:
         raise ScenarioError(f"sweep file {path!r} does not exist") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"sweep file {path!r} is a folder, expected a .toml file") from None
+    except OSError as exc:
+        raise ScenarioError(f"sweep file {path!r} cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"sweep file {path!r} is not a text (UTF-8 TOML) file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"sweep file {path!r} is not valid TOML: {exc}") from None
     allowed = {"base", "scenario", "set", "grid", "seeds", "chunk"}
@@ -269,13 +244,24 @@ def load_sweep(path: str) -> dict:
     if ("base" in cfg) == ("scenario" in cfg):
         raise ScenarioError("a sweep file needs exactly one of base = NAME_OR_FILE or a [scenario] table")
     base = load_scenario(cfg["base"]) if "base" in cfg else cfg["scenario"]
-    for k, v in cfg.get("set", {}).items():
-        _set(base, k, v)
+    if not isinstance(base, dict):
+        raise ScenarioError(f"scenario must be a table, got {base!r}")
+    sets = cfg.get("set", {})
+    if not isinstance(sets, dict):
+        raise ScenarioError(f"[set] must be a table of dotted keys, got {sets!r}")
+    for k, v in sets.items():
+        set_path(base, k, v, where="[set]")
     validate_spec(base)
     seeds = cfg.get("seeds", [0])
-    if not (isinstance(seeds, list) and all(isinstance(x, int) and x >= 0 for x in seeds) and seeds):
+    if not (isinstance(seeds, list) and seeds and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)):
         raise ScenarioError(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
-    return {"base": base, "grid": cfg.get("grid", {}), "seeds": seeds, "chunk": cfg.get("chunk", 256)}
+    grid = cfg.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ScenarioError(f"[grid] must be a table of dotted key = [values], got {grid!r}")
+    chunk = cfg.get("chunk", 256)
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
+        raise ScenarioError(f"chunk must be an integer >= 1, got {chunk!r}")
+    return {"base": base, "grid": grid, "seeds": seeds, "chunk": chunk}
 
 
 def write_rows(rows: list[dict], path: str, *, append: bool = False) -> None:

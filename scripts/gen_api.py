@@ -13,8 +13,8 @@ import sys
 
 MODULES = [
     ("netalt", None),
-    ("netalt.sweep", ["sweep", "expand_grid", "build_batch", "run_batch", "load_sweep"]),
-    ("netalt.scenarios", ["load_scenario", "build", "validate_spec", "apply_overrides", "get_builtin"]),
+    ("netalt.sweep", ["sweep", "plan", "expand_grid", "build_batch", "run_batch", "load_sweep"]),
+    ("netalt.scenarios", ["load_scenario", "build", "Built", "validate_spec", "apply_overrides", "register", "get_builtin"]),
     ("netalt.rule", ["rule_rows", "input_rate", "RuleRows"]),
     ("netalt.team", ["team_inputs", "capability", "connected_components", "TeamResult"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),

@@ -227,8 +227,8 @@ def _spec(**kw):
     (_spec(rule=dict(rate="backwards")), r"rule.rate .* got 'backwards'; did you mean 'backward'\?"),
     (_spec(rule=dict(accounting="in-out")), r"rule.accounting .* got 'in-out'; did you mean 'in_out'\?"),
     (_spec(rule=dict(quadratic="yes")), r"rule.quadratic must be true or false, got 'yes'"),
-    (_spec(solver="qpht"), r"solver must be 'auto', 'exact' or 'qpth', got 'qpht'; did you mean 'qpth'\?"),
-    (_spec(integrator="rk5"), r"integrator must be 'rk4' or 'euler', got 'rk5'; did you mean 'rk4'\?"),
+    (_spec(solver="qpht"), r"solver must be one of \['auto', 'exact', 'qpth'\], got 'qpht'; did you mean 'qpth'\?"),
+    (_spec(integrator="rk5"), r"integrator must be one of \['euler', 'rk4'\], got 'rk5'; did you mean 'rk4'\?"),
     (_spec(bounds=dict(kind="norm", raduis=1.0)), r"unknown key bounds.'raduis'; did you mean 'radius'\?"),
     (_spec(couplings=[dict(type="repulsoin")]), r"couplings\[0\].type must be one of .*got 'repulsoin'; did you mean 'repulsion'\?"),
     (_spec(couplings=[dict(type="repulsion", gama=0.1)]), r"unknown key couplings\[0\].'gama'; did you mean 'gamma'\?"),
@@ -245,8 +245,7 @@ def test_validate_spec_names_field_and_suggests(spec, match):
 
 
 @pytest.mark.parametrize("spec, match", [
-    # bounds.kind is checked by InputBounds when the scenario is built, not by validate_spec
-    (_spec(bounds=dict(kind="nrom", radius=1.0)), r"bounds.kind: got 'nrom'.*did you mean 'norm'\?"),
+    (_spec(bounds=dict(kind="nrom", radius=1.0)), r"bounds.kind .*got 'nrom'.*did you mean 'norm'\?"),
     (_spec(certificate=dict(sigma1=-1)), r"sigma1 must be >= 0"),
     (_spec(agents=dict(weights=[1.0, 0.0])), r"weights must be > 0"),
     (_spec(agents=dict(weights=[1.0, math.nan])), r"weights must be finite"),
@@ -254,7 +253,7 @@ def test_validate_spec_names_field_and_suggests(spec, match):
     (_spec(agents=dict(goals=[[0.0, math.inf], [1.0, 0.0]])), r"agents.goals must be finite"),
     (_spec(agents=dict(goals=[[0.0, 0.0]])), r"agents.goals has 1 rows but agents.initial has 2"),
     (_spec(couplings=[dict(type="formation", edges=[[0, 0]])]), r"graph has self-loops at nodes: \[0\]"),
-    (_spec(couplings=[dict(type="formation", edges=[[0, 5]])]), r"graph nodes not in nodelist: \[5\]"),
+    (_spec(couplings=[dict(type="formation", edges=[[0, 5]])]), r"couplings\[0\].edges\[0\] = \[0, 5\]: agent index 5 is not in 0..1"),
     (_spec(couplings=[dict(type="formation", edges=[[0, 1]], offsets=[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])]),
      r"Invalid shape for Formation offsets: got \(2, 3\), expected \(n, p\) = \(2, 2\)"),
     (_spec(bounds=dict(kind="box", lower=[0.1, -1.0], upper=[1.0, 1.0])), r"bounds exclude u = 0"),

@@ -1,29 +1,47 @@
-"""Scenarios: built-in ones from the paper, and TOML files."""
+"""Scenarios: built-in ones from the paper, and TOML files.
+
+``load_scenario`` reads a spec, ``validate_spec`` checks it, ``build`` turns one spec (or,
+``batched=True``, a batch of specs) into objects through the registries, ``register`` makes a
+user's class reachable from TOML.
+"""
 from __future__ import annotations
 
 import os
 
+from .builder import BATCHABLE, Built, build, initial_states, structure_key
 from .builtin import BUILTIN, get_builtin
-from .spec import DEFAULTS, Built, ScenarioError, apply_overrides, build, validate_spec
+from .errors import ScenarioError
+from .registry import CERTIFICATES, register
+from .spec import DEFAULTS, apply_overrides, set_path, validate_spec
 
-__all__ = ["BUILTIN", "get_builtin", "load_scenario", "build", "Built", "ScenarioError", "apply_overrides", "validate_spec", "DEFAULTS"]
+__all__ = ["BUILTIN", "get_builtin", "load_scenario", "build", "Built", "ScenarioError", "apply_overrides",
+           "validate_spec", "DEFAULTS", "register", "CERTIFICATES", "BATCHABLE", "structure_key", "initial_states",
+           "set_path"]
 
 
 def load_scenario(name_or_file: str) -> dict:
     """A scenario spec by built-in name or from a TOML file path."""
-    if os.path.exists(name_or_file) or name_or_file.endswith(".toml"):
-        import tomllib
+    import tomllib
 
+    if not isinstance(name_or_file, str):
+        raise ScenarioError(f"scenario must be a built-in name or a .toml path, got {name_or_file!r}")
+    if not (os.path.exists(name_or_file) or name_or_file.endswith(".toml")):
         try:
-            with open(name_or_file, "rb") as fh:
-                spec = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ScenarioError(f"scenario file {name_or_file!r} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"scenario file {name_or_file!r} is not valid TOML: {exc}") from None
-        spec.setdefault("name", os.path.splitext(os.path.basename(name_or_file))[0])
-        return spec
+            return get_builtin(name_or_file)
+        except KeyError as exc:
+            raise ScenarioError(exc.args[0]) from None
+    if os.path.isdir(name_or_file):
+        raise ScenarioError(f"scenario {name_or_file!r} is a folder, expected a .toml file or a built-in name")
     try:
-        return get_builtin(name_or_file)
-    except KeyError as exc:
-        raise ScenarioError(exc.args[0]) from None
+        with open(name_or_file, "rb") as fh:
+            spec = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file {name_or_file!r} does not exist") from None
+    except OSError as exc:
+        raise ScenarioError(f"scenario file {name_or_file!r} cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"scenario file {name_or_file!r} is not a text (UTF-8 TOML) file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario file {name_or_file!r} is not valid TOML: {exc}") from None
+    spec.setdefault("name", os.path.splitext(os.path.basename(name_or_file))[0])
+    return spec
