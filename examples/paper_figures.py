@@ -2,7 +2,7 @@
 
     python examples/paper_figures.py --out results/paper [--quick]
 
-Writes ``fig1_swap8.png`` (Fig. 1a/1b), ``fig2_swap2.png`` (Fig. 2a-c), ``fig3_phi2.png``
+Writes ``fig2_swap8.png`` (Fig. 2a/2b), ``fig1_swap2.png`` (Fig. 1a-c), ``fig3_phi2.png``
 (Fig. 3), ``variants.png`` and ``table.md`` (also printed).
 """
 from __future__ import annotations
@@ -71,22 +71,22 @@ def main(argv=None):
         run(name, name + ", CCLF rule", ["rule.order=second", "nominal.type=clf"])
     run("swap2", "swap2, collinear (offset 0)", ["agents.initial=[[-1,0],[1,0]]", "agents.goals=[[1,0],[-1,0]]"])
 
-    # Fig. 1: trajectories of the eight-agent swap, equal vs weighted, and the baseline.
+    # Fig. 2: trajectories of the eight-agent swap, equal vs weighted, and the baseline.
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.8))
     for ax, (label, key, which) in zip(axes, [("(a) w_i = 1", "swap8", "rule"), ("(b) w_blue=1e6, w_orange=1e3", "swap8-weighted", "rule"),
                                               ("no rule (deadlock)", "swap8-weighted", "baseline")]):
         tr = res[key][which]["trajectory"]
         plot_trajectories(tr.x[:, 0], tr.goals[0], ax=ax, title=label)
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "fig1_swap8.png"), dpi=110)
-    # Fig. 2: the two-agent swaps.
+    fig.savefig(os.path.join(args.out, "fig2_swap8.png"), dpi=110)
+    # Fig. 1: the two-agent swaps.
     fig, axes = plt.subplots(2, 3, figsize=(14, 6.5))
     for j, name in enumerate(("swap2", "swap2-weighted", "swap2-offset")):
         for i, (lab, key) in enumerate(((name + " (first-order rule)", name), (name + " (CCLF rule)", name + ", CCLF rule"))):
             tr = res[key]["rule"]["trajectory"]
             plot_trajectories(tr.x[:, 0], tr.goals[0], ax=axes[i, j], colors=["tab:blue", "tab:red"], title=lab)
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "fig2_swap2.png"), dpi=110)
+    fig.savefig(os.path.join(args.out, "fig1_swap2.png"), dpi=110)
     # Fig. 3: phi2 and the weighted sum for the weighted eight-agent swap.
     from netalt.plots import plot_phi2
 

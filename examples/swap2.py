@@ -12,7 +12,7 @@
 # ---
 
 # %% [markdown]
-# # Two agents swap places (the paper's Fig. 2)
+# # Two agents swap places (the paper's Fig. 1)
 #
 # Two single integrators swap along a line, `(-1, 0) -> (1, 0)` and `(1, o) -> (-1, o)` with a
 # small lateral offset `o`, under the printed repulsion (`gamma = 0.1`, `Delta = 0.5`), a
@@ -20,9 +20,9 @@
 #
 # | scenario | offset | weights (blue, red) |
 # | --- | --- | --- |
-# | `swap2` (Fig. 2a) | 0.02 | 1, 1 |
-# | `swap2-weighted` (Fig. 2b) | 0.02 | 1, 10 |
-# | `swap2-offset` (Fig. 2c) | 0.2 | 1, 10 |
+# | `swap2` (Fig. 1a) | 0.02 | 1, 1 |
+# | `swap2-weighted` (Fig. 1b) | 0.02 | 1, 10 |
+# | `swap2-offset` (Fig. 1c) | 0.2 | 1, 10 |
 #
 # They use Section II's **first-order rule** (`RuleOptions(order="first")`,
 # `L_g V_i u_i + sum_j r_ij a_ji(u_i) <= 0`), as the paper's two-agent figures do.  We compare
@@ -151,7 +151,7 @@ for b, name in enumerate(names):
 # %% [markdown]
 # * **Equal weights** (`swap2`): both rules give a symmetric pass, each agent detouring the same.
 # * **`w_blue = 1 < w_red = 10`**: with the first-order rule blue yields, detouring about 2.6x
-#   as much as red (Fig. 2b); with the CCLF rule the asymmetry is much weaker.
+#   as much as red (Fig. 1b); with the CCLF rule the asymmetry is much weaker.
 # * **Offset 0.2**: the agents barely interact; little detour either way.
 # * The CCLF rule reaches the goals sooner.  It is a condition on each agent's own
 #   convergence too (`phi2_i = b_i <= 0` for an agent without neighbours asks for

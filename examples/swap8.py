@@ -14,7 +14,7 @@
 # %% [markdown]
 # # Eight agents swap places: Hamilton's rule with equal and unequal importance
 #
-# The paper's Fig. 1 and Fig. 3.  Eight single integrators start on the unit circle and must
+# The paper's Fig. 2 and Fig. 3.  Eight single integrators start on the unit circle and must
 # reach the antipodal points; every pair closer than `Delta = 0.5` repels
 # (`gamma = 0.1`, the field as printed).  Each agent filters its nominal (min-norm CLF) input
 # through Hamilton's rule, the CCLF rule `b_i + sum_{j in N_i^-} r_ij a_ji(u_i) <= 0` with
