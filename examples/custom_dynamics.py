@@ -220,11 +220,11 @@ show(plot_phi2(traj.t[:-1], traj.phi2[:, 0], traj.sum_w_phi2[:, 0], title="custo
 ok = traj.feasible[:, 0] & (traj.fallback[:, 0] == 0)
 print(f"rule feasible on {ok.mean():.1%} of agent-steps; max lhs there {traj.rule_lhs[:, 0][ok].max():.2e}")
 print(f"rule active (input changed) on {traj.active[:, 0].mean():.1%} of agent-steps")
-checked = traj.theorem1_checked[:, 0]
-print(f"Theorem 1: {int(checked.sum())} steps checked, {int(traj.theorem1_violation[:, 0].sum())} violations, "
+checked = traj.consistency_checked[:, 0]
+print(f"Theorem 1: {int(checked.sum())} steps checked, {int(traj.consistency_violation[:, 0].sum())} violations, "
       f"max sum_w_phi2 there {traj.sum_w_phi2[checked, 0].max():.2e}")
 assert traj.rule_lhs[:, 0][ok].max() <= 1e-8
-assert int(traj.theorem1_violation.sum()) == 0
+assert int(traj.consistency_violation.sum()) == 0
 
 # %% [markdown]
 # ## A unicycle from scratch, through a look-ahead point

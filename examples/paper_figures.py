@@ -29,7 +29,7 @@ def _row(label, m, agents=None):
         "detour": ", ".join(f"{det[i]:.3f}" for i in show),
         "min sep": f"{m['min_separation']:.3f}",
         "infeasible steps": m["infeasible_steps"],
-        "Thm 1 checked / violations": f"{m['theorem1_checked_steps']} / {m['theorem1_violations']}",
+        "Thm 1 checked / violations": f"{m['consistency_checked_steps']} / {m['consistency_violations']}",
         "max sum w phi2 (checked)": "-" if m["max_sum_w_phi2_checked"] is None else f"{m['max_sum_w_phi2_checked']:.2e}",
     }
 
@@ -97,7 +97,7 @@ def main(argv=None):
     with open(os.path.join(args.out, "table.md"), "w") as fh:
         fh.write(table + "\n")
     summary = {k: {"detour": v["rule"]["metrics"]["detour"], "arrival_time": v["rule"]["metrics"]["arrival_time"],
-                   "theorem1_violations": v["rule"]["metrics"]["theorem1_violations"]} for k, v in res.items()}
+                   "consistency_violations": v["rule"]["metrics"]["consistency_violations"]} for k, v in res.items()}
     with open(os.path.join(args.out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1)
     print(table)

@@ -188,23 +188,29 @@ for b in range(2):
 # %% [markdown]
 # ## Theorem 1, checked step by step
 #
-# `simulate` checks the theorem on every step where its hypotheses hold (`theorem1_checked`:
-# the interaction graph is undirected and every agent's rule was feasible and solved without
-# fallback) and flags `theorem1_violation` when `sum_i w_i phi2_i` exceeds the weighted solver
-# residual plus a round-off tolerance.  On the other steps (some agent's rule was infeasible,
-# NOTES.md point 2) the theorem promises nothing.
+# With exact accounting `sum_i w_i phi2_i` equals `sum_i w_i rule_lhs_i` (the rule rows add
+# up to it), so Theorem 1's content is that every rule holds.  The monitor records on every
+# step the team sum, the team bound `max(0, sum_i w_i m_i)` (`m_i` the least value agent i's
+# rule can take within its input bounds), the number of infeasible rules, and the rule
+# residual of every agent reported feasible (`residual_alarm` must stay 0: the non-trivial
+# check).  The old check, `consistency_checked` / `consistency_violation`, compares the sum with
+# the weighted positive residuals: an identity, it tests the bookkeeping.  On steps where some
+# agent's rule was infeasible (erratum 2 in docs/theory.md) the theorem promises nothing, and
+# the paper's filter can exceed the team bound; `RuleOptions(team="global")` cannot.
 
 # %%
 for b in range(2):
-    checked = traj.theorem1_checked[:, b]
-    viol = traj.theorem1_violation[:, b]
+    checked = traj.consistency_checked[:, b]
+    viol = traj.consistency_violation[:, b]
     s = traj.sum_w_phi2[:, b]
     print(f"{labels[b]}:")
-    print(f"  steps checked {int(checked.sum())} / {traj.T}, violations {int(viol.sum())}")
+    print(f"  consistency check: {int(checked.sum())} / {traj.T} steps, violations {int(viol.sum())}")
     print(f"  max sum_w_phi2 on checked steps {s[checked].max():.3e} "
           f"(relative to sum_i w_i: {s[checked].max() / weights[b].sum().item():.1e}); on all steps {s.max():.3e}")
-    print(f"  steps with some infeasible rule: {int((~traj.feasible[:, b]).any(-1).sum())}")
-    assert int(viol.sum()) == 0
+    print(f"  steps with some infeasible rule: {int((~traj.feasible[:, b]).any(-1).sum())}, "
+          f"team bound met on {int(traj.bound_holds[:, b].sum())} / {traj.T}, "
+          f"residual alarms {int(traj.residual_alarm[:, b].sum())}")
+    assert int(viol.sum()) == 0 and not traj.residual_alarm[:, b].any()
 
 # %% [markdown]
 # The maximum over checked steps is round-off: `sum_i w_i phi2_i <= 0` is a cancellation of
@@ -216,7 +222,7 @@ for b in range(2):
 fig, axes = plt.subplots(1, 2, figsize=(12, 3.2), sharey=False)
 for b, ax in enumerate(axes):
     s = traj.sum_w_phi2[:, b]
-    checked = traj.theorem1_checked[:, b]
+    checked = traj.consistency_checked[:, b]
     t = traj.t[:-1]
     ax.plot(t, np.where(checked, s, np.nan), ".", ms=2, color="k", label="checked")
     ax.plot(t, np.where(checked, np.nan, s), ".", ms=2, color="tab:red", label="not checked (infeasible rule)")

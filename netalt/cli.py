@@ -43,7 +43,7 @@ def _cmd_run(args) -> int:
         log_run(traj, res["rule"]["spec"], path=args.rerun, spawn=args.rerun_spawn, web=args.rerun_web)
     m = res["rule"]["metrics"]
     summary = {k: m.get(k) for k in ("scenario", "steps", "all_arrived", "arrival_time", "detour", "min_separation",
-                                      "infeasible_steps", "theorem1_violations", "cut")}
+                                      "infeasible_steps", "consistency_violations", "cut")}
     print(json.dumps(summary, default=str))
     if traj.cut:
         print(f"netalt: run cut short: {traj.cut_reason}; the completed steps are saved", file=sys.stderr)

@@ -34,8 +34,11 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     dict with per-agent lists ``arrival_time`` (None if never), ``path_length``,
     ``straight_distance`` (start to end), ``detour`` (path minus that straight line, >= 0), ``final_distance``, and
     totals ``min_separation``, ``infeasible_agent_steps``, ``infeasible_steps``,
-    ``fallback`` and ``solver`` counts, ``theorem1_checked_steps``,
-    ``theorem1_violations``, ``theorem1_violation_steps``, ``max_sum_w_phi2``, ``deadlocked``.
+    ``fallback`` and ``solver`` counts, ``consistency_checked_steps``,
+    ``consistency_violations``, ``consistency_violation_steps``, ``max_sum_w_phi2``, ``deadlocked``, and
+    the Theorem 1 monitor's counts (:mod:`netalt.monitor`): ``positive_sum_steps``,
+    ``bound_holds_steps``, ``residual_alarm_steps``, ``deficit_steps``, ``budget_infeasible_steps``,
+    ``max_team_bound``.
     """
     goals = traj.goals[scenario]
     p = goals.shape[-1]
@@ -78,12 +81,13 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
         "rule_active_agent_steps": int(s["active"].sum()),
         "fallback": {name: int((s["fallback"] == code).sum()) for code, name in FALLBACK_NAMES.items()},
         "solver": {name: int((s["solver"] == code).sum()) for code, name in SOLVER_NAMES.items()} | {"none": int((s["solver"] < 0).sum())},
-        "theorem1_checked_steps": int(s["theorem1_checked"].sum()),
-        "theorem1_violations": int(s["theorem1_violation"].sum()),
-        "theorem1_violation_steps": np.nonzero(s["theorem1_violation"])[0].tolist()[:100],
+        "consistency_checked_steps": int(s["consistency_checked"].sum()),
+        "consistency_violations": int(s["consistency_violation"].sum()),
+        "consistency_violation_steps": np.nonzero(s["consistency_violation"])[0].tolist()[:100],
         "max_sum_w_phi2": float(s["sum_w_phi2"].max()),
-        "max_sum_w_phi2_checked": _nan_to_none(float(np.where(s["theorem1_checked"], s["sum_w_phi2"], -np.inf).max())),
+        "max_sum_w_phi2_checked": _nan_to_none(float(np.where(s["consistency_checked"], s["sum_w_phi2"], -np.inf).max())),
         "undirected_steps": int(s["undirected"].sum()),
+        **_monitor_metrics(s),
         "events": {
             "coincident_pair_steps": int((s["coincident_pairs"] > 0).sum()) if "coincident_pairs" in s else 0,
             "vanishing_normal_agent_steps": int(s["vanishing_normal"].sum()) if "vanishing_normal" in s else 0,
@@ -93,3 +97,17 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
         "deadlocked": [bool(a is None and v < 1e-3) for a, v in zip(arrival, speed_tail)],
     })
     return out
+
+
+def _monitor_metrics(s: dict) -> dict:
+    """Counts of the Theorem 1 monitor's fields (absent in files written before it existed)."""
+    if "team_bound" not in s:
+        return {}
+    return {
+        "positive_sum_steps": int(s["sum_w_phi2_positive"].sum()),
+        "bound_holds_steps": int(s["bound_holds"].sum()),
+        "residual_alarm_steps": int(s["residual_alarm"].sum()),
+        "deficit_steps": int((s["deficit_agents"] > 0).sum()),
+        "budget_infeasible_steps": int((~s["budget_feasible"].astype(bool)).sum()),
+        "max_team_bound": float(s["team_bound"].max()),
+    }

@@ -20,9 +20,8 @@ import math
 import numpy as np
 import torch
 
-from .cclf import q_c, scatter_nodes
 from .edges import EdgeIndex
-from .qp.types import FALLBACK_NONE
+from .monitor import Theorem1Monitor, theorem1_scale
 from .trajectory import Trajectory
 
 __all__ = [
@@ -169,57 +168,6 @@ class StepFields(Recorder):
                     min_separation=_min_separation(s.y, out.terms.edges))
 
 
-def theorem1_scale(out, parts, sigma1: torch.Tensor, sigma2: torch.Tensor) -> torch.Tensor:
-    """``1 + sum_i w_i (sum of |each term of b_i| + sum_j |a_ij|)`` per scenario, ``(B,)``.
-
-    ``sum_i w_i phi2_i <= 0`` is a cancellation of these terms, so round-off in it scales
-    with their size, not with ``|b_i|`` (which is 0 for an active rule).
-    """
-    B, n = out.weights.shape
-    t, u, udot = out.terms, out.u, out.udot
-    q, c = q_c(t, sigma1, sigma2)
-    size = (
-        torch.einsum("bnk,bnkl,bnl->bn", u.abs(), t.Lg2V.abs(), u.abs())
-        + (q.abs() * u.abs()).sum(-1) + (t.LgV.abs() * udot.abs()).sum(-1) + c.abs()
-        + t.Lf2V.abs() + (sigma1 + sigma2) * t.LfV.abs() + sigma1 * sigma2 * t.V.abs()
-    )
-    e = t.edges
-    a_size = t.cross_f.abs() + (t.cross_g.abs() * u[e.batch, e.src].abs()).sum(-1)
-    size = size + scatter_nodes(a_size, e.dst_flat, B, n)
-    return 1.0 + (out.weights * size).sum(-1)
-
-
-class Theorem1Monitor(Recorder):
-    """Theorem 1 on every step: ``sum_w_phi2, theorem1_checked, theorem1_violation, undirected (B,)``.
-
-    A violation is ``sum_i w_i phi2_i > sum_i w_i max(lhs_i, 0) + tol * scale`` (``scale`` from
-    :func:`theorem1_scale`), checked where the graph is undirected and every agent's rule was
-    feasible and solved without fallback, for the second-order quadratic rule with out-accounting.
-    """
-
-    fields = ("sum_w_phi2", "theorem1_checked", "theorem1_violation", "undirected")
-
-    def __init__(self, tol: float = 1e-9):
-        self.tol = tol
-        self.on = False
-
-    def start(self, run):
-        r = run.filt.rule
-        self.on = r.enabled and r.order == "second" and r.quadratic and r.accounting == "out"
-        run.meta["theorem_tol"] = self.tol
-
-    def step(self, k, s):
-        w = s.out.weights
-        sum_w = (w * s.parts.phi2).sum(-1)
-        und = _undirected(s.out.terms.edges)
-        checked = und & s.feasible.all(-1) & (s.fallback == FALLBACK_NONE).all(-1) & self.on
-        # The solver meets each rule to its tolerance, not exactly: Theorem 1 then bounds the
-        # sum by the weighted residuals, which are tiny but can be multiplied by w = 1e6.
-        slack = (w * torch.clamp(s.lhs, min=0.0)).sum(-1)
-        viol = checked & (sum_w > slack + self.tol * theorem1_scale(s.out, s.parts, s.sigma1, s.sigma2))
-        return dict(sum_w_phi2=sum_w, theorem1_checked=checked, theorem1_violation=viol, undirected=und)
-
-
 class EventCounts(Recorder):
     """Per-step counts of degenerate situations, each ``(B,)``: ``coincident_pairs`` (interacting
     pairs closer than 1e-12), ``vanishing_normal`` (rules with ``p = 0`` and ``H = 0``),
@@ -295,20 +243,6 @@ def default_recorders(*, theorem_tol: float = 1e-9, record_edges: bool = True) -
 
 #: Per-step arrays of a default run, each with leading axis T (steps) then B (scenarios).
 STEP_FIELDS = tuple(f for r in default_recorders(record_edges=False) for f in r.fields)
-
-
-def _undirected(edges: EdgeIndex) -> torch.Tensor:
-    """(B,) bool: every edge (j, i) of scenario b has its reverse (i, j)."""
-    B, n = edges.num_batch, edges.num_agents
-    if edges.num_edges == 0:
-        return torch.ones(B, dtype=torch.bool)
-    fwd = (edges.batch * n + edges.src) * n + edges.dst
-    rev = (edges.batch * n + edges.dst) * n + edges.src
-    fs = torch.sort(fwd).values
-    pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
-    has_rev = fs[pos] == rev
-    bad = torch.zeros(B, dtype=torch.bool).index_put((edges.batch[~has_rev],), torch.tensor(True))
-    return ~bad
 
 
 def _min_separation(y: torch.Tensor, edges: EdgeIndex) -> torch.Tensor:

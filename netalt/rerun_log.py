@@ -21,7 +21,7 @@ Entities (timelines ``step`` (sequence, ``0..T-1``) and ``sim_time`` (duration, 
                             ``fallback``, ``speed`` (|u|), ``nominal_speed`` (|u_nom|),
                             ``deviation`` (|u - u_nom|), ``r_max`` (max ``w_j / w_i`` over the
                             current out-edges ``i -> j``, only on steps with out-edges).
-``metrics/team/*``          Scalars: ``sum_w_phi2``, ``theorem1_violation``, ``theorem1_checked``,
+``metrics/team/*``          Scalars: ``sum_w_phi2``, ``consistency_violation``, ``consistency_checked``,
                             ``min_separation``, ``num_edges``, ``undirected``.
 
 Only this module imports ``rerun`` and only inside functions, so ``import netalt`` works
@@ -42,7 +42,7 @@ __all__ = ["log_run", "RerunLogger", "build_blueprint", "agent_colors", "AGENT_M
 AGENT_METRICS = ("V", "phi1", "phi2", "rule_lhs", "slack", "w", "active", "feasible", "solver", "fallback",
                  "speed", "nominal_speed", "deviation")
 #: Team scalar series (trajectory fields of shape (T,)).
-TEAM_METRICS = ("sum_w_phi2", "theorem1_violation", "theorem1_checked", "min_separation", "num_edges", "undirected")
+TEAM_METRICS = ("sum_w_phi2", "consistency_violation", "consistency_checked", "min_separation", "num_edges", "undirected")
 
 _FIELD_OF = {"V": "phi0", "phi1": "phi1", "phi2": "phi2", "rule_lhs": "rule_lhs", "w": "weights",
              "active": "active", "feasible": "feasible", "solver": "solver", "fallback": "fallback"}
@@ -217,7 +217,7 @@ def build_blueprint(n: int, *, name: str | None = None):
                     rrb.TimeSeriesView(origin="/metrics", contents=per_agent("w"), name="weights"),
                     rrb.TimeSeriesView(origin="/metrics", contents=per_agent("V"), name="V (phi0)"),
                     rrb.TimeSeriesView(origin="/metrics/team",
-                                       contents=["/metrics/team/min_separation", "/metrics/team/theorem1_violation"],
+                                       contents=["/metrics/team/min_separation", "/metrics/team/consistency_violation"],
                                        name="team"),
                 ),
             ),
@@ -556,7 +556,7 @@ class RerunLogger:
     def log_step(self, k: int, t: float, x, *, edges=None, **fields):
         """Log step ``k``: ``x (n, d)``; ``fields`` any of phi0, phi1, phi2, rule_lhs, weights,
         feasible, active, solver, fallback, u, u_nom ((n,) or (n, m)) and sum_w_phi2,
-        theorem1_violation, theorem1_checked, min_separation, num_edges, undirected (scalars);
+        consistency_violation, consistency_checked, min_separation, num_edges, undirected (scalars);
         ``edges`` a pair of int arrays ``(src, dst)``."""
         rr, rec = self._rr, self.rec
         rec.set_time("step", sequence=int(k))

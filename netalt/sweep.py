@@ -72,8 +72,8 @@ def build_batch(specs: Sequence[dict]):
 
 def _scalar_metrics(m: dict, n: int) -> dict:
     row = {}
-    for k in ("all_arrived", "min_separation", "infeasible_steps", "infeasible_agent_steps", "theorem1_violations",
-              "theorem1_checked_steps", "max_sum_w_phi2", "cut"):
+    for k in ("all_arrived", "min_separation", "infeasible_steps", "infeasible_agent_steps", "consistency_violations",
+              "consistency_checked_steps", "max_sum_w_phi2", "cut"):
         if k in m:
             row[k] = m[k]
     arr = [a if a is not None else math.nan for a in m["arrival_time"]]

@@ -57,7 +57,7 @@ class Trajectory:
 
         Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``u, u_nom, udot (T, n, m)``,
         ``phi0, phi1, phi2, rule_lhs, weights, feasible, active, solver, fallback (T, n)``,
-        ``sum_w_phi2, theorem1_checked, theorem1_violation, num_edges, min_separation (T,)``,
+        ``sum_w_phi2, consistency_checked, consistency_violation, num_edges, min_separation (T,)``,
         ``goals (n, p)``, ``edges_t, edges_src, edges_dst (E_total,)`` (the interaction graph of
         every step), ``cut ()``, and ``meta`` (JSON text).
         """

@@ -22,7 +22,7 @@ dict), simulates it and returns the list of violated invariants (empty = pass):
   rebuilt at that very step (a recording subclass of HamiltonFilter);
 * the applied input is in U (box / ball, to 1e-9 relative);
 * fallback codes are in {0,1,2,3}, ``fallback == 1`` implies ``feasible == False``;
-* Theorem 1 (``traj.steps['theorem1_violation'].sum() == 0``), which simulate checks on
+* Theorem 1 (``traj.steps['consistency_violation'].sum() == 0``), which simulate checks on
   steps where the graph is undirected and every rule was feasible and solved;
 * optionally (``--determinism P``) a second run of the same case is bit-identical.
 """
@@ -349,9 +349,9 @@ def check_traj(case, filt: RecordingFilter, traj, *, bounds_rtol: float = BOUNDS
         un = np.linalg.norm(u, axis=-1)
         if (un > r * (1 + bounds_rtol) + 1e-12).any():
             errs.append(f"input outside the ball: |u| = {un.max():.6g} > radius {r}")
-    nv = int(s["theorem1_violation"].sum())
+    nv = int(s["consistency_violation"].sum())
     if nv:
-        k = int(np.argwhere(s["theorem1_violation"])[0][0])
+        k = int(np.argwhere(s["consistency_violation"])[0][0])
         errs.append(f"Theorem 1 violated on {nv} (step, scenario) pairs, first at step {k}: "
                     f"sum_w_phi2={s['sum_w_phi2'][k].tolist()}")
     return errs
@@ -374,7 +374,7 @@ def run_case(case, *, determinism: bool = False, bounds_rtol: float = BOUNDS_RTO
     info = dict(seconds=time.perf_counter() - t0, cut=bool(traj.cut), cut_reason=traj.cut_reason,
                 fallback={int(k): int(v) for k, v in zip(*np.unique(traj.steps["fallback"], return_counts=True))}
                 if traj.T else {},
-                theorem1_checked=int(traj.steps["theorem1_checked"].sum()) if traj.T else 0,
+                consistency_checked=int(traj.steps["consistency_checked"].sum()) if traj.T else 0,
                 events={k: int(traj.steps[k].sum()) for k in ("coincident_pairs", "vanishing_normal", "at_goal")}
                 if traj.T else {})
     if determinism and not errs:
@@ -458,7 +458,7 @@ def main(argv=None) -> int:
 
     counts = {"pass": 0, "fail": 0, "rejected": 0}
     failures, rejected = [], []
-    stats = dict(cut=0, fallback={}, theorem1_checked=0, events={}, seconds=0.0, teams={}, solvers={})
+    stats = dict(cut=0, fallback={}, consistency_checked=0, events={}, seconds=0.0, teams={}, solvers={})
     t_start = time.time()
     if args.workers > 1:
         import multiprocessing as mp
@@ -483,7 +483,7 @@ def main(argv=None) -> int:
             if res["status"] != "rejected" and "seconds" in res:
                 stats["cut"] += res["cut"]
                 stats["seconds"] += res["seconds"]
-                stats["theorem1_checked"] += res["theorem1_checked"]
+                stats["consistency_checked"] += res["consistency_checked"]
                 for k, v in res["fallback"].items():
                     stats["fallback"][k] = stats["fallback"].get(k, 0) + v
                 for k, v in res["events"].items():
@@ -503,7 +503,7 @@ def main(argv=None) -> int:
     print(f"  pass {counts['pass']}, fail {counts['fail']}, rejected {counts['rejected']}")
     print(f"  teams {stats['teams']}, solvers {stats['solvers']}")
     print(f"  cut runs {stats['cut']}, fallback agent-steps {dict(sorted(stats['fallback'].items()))}, "
-          f"Theorem-1-checked steps {stats['theorem1_checked']}, events {stats['events']}")
+          f"Theorem-1-checked steps {stats['consistency_checked']}, events {stats['events']}")
     by_msg: dict = {}
     for f in failures:  # every violated invariant of every failing case, by kind
         for key in sorted({_kind(e) for e in f["errors"]}):

@@ -16,6 +16,7 @@ MODULES = [
     ("netalt.sweep", ["sweep", "plan", "expand_grid", "build_batch", "run_batch", "load_sweep"]),
     ("netalt.scenarios", ["load_scenario", "build", "Built", "validate_spec", "apply_overrides", "register", "get_builtin"]),
     ("netalt.rule", ["rule_rows", "input_rate", "RuleRows"]),
+    ("netalt.monitor", ["Theorem1Monitor", "monitor_step", "theorem1_scale", "rule_scale", "MONITOR_FIELDS"]),
     ("netalt.team", ["team_inputs", "capability", "connected_components", "TeamResult"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),
     ("netalt.qp", ["solve", "InputBounds", "QPResult"]),

@@ -90,7 +90,7 @@ def test_fuzz_theorem1_is_exercised():
         case["rule"] = dict(enabled=True, order="second", quadratic=True, rate="backward", accounting="out")
         case["bounds"] = dict(kind="none")
         case["couplings"] = [c for c in case["couplings"] if c["type"] == "repulsion"]
-        checked += _run(case)["theorem1_checked"]
+        checked += _run(case)["consistency_checked"]
     assert checked >= 5
 
 

@@ -83,7 +83,7 @@ def test_extreme_weight_ratio_finite():
     goals = -x0
     tr = simulate(_two(x0, goals, weights=[1.0, 1e12]), x0, steps=80)
     assert not tr.cut and np.isfinite(tr.x).all() and np.isfinite(tr.steps["sum_w_phi2"]).all()
-    assert tr.steps["theorem1_violation"].sum() == 0
+    assert tr.steps["consistency_violation"].sum() == 0
 
 
 @pytest.mark.parametrize("bad, match", [

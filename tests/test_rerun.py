@@ -66,7 +66,7 @@ def _check(path, arrays, edges):
     T = arrays["x"].shape[0] - 1
     n = arrays["x"].shape[1]
     for e in ["/world/agents", "/world/goals", "/world/goals/stars", "/world/graph", "/world/graph/mutual",
-              "/metrics/agent_0/phi2", "/metrics/team/sum_w_phi2", "/metrics/team/theorem1_violation",
+              "/metrics/agent_0/phi2", "/metrics/team/sum_w_phi2", "/metrics/team/consistency_violation",
               "/metrics/team/min_separation"] + [f"/world/trails/agent_{i}" for i in range(n)] + \
              [f"/metrics/agent_{i}/{s}" for i in range(n) for s in AGENT_METRICS]:
         assert e in data, e

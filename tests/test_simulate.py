@@ -45,8 +45,8 @@ def test_swap8_baseline_deadlocks_without_rule(swap8w):
 def test_theorem1_holds_on_undirected_runs(swap8w):
     _, res = swap8w
     m = res["rule"]["metrics"]
-    assert m["theorem1_checked_steps"] > 0.5 * m["steps"]
-    assert m["theorem1_violations"] == 0
+    assert m["consistency_checked_steps"] > 0.5 * m["steps"]
+    assert m["consistency_violations"] == 0
 
 
 def test_rule_holds_wherever_feasible(swap8w):
@@ -95,7 +95,7 @@ def test_phi2_recomputes_from_the_file_alone(swap8w):
 def test_metrics_json(swap8w):
     out, _ = swap8w
     m = json.loads((out / "metrics.json").read_text())
-    for k in ("arrival_time", "path_length", "detour", "min_separation", "infeasible_steps", "theorem1_violations"):
+    for k in ("arrival_time", "path_length", "detour", "min_separation", "infeasible_steps", "consistency_violations"):
         assert k in m
 
 
