@@ -115,7 +115,7 @@ class BrakingGoal(netalt.Certificate):
 # `fbar_dst`.  Ours pushes the velocity of `dst` away from `src` with
 # `a = gamma (y_dst - y_src) / ell^2 exp(-r^2 / (2 ell^2)) (1 - r^2/R^2)^3`: finite at `r = 0`
 # (soft), and twice differentiable at the cutoff `R` (so the Lie derivatives stay valid when
-# agents enter or leave each other's neighbourhood, NOTES.md point 4).  `edges` says who
+# agents enter or leave each other's neighbourhood, docs/theory.md erratum 4).  `edges` says who
 # interacts (edge `(src, dst)`: src affects dst); `radius_edges` gives both directions of every
 # pair closer than `R`, so the graph is undirected and we say so in `is_symmetric`.
 

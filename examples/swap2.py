@@ -27,7 +27,7 @@
 # They use Section II's **first-order rule** (`RuleOptions(order="first")`,
 # `L_g V_i u_i + sum_j r_ij a_ji(u_i) <= 0`), as the paper's two-agent figures do.  We compare
 # it with the **CCLF rule** (`order="second"`, the default of `RuleOptions`), and look at the
-# **perfectly collinear** swap (offset 0), which no rule can resolve (NOTES.md point 5).
+# **perfectly collinear** swap (offset 0), which no rule can resolve (docs/theory.md erratum 5).
 #
 # All scenarios share the network, so each rule variant runs as one batch over the scenarios:
 # per-scenario goals `(B, n, p)`, initial states `(B, n, d)` and weights `(B, n)`.
@@ -157,7 +157,7 @@ for b, name in enumerate(names):
 #   convergence too (`phi2_i = b_i <= 0` for an agent without neighbours asks for
 #   `V'' + 2 V' + V <= 0`, faster than the saturated go-to-goal input near the goal), so it is
 #   active mostly when the agents are *apart*.  Its rule ball is empty on some steps of the
-#   head-on approach (NOTES.md point 2): the filter then applies the input violating it least,
+#   head-on approach (docs/theory.md erratum 2): the filter then applies the input violating it least,
 #   counted as infeasible steps.
 # * Without a rule the weights play no part: `swap2-weighted` is then the symmetric `swap2`.
 
@@ -167,7 +167,7 @@ assert first[1]["detour"][0] > 2 * first[1]["detour"][1]          # blue yields 
 assert all(first[b]["all_arrived"] and cclf[b]["all_arrived"] for b in (0, 1, 2, 4))
 
 # %% [markdown]
-# ## The collinear swap cannot be resolved by the rule (NOTES.md point 5)
+# ## The collinear swap cannot be resolved by the rule (docs/theory.md erratum 5)
 #
 # With offset exactly 0 every vector in the problem (the goals' directions, the repulsion, the
 # rule's normal `p`, the nominal input) lies on the x-axis, so the filtered input does too:

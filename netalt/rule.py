@@ -43,11 +43,11 @@ class RuleOptions:
         out-neighbours: ``L_g V_i u_i + sum_{j in N_i^-} r_ij a_ji(u_i) <= 0`` (cost
         ``C_i = -P_i``, benefit ``B_j = -a_ji``).
     quadratic : bool
-        Keep ``u^T L_g^2 V u`` in ``b_i`` (default, NOTES.md point 1).  False drops it as the
+        Keep ``u^T L_g^2 V u`` in ``b_i`` (default, docs/theory.md erratum 1).  False drops it as the
         paper's simulation section does; the recorded ``phi2`` always keeps it, because it is
         part of the true ``V''``.
     rate : {"backward", "nominal"}
-        The estimate of ``u_i'`` (NOTES.md point 3): ``"backward"`` ``(u_i - u_i^prev)/dt``
+        The estimate of ``u_i'`` (docs/theory.md erratum 3): ``"backward"`` ``(u_i - u_i^prev)/dt``
         (default); ``"nominal"`` ``(u_nom_i - u_i)/dt``, the printed ``(u_0 - u_i)/dt`` with
         ``u_0`` the nominal input.
     accounting : {"out", "in_out"}

@@ -41,7 +41,7 @@ class LieTerms:
     Lf2V : (B, n)
     LgLfV : (B, n, m)          ``L_gi L_fi V_i``
     LfLgV : (B, n, m)          ``L_fi L_gi V_i``
-    Lg2V : (B, n, m, m)        ``L_gi^2 V_i`` (not zero: NOTES.md point 1)
+    Lg2V : (B, n, m, m)        ``L_gi^2 V_i`` (not zero: docs/theory.md erratum 1)
     cross_f : (E,)             ``L_{f_src} L_{f_dst} V_dst``
     cross_g : (E, m)           ``L_{g_src} L_{f_dst} V_dst``
     edges : EdgeIndex

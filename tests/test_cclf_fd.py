@@ -12,8 +12,8 @@ The smooth cutoff is only ``C^2`` in the state, so ``V(t)`` is ``C^3`` and at a 
 derivative, about ``1e-7`` of the compared magnitude for these gains.  Rounding of the second
 difference is ``~ 64/12 eps |V| / h^2 ~ 1e-9 |V|`` and RK4's global error ``O(dt^4) ~ 1e-12``
 (checked below) is smooth in ``t``.  ``rtol = 1e-5`` of the magnitude of the compared
-quantities leaves a margin of 100 or more; the omitted ``|u|^2`` of the linear variant (NOTES
-point 1) is far larger.  (A three-point stencil fails this tolerance for fast-turning
+quantities leaves a margin of 100 or more; the omitted ``|u|^2`` of the linear variant (docs/theory.md
+erratum 1) is far larger.  (A three-point stencil fails this tolerance for fast-turning
 unicycles: its ``h^2/12 |V''''|`` error was measured at ``2e-5`` relative.  The five-point
 error shrinks 16-fold per halving of ``h``; the worst case seen, lookahead 0.2, reached 0.36 of
 the tolerance, hence lookahead >= 0.3 below.  Hypothesis later found seed 1, n = 4, lookahead
@@ -21,7 +21,7 @@ the tolerance, hence lookahead >= 0.3 below.  Hypothesis later found seed 1, n =
 3.1e-5, 2.0e-6: truncation, not a wrong term), so the unicycle test samples at h = 2.5e-4.)
 
 The repulsion uses ``cutoff="smooth"``: the hard cutoff makes ``V'`` jump when agents cross
-``Delta`` (NOTES point 4), where no finite difference can agree with a Lie derivative.
+``Delta`` (docs/theory.md erratum 4), where no finite difference can agree with a Lie derivative.
 """
 from __future__ import annotations
 

@@ -184,7 +184,7 @@ def test_formation_matches_analytic(seed, n, B, dim, p, gain, kind):
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 12), B=st.integers(1, 3), dim=st.integers(1, 6))
 def test_Lg2V_is_identity_for_single_integrators(seed, n, B, dim):
-    """NOTES point 1: ``L_g^2 V_i = g^T Hess(V_i) g = I`` for ``V = 0.5|x* - x|^2``, ``g = I``
+    """docs/theory.md erratum 1: ``L_g^2 V_i = g^T Hess(V_i) g = I`` for ``V = 0.5|x* - x|^2``, ``g = I``
     (the paper's ``eq:Lgi2_eq_0`` claims 0)."""
     gen = torch.Generator().manual_seed(seed)
     goals = torch.randn(n, dim, generator=gen, dtype=DT)

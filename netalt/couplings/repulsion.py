@@ -24,7 +24,7 @@ class Repulsion(Coupling):
         Interaction radius ``Delta > 0``.
     cutoff : {"hard", "smooth"}
         ``"hard"`` is the field as printed: it jumps from ``gamma/Delta`` to 0 at ``Delta``
-        (NOTES.md point 4), so Lie derivatives hold only inside the disk.  ``"smooth"``
+        (docs/theory.md erratum 4), so Lie derivatives hold only inside the disk.  ``"smooth"``
         multiplies it by ``(1 - (r/Delta)^2)^3``, which is twice differentiable everywhere and
         vanishes with its first two derivatives at ``Delta``.
     eps : float

@@ -50,8 +50,8 @@ BUILTIN = {
     "swap2": _swap2([1.0, 1.0], 0.02, "swap2", "Fig. 1a: two agents swap places, equal importance (first-order rule)"),
     "swap2-weighted": _swap2([1.0, 10.0], 0.02, "swap2-weighted", "Fig. 1b: w_blue < w_red; blue yields (first-order rule)"),
     "swap2-offset": _swap2([1.0, 10.0], 0.2, "swap2-offset", "Fig. 1c: slightly offset swap, w_blue < w_red (first-order rule)"),
-    # Equal weights leave the 8-fold symmetry intact, which the rule cannot break (NOTES.md
-    # point 5): a 1 cm jitter of the starts (seed 1) breaks it; agents.jitter=0 shows the deadlock.
+    # Equal weights leave the 8-fold symmetry intact, which the rule cannot break (docs/theory.md
+    # erratum 5): a 1 cm jitter of the starts (seed 1) breaks it; agents.jitter=0 shows the deadlock.
     "swap8": _swap8([1.0] * 8, "swap8", "Fig. 2a: eight agents swap to antipodal goals, equal importance, starts jittered by 1 cm (CCLF rule)", jitter=0.01),
     "swap8-weighted": _swap8([1e6, 1e3] + [1.0] * 6, "swap8-weighted", "Fig. 2b / Fig. 3: w_blue = 1e6, w_orange = 1e3, others 1 (CCLF rule)"),
 }
