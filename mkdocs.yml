@@ -29,6 +29,7 @@ nav:
       - Recorders: recorders.md
       - QP solvers: solvers.md
       - Scenarios and the CLI: scenarios.md
+      - Figures and animations: figures.md
       - Watching a run in Rerun: rerun.md
       - Sweeps: sweeps.md
       - Bicycle platoons: platoon.md

@@ -1,9 +1,12 @@
-"""Command line: ``netalt run NAME_OR_FILE --out DIR``, ``netalt list``."""
+"""Command line: ``netalt list``, ``run``, ``sweep``, ``animate``, ``plot`` (docs/scenarios.md)."""
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+
+from .cli_view import add_view_commands
 
 __all__ = ["main"]
 
@@ -41,6 +44,10 @@ def _cmd_run(args) -> int:
         from .rerun_log import log_run
 
         log_run(traj, res["rule"]["spec"], path=args.rerun, spawn=args.rerun_spawn, web=args.rerun_web)
+    if args.animate and traj.T > 0:
+        from .plots import animate_run
+
+        print(f"netalt: animation in {animate_run(traj, os.path.join(args.out, 'animation.gif'))}", file=sys.stderr)
     m = res["rule"]["metrics"]
     summary = {k: m.get(k) for k in ("scenario", "steps", "all_arrived", "arrival_time", "detour", "min_separation",
                                       "infeasible_steps", "consistency_violations", "cut")}
@@ -95,6 +102,7 @@ def main(argv=None) -> int:
     p_run.add_argument("--rerun", metavar="FILE", help="write a Rerun recording (.rrd)")
     p_run.add_argument("--rerun-spawn", action="store_true", help="open the Rerun desktop viewer")
     p_run.add_argument("--rerun-web", action="store_true", help="serve the Rerun web viewer on localhost")
+    p_run.add_argument("--animate", action="store_true", help="also write OUT/animation.gif")
     p_run.set_defaults(fn=_cmd_run)
     p_sw = sub.add_parser("sweep", help="run a grid of scenarios as batches, write OUT/results.csv")
     p_sw.add_argument("file", help="sweep TOML file (see docs/sweeps.md)")
@@ -105,6 +113,7 @@ def main(argv=None) -> int:
     p_sw.add_argument("--resume", action="store_true", help="skip scenarios already in OUT/results.csv")
     p_sw.add_argument("--quiet", action="store_true", help="no progress bar")
     p_sw.set_defaults(fn=_cmd_sweep)
+    add_view_commands(sub)
     args = parser.parse_args(argv)
     return args.fn(args)
 

@@ -26,14 +26,9 @@ def write_outputs(traj: Trajectory, spec: dict, out_dir: str, *, figures: bool =
     with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
         json.dump(metrics, fh, indent=2)
     if figures and traj.T > 0:
-        from .plots import plot_phi2, plot_trajectories
+        from .plots import write_figures
 
-        p = traj.goals.shape[-1]
-        title = f"{spec.get('name', '')}{' ' + label if label else ''}"
-        plot_trajectories(traj.x[:, 0, :, :p], traj.goals[0], colors=spec.get("colors"), title=title,
-                          path=os.path.join(out_dir, "trajectories.png"))
-        plot_phi2(traj.t[:-1], traj.phi2[:, 0], traj.sum_w_phi2[:, 0], colors=spec.get("colors"),
-                  path=os.path.join(out_dir, "phi2.png"), title=title)
+        write_figures(traj, out_dir, title=f"{spec.get('name', '')}{' ' + label if label else ''}")
     return metrics
 
 
@@ -93,7 +88,5 @@ def run_scenario(spec: dict, out_dir: str | None = None, *, baseline: bool = Fal
         from .plots import plot_comparison
 
         r, bl = result["rule"]["trajectory"], result["baseline"]["trajectory"]
-        p = r.goals.shape[-1]
-        plot_comparison({"Hamilton's rule": r.x[:, 0, :, :p], "no rule (baseline)": bl.x[:, 0, :, :p]}, r.goals[0],
-                        colors=spec.get("colors"), path=os.path.join(out_dir, "comparison.png"))
+        plot_comparison({"Hamilton's rule": r, "no rule (baseline)": bl}, path=os.path.join(out_dir, "comparison.png"))
     return result

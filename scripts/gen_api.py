@@ -25,7 +25,9 @@ MODULES = [
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
     ("netalt.neighbors", ["radius_edges", "fixed_edges_from_digraph"]),
-    ("netalt.plots", ["plot_trajectories", "plot_phi2", "plot_comparison"]),
+    ("netalt.runview", ["as_view", "RunView", "agent_colors"]),
+    ("netalt.plots", ["plot_trajectories", "plot_graph", "plot_phi2", "plot_road", "plot_comparison", "write_figures",
+                      "animate_run", "plot_sweep", "read_results", "sweep_parameters"]),
 ]
 
 

@@ -9,8 +9,9 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from netalt.rerun_log import AGENT_METRICS, RerunLogger, agent_colors, log_run  # noqa: E402
+from netalt.rerun_log import AGENT_METRICS, RerunLogger, log_run  # noqa: E402
 from netalt.runner import run_scenario  # noqa: E402
+from netalt.runview import agent_colors, rgba8  # noqa: E402
 from netalt.scenarios import get_builtin  # noqa: E402
 from netalt.trajectory import load_trajectory  # noqa: E402
 
@@ -175,9 +176,23 @@ def test_rerun_logger_steps(run, tmp_path):
 
 
 def test_colors():
-    c = agent_colors(3, ["tab:blue", "#ff0000", (0.0, 1.0, 0.0)])
-    assert c.tolist() == [[31, 119, 180, 255], [255, 0, 0, 255], [0, 255, 0, 255]]
+    """One colour parser (matplotlib's) for figures and Rerun; a bad colour names its agent."""
+    c = rgba8(agent_colors(4, ["tab:blue", "#ff0000", (0.0, 1.0, 0.0), "C3"]))
+    assert c.tolist() == [[31, 119, 180, 255], [255, 0, 0, 255], [0, 255, 0, 255], [214, 39, 40, 255]]
     assert agent_colors(12).shape == (12, 4)
+    np.testing.assert_array_equal(agent_colors(11)[10], agent_colors(1)[0])  # the tab10 cycle
+    with pytest.raises(ValueError, match=r"colors\[1\] = 'not-a-colour'"):
+        agent_colors(2, ["tab:red", "not-a-colour"])
+
+
+def test_log_run_colours_from_spec(run, tmp_path):
+    path = tmp_path / "col.rrd"
+    spec = dict(run["spec"], colors=["k", "tab:orange"])
+    log_run(run["file"], spec, path=str(path), quiet=True)
+    (static, g), = [c for c in _read(str(path))["/world/goals"] if "Points2D:colors" in c[1]]
+    want = rgba8(agent_colors(8, ["k", "tab:orange"]))
+    got = [[(v >> s) & 255 for s in (24, 16, 8, 0)] for v in g["Points2D:colors"][0]]
+    assert got == want.tolist()
 
 
 def test_cli_rerun(tmp_path):
