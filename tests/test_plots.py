@@ -120,7 +120,11 @@ def test_phi2_axes_readable_and_infeasible_steps_shaded(s8):
         assert spans[0].get_width() == pytest.approx(v.t[15] - v.t[10])
     labels = [t.get_text() for t in bottom.get_legend().get_texts()]
     assert any("45 of 120 steps" in s for s in labels)
-    assert not [ln for ln in bottom.lines if ln.get_gid() == "team_bound"]
+    _close(fig)
+    for k in ("team_bound", "bound_holds", "residual_alarm"):
+        v.fields.pop(k, None)
+    fig = plot_phi2(v)  # an older file without the monitor's fields
+    assert not [ln for ln in fig.axes[1].lines if ln.get_gid() in ("team_bound", "bound_holds")]
     _close(fig)
 
 
@@ -130,6 +134,14 @@ def test_phi2_team_bound_hook(s8):
     fig = plot_phi2(v)
     (line,) = [ln for ln in fig.axes[1].lines if ln.get_gid() == "team_bound"]
     np.testing.assert_array_equal(line.get_ydata(), v.fields["team_bound"])
+    _close(fig)
+    holds = np.ones(v.T, dtype=bool)
+    holds[[3, 50, 51]] = False
+    v.fields["bound_holds"] = holds
+    fig = plot_phi2(v)
+    (marks,) = [ln for ln in fig.axes[1].lines if ln.get_gid() == "bound_holds"]
+    np.testing.assert_array_equal(marks.get_xdata(), v.t[[3, 50, 51]])
+    assert "(3 steps)" in marks.get_label()
     _close(fig)
 
 

@@ -99,7 +99,7 @@ def plot_phi2(run, phi2=None, sum_w_phi2=None, *, colors=None, path=None, title:
     extra = [sw]
     if bound is not None:
         bound = np.asarray(bound, dtype=np.float64)[:T]
-        a1.plot(t[:T], bound, color="tab:blue", lw=1.0, ls="-.", label="team bound", gid="team_bound")
+        a1.plot(t[:T], bound, color="tab:blue", lw=1.0, ls="-.", label=r"team bound $\max(0, \sum_i w_i m_i)$", gid="team_bound")
         extra.append(bound)
     for name, bad_when, text, marker in (("bound_holds", False, "above the team bound", "x"),
                                          ("residual_alarm", True, "rule residual alarm", "D")):
