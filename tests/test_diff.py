@@ -159,9 +159,9 @@ def test_rollout_gradient_matches_finite_differences(bounds, integrator, steps, 
     torch.testing.assert_close(grad, fd, rtol=1e-7, atol=1e-9)
     # The check has teeth: without the QP's implicit derivative (u treated as a constant of
     # the data) the gradient is wrong by far more than the tolerance.
-    import netalt.qp
+    import netalt.qp._exact
 
-    monkeypatch.setattr(netalt.qp, "attach_gradients", lambda P, u, feasible, infeas: u.detach())
+    monkeypatch.setattr(netalt.qp._exact, "attach_gradients", lambda P, u, feasible, infeas: u.detach())
     th = theta0.clone().requires_grad_(True)
     (cut,) = torch.autograd.grad(cost(th)[0], th)
     assert float(((cut - fd).abs() / fd.abs()).max()) > 1e-2
@@ -211,9 +211,9 @@ def test_importance_keeps_graph_and_values_match_simulate():
 
 def test_qpth_path_warns_and_carries_no_gradient():
     p = _t(1.0, -0.5)[None].requires_grad_(True)
-    H = torch.tensor([[[1.0, 0.3], [0.3, 2.0]]], dtype=DT)  # not h I: qpth path
+    H = torch.tensor([[[1.0, 0.3], [0.3, 2.0]]], dtype=DT)  # not h I ('auto' is exact and differentiable)
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
-        res = solve(H, p, _t(-0.2), _t(1.0, 0.8)[None], solver="auto")
+        res = solve(H, p, _t(-0.2), _t(1.0, 0.8)[None], solver="qpth")
     assert any("not differentiable" in str(r.message) for r in rec)
     assert not res.u.requires_grad

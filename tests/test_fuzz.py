@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, Unicycle,
                     simulate)
 from netalt.metrics import compute_metrics
-from netalt.qp.types import FALLBACK_EXACT, FALLBACK_NONE, FALLBACK_SAFE, SOLVER_QPTH
+from netalt.qp.types import FALLBACK_EXACT, FALLBACK_NONE, SOLVER_QPTH
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("netalt_fuzz", _ROOT / "scripts" / "fuzz.py")
@@ -147,8 +147,8 @@ def _team(agent, n=4):
 def test_qpth_fault_injection_in_simulation(monkeypatch, kind, team):
     """qpth returns NaN / inf / 1e30 / random points / fails: the run completes, every recorded
     array is finite, the fallback codes say what happened (2 = qpth_failed_exact where the exact
-    solver applies, i.e. single integrators; 3 = qpth_failed_safe for unicycles, whose H is not
-    h I) and compute_metrics counts them."""
+    solver applies, which is every agent since the exact solver takes any H: single integrators
+    and unicycles alike) and compute_metrics counts them."""
     from netalt.qp import _qpth
 
     agent = SingleIntegrator() if team == "single_integrator" else Unicycle(0.1)
@@ -163,7 +163,7 @@ def test_qpth_fault_injection_in_simulation(monkeypatch, kind, team):
     for k in ("u", "phi2", "rule_lhs", "sum_w_phi2"):
         assert np.isfinite(tr.steps[k]).all(), k
     assert (tr.steps["solver"] == SOLVER_QPTH).all()
-    expected = FALLBACK_EXACT if team == "single_integrator" else FALLBACK_SAFE
+    expected = FALLBACK_EXACT
     fb = tr.steps["fallback"]
     # every agent's qpth answer is garbage, so nobody keeps it; agents with an empty rule set
     # get 1 (infeasible) from the exact solver / violation minimiser instead
@@ -172,7 +172,7 @@ def test_qpth_fault_injection_in_simulation(monkeypatch, kind, team):
     assert np.isin(fb, [1, expected]).all()
     assert (np.linalg.norm(tr.steps["u"], axis=-1) <= 1.0 + 1e-6).all()
     m = compute_metrics(tr)
-    name = "qpth_failed_exact" if expected == FALLBACK_EXACT else "qpth_failed_safe"
+    name = "qpth_failed_exact"
     assert m["fallback"][name] == int((fb[:, 0] == expected).sum()) > 0
     assert m["fallback"]["none"] == 0
     assert sum(m["fallback"].values()) == steps * net.n
@@ -199,7 +199,7 @@ def test_qpth_fault_injection_recorded_in_run_files(monkeypatch, tmp_path):
     back = Trajectory.load(tmp_path / "t.npz")
     np.testing.assert_array_equal(back.steps["fallback"], tr.steps["fallback"])
     assert compute_metrics(back)["fallback"] == compute_metrics(tr)["fallback"]
-    assert compute_metrics(back)["fallback"]["qpth_failed_safe"] > 0
+    assert compute_metrics(back)["fallback"]["qpth_failed_exact"] > 0
 
 
 # ----------------------------------------------------------------------------- degenerate runs

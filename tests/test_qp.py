@@ -282,7 +282,7 @@ def test_extra_rows_against_reference():
     A = torch.tensor(rng.normal(size=(N, k, m)))
     bb = torch.tensor(rng.uniform(0.2, 1.0, size=(N, k)))
     r = Q.solve(H, p, s, u0, bounds=b, A=A, b=bb)
-    assert (r.solver == Q.SOLVER_QPTH).all()
+    assert (r.solver == Q.SOLVER_EXACT).all()  # auto = exact, which takes extra rows
     assert (torch.einsum("nkm,nm->nk", A, r.u) - bb).max() <= 1e-9
     for i in r.feasible.nonzero().squeeze(-1).tolist():
         ref = slsqp_reference(H, p, s, u0, b, i, A.numpy(), bb.numpy())
@@ -313,21 +313,48 @@ def test_fault_injection_detected_and_replaced(monkeypatch, garbage):
     assert r.counts()["fallback:qpth_failed_exact"] == int(ex.feasible.sum())
 
 
-def test_fault_injection_without_exact_gives_safe_input(monkeypatch):
+def test_fault_injection_general_H_gets_the_exact_answer(monkeypatch):
+    """qpth returns NaN for agents whose H is not h I: the exact (interior point) answer
+    replaces it (fallback 2), equal to solver='exact'."""
     from netalt.qp import _qpth
 
     rng = np.random.default_rng(5)
     N, m = 10, 2
-    H = torch.tensor(np.diag([1.0, 2.0]))[None].expand(N, m, m)  # not h I -> no exact solver
+    H = torch.tensor(np.diag([1.0, 2.0]))[None].expand(N, m, m)  # not h I
     p = torch.tensor(rng.normal(size=(N, m)))
     s = -torch.ones(N, dtype=DT)
     u0 = torch.tensor(rng.normal(size=(N, m)) * 3)
     b = InputBounds("box", lower=-1.0, upper=1.0)
+    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
     monkeypatch.setattr(_qpth, "qp_call", lambda Qm, q, G, h, stats: torch.full_like(q, float("nan")))
+    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth")
+    assert ((r.fallback == Q.FALLBACK_EXACT) | (r.fallback == Q.FALLBACK_INFEASIBLE)).all()
+    assert (r.fallback == Q.FALLBACK_EXACT).sum() == ex.feasible.sum() > 0
+    assert torch.equal(r.u, ex.u)
+
+
+def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch):
+    """If the interior point certifies nothing, the answer is Proj_U(u_t), fallback 3, and it
+    is labelled infeasible (never 'feasible' without a certificate)."""
+    from netalt.qp import _general
+
+    rng = np.random.default_rng(5)
+    N, m = 10, 2
+    H = torch.tensor(np.diag([1.0, 2.0]))[None].expand(N, m, m)
+    p = torch.tensor(rng.normal(size=(N, m)))
+    s = -torch.ones(N, dtype=DT)
+    u0 = torch.tensor(rng.normal(size=(N, m)) * 3)
+    b = InputBounds("box", lower=-1.0, upper=1.0)
+    real = _general._certified_solve
+
+    def broken(K, tol):
+        e, z, ok, it = real(K, tol)
+        return e * 0 + 0.123, z, torch.zeros_like(ok), it
+
+    monkeypatch.setattr(_general, "_certified_solve", broken)
     r = Q.solve(H, p, s, u0, bounds=b)
-    assert (r.fallback == Q.FALLBACK_SAFE).all()
-    assert torch.allclose(r.u, u0.clamp(-1, 1))  # projection of u_nom on U
-    assert torch.isfinite(r.u).all()
+    assert (r.fallback == Q.FALLBACK_SAFE).all() and not r.feasible.any()
+    assert torch.equal(r.u, u0.clamp(-1, 1))
 
 
 # ---------------------------------------------------------------- validation
@@ -364,8 +391,9 @@ def test_validation_errors_name_the_field():
     Hn = H.clone(); Hn[0, 0, 1] = 1.0
     with pytest.raises(ValueError, match=r"H\[0\] is not symmetric"):
         Q.solve(Hn, p, s, u0)
-    with pytest.raises(ValueError, match=r"solver='exact' needs H = h I"):
-        Q.solve(torch.diag(torch.tensor([1.0, 2.0], dtype=DT)).expand(5, 2, 2), p, s, u0, solver="exact")
+    # the exact solver takes any H (no "needs H = h I" error any more)
+    assert Q.solve(torch.diag(torch.tensor([1.0, 2.0], dtype=DT)).expand(5, 2, 2), p, s, u0,
+                   solver="exact").feasible.all()
     with pytest.raises(ValueError, match=r"tol"):
         Q.solve(H, p, s, u0, tol=-1.0)
 

@@ -157,7 +157,8 @@ def test_baseline_applies_nominal_within_bounds():
 
 
 def test_rule_holds_at_applied_input_for_unicycles():
-    """Unicycles: H = sym(L_g^2 V) is not a multiple of I, so 'auto' goes through qpth."""
+    """Unicycles: H = sym(L_g^2 V) is not a multiple of I; 'auto' is the exact solver (interior
+    point), which takes it."""
     g = torch.Generator().manual_seed(1)
     n = 4
     x = torch.cat([torch.rand(1, n, 2, generator=g, dtype=torch.float64) * 0.6,
@@ -168,7 +169,7 @@ def test_rule_holds_at_applied_input_for_unicycles():
     lhs = out.rows.value(out.u)
     feas = out.qp.feasible.reshape(1, n)
     assert torch.all(~feas | (lhs <= 1e-7))
-    assert bool((out.qp.solver == 1).all())
+    assert bool((out.qp.solver == 0).all())
 
 
 def test_rule_options_validation_suggests():

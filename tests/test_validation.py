@@ -311,12 +311,14 @@ def test_objective_name_rejected():
         _filt(objective="trak")
 
 
-def test_exact_solver_on_non_scalar_H_names_agent():
-    """Unicycles have H != h I: solver='exact' stops at the first step, naming the agent and H."""
+def test_exact_solver_takes_non_scalar_H():
+    """Unicycles have H != h I: solver='exact' (interior point) solves them; no error."""
+    from netalt.simulate import simulate
+
     x0 = torch.tensor([[0.0, 0.0, 0.3], [1.0, 0.0, 2.0]], dtype=DT)
     net = Network(Unicycle(0.1), n=2, certificate=QuadraticGoal(torch.tensor([[1.0, 1.0], [-1.0, 0.5]], dtype=DT)))
-    _first_step_error(HamiltonFilter(net, weights=[1, 1], dt=0.01, solver="exact"),
-                      r"solver='exact' needs H = h I .* H\[\d\] = .* use solver='qpth' or 'auto'", x0)
+    tr = simulate(HamiltonFilter(net, weights=[1, 1], dt=0.01, solver="exact"), x0, steps=3)
+    assert tr.T == 3 and (tr.steps["solver"] == 0).all() and (tr.steps["fallback"] == 0).all()
 
 
 @pytest.mark.parametrize("kw, match", [

@@ -322,3 +322,59 @@ def violation_minimiser_qpth(P: Problem, tol: float, max_iter: int, stats: QpthS
     bad = ~torch.isfinite(x).all(-1) | ~conv | (P.bounds_residual(x) > 1e-7)
     f = torch.where(bad, torch.full_like(f, float("nan")), f)
     return x, f
+
+
+def _attempt(P: Problem, tol: float, max_iter: int, stats: QpthStats):
+    """Cutting planes + SQP polish on all agents of ``P``: (x, certified, iterations)."""
+    from ._certify import certificate
+    from ._general import CERT_TOL
+
+    n, m = P.N, P.m
+    eye = torch.eye(m, dtype=torch.float64, device=P.u_nom.device)
+    Qm = (2 * eye).expand(n, m, m).contiguous()
+    Glin, hlin = linear_rows(P)
+    x, conv, it = cutting_plane(Qm, -2 * P.u_nom, Glin, hlin, [(P.Hc, P.p, P.s)], P.project_U(P.u_nom),
+                                tol, max_iter, stats, ball_r=P.r if P.kind == "norm" else None)
+    if P.kind == "box":  # qpth is accurate to ~1e-12: snap into the box
+        x = torch.where(torch.isfinite(x), torch.minimum(torch.maximum(x, P.lo), P.hi), x)
+    x = sqp_polish(P, x, conv & torch.isfinite(x).all(-1), tol, 3, stats)
+    fin = torch.isfinite(x).all(-1)
+    xs = torch.where(fin[:, None], x, P.project_U(P.u_nom))
+    ok = certificate(P, xs, CERT_TOL)[0] & fin & conv
+    return xs, ok, it
+
+
+def run(P: Problem, acc, tol: float, max_iter: int) -> None:
+    """The qpth path for all agents of ``P`` into the accumulator ``acc``: qpth answers that
+    pass the KKT certificate are kept; the others get the exact answer (fallback 2, or 1
+    where the exact solver finds the rule infeasible)."""
+    from .solvers import exact_answers
+    from .types import Fallback
+
+    if P.N == 0:
+        return
+    stats = QpthStats()
+    x, ok, it = _attempt(P, tol, max_iter, stats)
+    # qpth's batched interior point stops on batch-wide criteria, so an agent's answer
+    # depends on the others in the batch: retry the failed agents once, on their own batch.
+    if bool((~ok).any()) and bool(ok.any()):
+        ridx = (~ok).nonzero().squeeze(-1)
+        xr, okr, itr = _attempt(P.subset(ridx), tol, max_iter, stats)
+        x, ok = x.clone(), ok.clone()
+        x[ridx], ok[ridx] = xr, okr
+        it += itr
+    acc.cut_iters = it
+    u = x.clone()
+    feasible = ok.clone()
+    fallback = torch.zeros(P.N, dtype=torch.int8, device=x.device)
+    if bool((~ok).any()):
+        fidx = (~ok).nonzero().squeeze(-1)
+        ue, fe, fbe, its = exact_answers(P.subset(fidx), tol)
+        acc.iterations = its
+        u[fidx] = ue
+        feasible[fidx] = fe
+        fallback[fidx] = torch.where(fbe == int(Fallback.NONE), int(Fallback.EXACT), fbe).to(torch.int8)
+    acc.u, acc.feasible, acc.fallback = u, feasible, fallback
+    acc.qpth_calls = stats.calls
+    acc.info["qpth_errors"] = list(stats.errors)
+    acc.info["qpth_check_failed"] = int((~ok).sum())

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Any, Optional
 
 import torch
 
 __all__ = [
+    "Solver",
+    "Fallback",
     "InputBounds",
     "QPResult",
     "SOLVER_EXACT",
@@ -20,16 +23,30 @@ __all__ = [
     "FALLBACK_NAMES",
 ]
 
-#: ``QPResult.solver`` codes.
-SOLVER_EXACT = 0
-SOLVER_QPTH = 1
+class Solver(IntEnum):
+    """``QPResult.solver`` codes: the solver that produced an agent's answer."""
+
+    EXACT = 0  #: the exact solver (closed forms, interior point + polish, certified)
+    QPTH = 1  #: the qpth SQP layer (certified)
+
+
+class Fallback(IntEnum):
+    """``QPResult.fallback`` codes: what an agent's answer is."""
+
+    NONE = 0  #: the certified optimum
+    INFEASIBLE = 1  #: rule ∩ U ∩ rows empty: the certified violation minimiser closest to u_t
+    EXACT = 2  #: the qpth answer failed its certificate and was replaced by the exact answer
+    SAFE = 3  #: nothing could be certified: Proj_U(u_t), labelled infeasible
+
+
+SOLVER_EXACT = int(Solver.EXACT)
+SOLVER_QPTH = int(Solver.QPTH)
 SOLVER_NAMES = {SOLVER_EXACT: "exact", SOLVER_QPTH: "qpth"}
 
-#: ``QPResult.fallback`` codes.
-FALLBACK_NONE = 0  #: the solver's own answer was returned
-FALLBACK_INFEASIBLE = 1  #: rule ∩ U ∩ rows empty: the violation-minimising input in U was returned
-FALLBACK_EXACT = 2  #: the qpth answer failed its check and was replaced by the exact answer
-FALLBACK_SAFE = 3  #: the qpth answer failed its check and no exact solver applies: safe input
+FALLBACK_NONE = int(Fallback.NONE)
+FALLBACK_INFEASIBLE = int(Fallback.INFEASIBLE)
+FALLBACK_EXACT = int(Fallback.EXACT)
+FALLBACK_SAFE = int(Fallback.SAFE)
 FALLBACK_NAMES = {
     FALLBACK_NONE: "none",
     FALLBACK_INFEASIBLE: "infeasible",
@@ -96,9 +113,10 @@ class QPResult:
     rule_value : torch.Tensor, shape (N,)
         ``u^T H u + p.u + s`` at ``u`` with the ORIGINAL ``H``.
     solver : torch.Tensor of int8, shape (N,)
-        Primary solver used (``SOLVER_EXACT`` = 0, ``SOLVER_QPTH`` = 1).
+        :class:`Solver` code of the primary solver (0 exact, 1 qpth).
     fallback : torch.Tensor of int8, shape (N,)
-        ``FALLBACK_*`` code (0 none, 1 infeasible, 2 qpth failed → exact, 3 qpth failed → safe).
+        :class:`Fallback` code (0 certified optimum, 1 infeasible: violation minimiser,
+        2 qpth failed → exact answer, 3 nothing certified → safe input ``Proj_U(u_t)``).
     convexified : torch.Tensor of bool, shape (N,)
         ``H`` had a negative eigenvalue and was replaced by its PSD part.
     primal_residual : torch.Tensor, shape (N,)
@@ -108,7 +126,10 @@ class QPResult:
     cutting_plane_iterations : int
         Number of batched qpth calls in the cutting-plane loop (0 if qpth was not used).
     qpth_calls : int
-        Total number of batched qpth calls (incl. fallback solves).
+        Total number of batched qpth calls of this solve (one solve per filter step, so this
+        is the qpth calls per step).
+    iterations : int
+        Most interior-point iterations any agent of the exact solver needed (0: closed forms).
     """
 
     u: torch.Tensor
@@ -121,6 +142,7 @@ class QPResult:
     max_primal_residual: float = 0.0
     cutting_plane_iterations: int = 0
     qpth_calls: int = 0
+    iterations: int = 0
     info: dict = field(default_factory=dict, compare=False, repr=False)
 
     def counts(self) -> dict:

@@ -1,0 +1,131 @@
+"""The exact solver for any agent: interior point, polish, certificate, lexicographic fallback
+(internal).
+
+Per agent (scaled, see ``_scale``):
+
+1. main problem ``min |e|^2`` over rule ∩ U ∩ rows: interior point, then Newton on the KKT
+   equations of the active set it found, then the KKT certificate;
+2. where that is not certified: the violation problem ``f* = min rule`` over U ∩ rows (within
+   the trust ball when U is unbounded), then ``min |e|^2`` over ``{rule <= max(f*, 0) + slack}``
+   ∩ U ∩ rows: the violation minimiser closest to ``u_t`` (the answer itself if ``f* <= 0``);
+3. where still nothing is certified: the safe input, ``Proj_U(u_t)``, labelled infeasible.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._common import Problem
+from ._ipm import Conic, certify, ipm, polish, values
+from ._scale import Scaled
+from .types import Fallback
+
+__all__ = ["solve_general", "CERT_TOL"]
+
+#: relative KKT tolerance of the certificate (stationarity, complementarity, primal)
+CERT_TOL = 1e-10
+_SLACK = 1e-12  # relative loosening of the violation level in stage 2
+
+
+def _certified_solve(K: Conic, tol: float):
+    """Interior point + polish + certificate; the certified one of the two answers."""
+    N, m = K.phi.shape
+    e, z, w, done, iters = ipm(K, torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device))
+    active = z > w
+    ep, zp, okp = polish(K, e, z, active)
+    cp = certify(K, ep, zp, tol=tol)[0] & okp
+    ci = certify(K, e, z, tol=tol)[0]
+    e_out = torch.where(cp[:, None], ep, e)
+    z_out = torch.where(cp[:, None], zp, z)
+    return e_out, z_out, cp | ci, iters
+
+
+def _drop_rule(K: Conic) -> Conic:
+    """``K`` with its rule (quadratic row 0) replaced by the always-true row ``-1 <= 0``."""
+    d = K.d.clone()
+    d[:, 0] = -1.0
+    return Conic(K.F, K.phi, torch.where(torch.arange(K.Q.shape[1], device=d.device)[None, :, None, None] == 0,
+                                         torch.zeros_like(K.Q), K.Q),
+                 torch.where(torch.arange(K.a.shape[1], device=d.device)[None, :, None] == 0,
+                             torch.zeros_like(K.a), K.a), d, K.G, K.h)
+
+
+def _violation_problem(K: Conic) -> Conic:
+    """min rule over the other constraints of ``K`` (the rule becomes the objective)."""
+    return Conic(F=K.Q[:, 0], phi=K.a[:, 0], Q=K.Q[:, 1:], a=K.a[:, 1:], d=K.d[:, 1:], G=K.G, h=K.h)
+
+
+def _shift_rule(K: Conic, level: torch.Tensor) -> Conic:
+    d = K.d.clone()
+    d[:, 0] = d[:, 0] - level
+    return Conic(K.F, K.phi, K.Q, K.a, d, K.G, K.h)
+
+
+def _snap(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    """Undo rounding outside U (box clamp, ball shrink): U must hold exactly."""
+    if P.kind == "box":
+        return torch.minimum(torch.maximum(u, P.lo), P.hi)
+    if P.kind == "norm":
+        n = torch.linalg.vector_norm(u, dim=-1)
+        return u * torch.clamp(P.r / torch.clamp(n, min=1e-300), max=1.0).unsqueeze(-1)
+    return u
+
+
+def solve_general(P: Problem, tol: float):
+    """Solve every agent of ``P`` (any H, U, rows).
+
+    Returns
+    -------
+    u : (N, m); feasible : (N,) bool; fallback : (N,) int8 (``Fallback`` codes);
+    iters : int, the most interior-point iterations an agent needed
+    """
+    N, m = P.N, P.m
+    dev = P.u_nom.device
+    S = Scaled(P)
+    K = S.conic
+    rq = K.Q[:, 0].abs().flatten(1).amax(-1) + K.a[:, 0].abs().amax(-1)
+    const = rq == 0  # the rule is the constant d: true everywhere or nowhere
+    const_bad = const & (K.d[:, 0] > 0) & (P.s > tol)
+    if bool(const.any()):
+        Kd = _drop_rule(K)
+        K = Conic(K.F, K.phi, torch.where(const[:, None, None, None], Kd.Q, K.Q),
+                  torch.where(const[:, None, None], Kd.a, K.a), torch.where(const[:, None], Kd.d, K.d), K.G, K.h)
+    e, z, ok, it = _certified_solve(K, CERT_TOL)
+    n_it = int(it.max()) if it.numel() else 0
+    feasible = ok & ~const_bad
+    fallback = torch.where(const_bad, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
+    u = S.to_u(e)
+    todo = ~ok
+    if bool(todo.any()):
+        idx = todo.nonzero().squeeze(-1)
+        Pi = P.subset(idx)
+        Si = Scaled(Pi, trust=(P.kind == "none"))
+        Ki = Si.conic
+        V = _violation_problem(Ki)
+        ev, zv, okv, itv = _certified_solve(V, CERT_TOL)
+        n_it = max(n_it, int(itv.max()))
+        Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
+        fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
+        fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)
+                  + dr.abs())
+        # infeasible: the least violation exceeds tol in the rule's units (the caller's
+        # absolute tolerance) and the rounding level of its terms
+        f_abs = Pi.rule(Si.to_u(ev), convex=True)
+        infeas = okv & (fstar > CERT_TOL * fterms) & ~(f_abs <= tol)
+        level = torch.where(infeas, fstar, torch.zeros_like(fstar)) + _SLACK * fterms
+        e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
+        n_it = max(n_it, int(it2.max()))
+        ok2 = ok2 & okv
+        # a unique violation minimiser leaves stage 2 a tiny ball (ill-conditioned): there
+        # the certified violation minimiser of stage 1 is the answer
+        use1 = okv & infeas & ~ok2
+        u2 = torch.where(use1[:, None], Si.to_u(ev), Si.to_u(e2))
+        ok2 = ok2 | use1
+        safe = Pi.project_U(Pi.u_nom)
+        ui = torch.where(ok2[:, None], u2, safe)
+        u[idx] = ui
+        feasible[idx] = ok2 & ~infeas & ~const_bad[idx]
+        fb = torch.where(ok2, torch.where(infeas | const_bad[idx], int(Fallback.INFEASIBLE), int(Fallback.NONE)),
+                         int(Fallback.SAFE)).to(torch.int8)
+        fallback[idx] = fb
+    u = _snap(P, u)
+    return u, feasible, fallback, n_it

@@ -1,0 +1,217 @@
+"""Batched primal-dual interior point for small convex QCQPs, with an active-set Newton polish
+and a KKT certificate (internal).
+
+Every agent's problem, in its own scaled coordinates ``e`` (see ``_general``)::
+
+    minimize   e^T F e + phi.e
+    subject to e^T Q_j e + a_j.e + d_j <= 0     j < Cq   (the rule, the norm ball, a trust ball)
+               G e <= h                                 (box rows, extra rows)
+
+``F`` is PSD and the problem bounded (a ball row or ``F`` PD). One Newton system of size ``m``
+per iteration for all agents at once (batched Cholesky); agents stop individually, so an agent's
+iterates never depend on the others in its batch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Conic", "ipm", "polish", "certify", "values", "jacobian", "MAX_ITERS"]
+
+MAX_ITERS = 80
+_STEP = 0.99  # fraction to the boundary
+_EPS = 1e-13  # relative residuals at which the interior point stops
+_DIVERGED = 1e14
+
+
+@dataclass
+class Conic:
+    """Scaled problem data, all batch first: F (N,m,m), phi (N,m), Q (N,Cq,m,m), a (N,Cq,m),
+    d (N,Cq), G (N,L,m), h (N,L)."""
+
+    F: torch.Tensor
+    phi: torch.Tensor
+    Q: torch.Tensor
+    a: torch.Tensor
+    d: torch.Tensor
+    G: torch.Tensor
+    h: torch.Tensor
+
+    @property
+    def C(self) -> int:
+        return self.Q.shape[1] + self.G.shape[1]
+
+    def subset(self, idx: torch.Tensor) -> "Conic":
+        return Conic(*(t[idx] for t in (self.F, self.phi, self.Q, self.a, self.d, self.G, self.h)))
+
+
+def values(K: Conic, e: torch.Tensor) -> torch.Tensor:
+    """Constraint values ``(N, C)`` at ``e: (N, m)`` (quadratic rows first)."""
+    cq = torch.einsum("ncij,ni,nj->nc", K.Q, e, e) + torch.einsum("nci,ni->nc", K.a, e) + K.d
+    cl = torch.einsum("nli,ni->nl", K.G, e) - K.h
+    return torch.cat([cq, cl], 1)
+
+
+def jacobian(K: Conic, e: torch.Tensor) -> torch.Tensor:
+    """Constraint gradients ``(N, C, m)``."""
+    return torch.cat([2 * torch.einsum("ncij,nj->nci", K.Q, e) + K.a, K.G], 1)
+
+
+def _lagrangian_hessian(K: Conic, z: torch.Tensor) -> torch.Tensor:
+    Cq = K.Q.shape[1]
+    return 2 * K.F + 2 * torch.einsum("nc,ncij->nij", z[:, :Cq], K.Q)
+
+
+def _objective_grad(K: Conic, e: torch.Tensor) -> torch.Tensor:
+    return 2 * torch.einsum("nij,nj->ni", K.F, e) + K.phi
+
+
+def _grad_terms(K: Conic, e: torch.Tensor) -> torch.Tensor:
+    """Size of the terms of the objective's gradient (its value can vanish at an interior
+    minimiser: relative tests need the size of what cancelled)."""
+    return (2 * torch.einsum("nij,nj->ni", K.F.abs(), e.abs()) + K.phi.abs()).amax(-1)
+
+
+def _max_step(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
+    """Largest ``a`` in (0, 1] with ``x + a dx >= 0`` (per agent)."""
+    ratio = torch.where(dx < 0, -x / torch.where(dx < 0, dx, -torch.ones_like(dx)), torch.full_like(x, 2.0))
+    return ratio.amin(-1).clamp(max=1.0)
+
+
+def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
+    """Mehrotra predictor-corrector from ``e0`` (infeasible start through slacks ``w``).
+
+    Returns
+    -------
+    e : (N, m); z : (N, C) multipliers; w : (N, C) slacks; done : (N,) bool (residuals met);
+    iters : (N,) int (iterations each agent ran)
+    """
+    N, m = e0.shape
+    dt, dev = e0.dtype, e0.device
+    e = e0.clone()
+    c = values(K, e)
+    w = torch.clamp(-c, min=1.0)
+    z = torch.ones_like(w)
+    done = torch.zeros(N, dtype=torch.bool, device=dev)
+    iters = torch.zeros(N, dtype=torch.long, device=dev)
+    stopped = torch.zeros(N, dtype=torch.bool, device=dev)
+    C = w.shape[1]
+    for _ in range(max_iters):
+        act = (~done & ~stopped).nonzero().squeeze(-1)
+        if act.numel() == 0:
+            break
+        Ka = K.subset(act)
+        ea, wa, za = e[act], w[act], z[act]
+        ca, Ja = values(Ka, ea), jacobian(Ka, ea)
+        gobj = _objective_grad(Ka, ea)
+        rd = gobj + torch.einsum("ncm,nc->nm", Ja, za)
+        rp = ca + wa
+        mu = (wa * za).sum(-1) / C
+        # relative stopping test, per agent: the scales are those of the terms summed
+        sd = _grad_terms(Ka, ea) + (za.unsqueeze(-1) * Ja).abs().amax((-1, -2)) + 1e-300
+        sp = 1 + wa.abs().amax(-1)
+        fscale = (torch.einsum("nij,ni,nj->n", Ka.F, ea, ea).abs() + (Ka.phi * ea).sum(-1).abs()
+                  + (za * (ca.abs() + wa)).sum(-1) + 1.0)
+        conv = ((rd.abs().amax(-1) <= _EPS * (sd + 1)) & (rp.abs().amax(-1) <= _EPS * sp)
+                & (mu * C <= _EPS * fscale))
+        done[act] = conv
+        # multipliers beyond 1e14 (rows are normalised): an infeasible problem, stop it
+        diverged = za.amax(-1) > _DIVERGED
+        stopped[act] = diverged & ~conv
+        keep = ~conv & ~diverged
+        if not bool(keep.any()):
+            break
+        sel = keep.nonzero().squeeze(-1)
+        act = act[sel]
+        Ka = Ka.subset(sel)
+        ea, wa, za, Ja, rd, rp, mu = ea[sel], wa[sel], za[sel], Ja[sel], rd[sel], rp[sel], mu[sel]
+        D = za / wa
+        M = _lagrangian_hessian(Ka, za) + torch.einsum("ncm,nc,nck->nmk", Ja, D, Ja)
+        L, info = torch.linalg.cholesky_ex(M)
+        bad = info != 0
+        if bool(bad.any()):  # rounding made M indefinite: regularise those agents only
+            eye = torch.eye(m, dtype=dt, device=dev)
+            reg = 1e-14 * M.diagonal(dim1=-2, dim2=-1).abs().amax(-1) + 1e-300
+            L2, _ = torch.linalg.cholesky_ex(M + reg[:, None, None] * eye)
+            L = torch.where(bad[:, None, None], L2, L)
+
+        def direction(rc):
+            rhs = -rd - torch.einsum("ncm,nc->nm", Ja, (rc + za * rp) / wa)
+            de = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+            dw = -rp - torch.einsum("ncm,nm->nc", Ja, de)
+            dz = (rc - za * dw) / wa
+            return de, dw, dz
+
+        de, dw, dz = direction(-wa * za)
+        a_aff = torch.minimum(_max_step(wa, dw), _max_step(za, dz))
+        mu_aff = ((wa + a_aff[:, None] * dw) * (za + a_aff[:, None] * dz)).sum(-1) / C
+        sigma = (mu_aff / torch.clamp(mu, min=1e-300)).clamp(0, 1) ** 3
+        de, dw, dz = direction(sigma[:, None] * mu[:, None] - wa * za - dw * dz)
+        alpha = (_STEP * torch.minimum(_max_step(wa, dw), _max_step(za, dz))).clamp(max=1.0)
+        fin = torch.isfinite(de).all(-1) & torch.isfinite(dw).all(-1) & torch.isfinite(dz).all(-1)
+        alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
+        e[act] = ea + alpha[:, None] * torch.nan_to_num(de)
+        w[act] = torch.clamp(wa + alpha[:, None] * torch.nan_to_num(dw), min=1e-300)
+        z[act] = torch.clamp(za + alpha[:, None] * torch.nan_to_num(dz), min=1e-300)
+        iters[act] += 1
+    return e, z, w, done, iters
+
+
+def polish(K: Conic, e: torch.Tensor, z: torch.Tensor, active: torch.Tensor, *, iters: int = 3):
+    """Newton on the KKT equations of the active set ``active: (N, C)`` (its constraints as
+    equalities, the others' multipliers 0), from an interior-point answer.
+
+    Returns ``(e, z, ok)``; ``ok`` is False where a KKT matrix was singular or a step not finite.
+    """
+    N, m = e.shape
+    C = z.shape[1]
+    S = active.to(e.dtype)
+    ok = torch.ones(N, dtype=torch.bool, device=e.device)
+    z = z * S
+    eye_c = torch.diag_embed(1 - S)
+    for _ in range(iters):
+        c, J = values(K, e), jacobian(K, e)
+        Hl = _lagrangian_hessian(K, z)
+        rd = _objective_grad(K, e) + torch.einsum("ncm,nc->nm", J, z)
+        top = torch.cat([Hl, (J * S[..., None]).transpose(-1, -2)], -1)
+        bot = torch.cat([S[..., None] * J, eye_c], -1)
+        Km = torch.cat([top, bot], 1)
+        rhs = -torch.cat([rd, S * c + (1 - S) * z], 1)
+        sol, info = torch.linalg.solve_ex(Km, rhs)
+        good = (info == 0) & torch.isfinite(sol).all(-1)
+        ok &= good
+        sol = torch.where(good[:, None], sol, torch.zeros_like(sol))
+        e = e + sol[:, :m]
+        z = z + sol[:, m:]
+    return e, z, ok
+
+
+def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10):
+    """KKT certificate of ``e`` with multipliers ``z`` (clipped at 0), all relative:
+    constraint values ``<= tol`` times their terms' size, stationarity ``<= tol`` times the
+    size of the terms summed, and ``sum z_j |c_j| <= tol`` times the objective's terms (a
+    bound on the suboptimality of a convex problem).
+
+    Returns ``(ok (N,), stationarity (N,), complementarity (N,), primal (N,))`` (relative).
+    """
+    zp = z.clamp(min=0)
+    c, J = values(K, e), jacobian(K, e)
+    gobj = _objective_grad(K, e)
+    rd = gobj + torch.einsum("ncm,nc->nm", J, zp)
+    sd = _grad_terms(K, e) + (zp[..., None] * J).abs().amax((-1, -2)) + 1e-300
+    stat = rd.abs().amax(-1) / sd
+    Cq = K.Q.shape[1]
+    cterms = torch.cat([
+        torch.einsum("ncij,ni,nj->nc", K.Q.abs(), e.abs(), e.abs()) + torch.einsum(
+            "nci,ni->nc", K.a.abs(), e.abs()) + K.d.abs(),
+        torch.einsum("nli,ni->nl", K.G.abs(), e.abs()) + K.h.abs()], 1) + 1e-300
+    prim = (c / cterms).amax(-1).clamp(min=0)
+    fterms = (torch.einsum("nij,ni,nj->n", K.F.abs(), e.abs(), e.abs()) + (K.phi * e).abs().sum(-1)
+              + 1e-300)
+    comp = (zp * c.abs()).sum(-1) / fterms
+    dual_ok = (z >= -tol * (1 + zp.amax(-1, keepdim=True))).all(-1)
+    finite = torch.isfinite(e).all(-1) & torch.isfinite(z).all(-1)
+    ok = finite & dual_ok & (stat <= tol) & (prim <= tol) & (comp <= tol)
+    del Cq
+    return ok, stat, comp, prim

@@ -1,0 +1,196 @@
+"""The QP solvers as classes, and their registry (``SOLVERS``).
+
+Every solver takes a validated :class:`~netalt.qp._common.Problem` and returns a
+:class:`~netalt.qp.types.QPResult` in which every agent's answer is either certified (KKT,
+relative tolerance ``CERT_TOL``) or marked by its ``fallback`` code.
+"""
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+from . import _certify, _exact
+from ._common import Problem
+from ._general import CERT_TOL, solve_general
+from .types import Fallback, QPResult, Solver
+
+__all__ = ["QPSolver", "ExactSolver", "QpthSolver", "AutoSolver", "SOLVERS"]
+
+#: agents of the scalar closed form (H = h I, no rows) whose data lie within these magnitudes
+#: take it; the others (and any it does not certify) go to the interior point
+_SCALAR_RANGE = (1e-100, 1e100)
+
+
+class _Acc:
+    """Per-agent output accumulator."""
+
+    def __init__(self, P: Problem):
+        N, m = P.N, P.m
+        dev = P.u_nom.device
+        self.u = torch.full((N, m), float("nan"), dtype=torch.float64, device=dev)
+        self.feasible = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.solver = torch.zeros(N, dtype=torch.int8, device=dev)
+        self.fallback = torch.zeros(N, dtype=torch.int8, device=dev)
+        self.iterations = 0
+        self.cut_iters = 0
+        self.qpth_calls = 0
+        self.info = {}
+
+    def finish(self, P: Problem) -> QPResult:
+        with torch.no_grad():
+            rv = P.rule(self.u.detach(), convex=False)
+            res = torch.maximum(P.bounds_residual(self.u.detach()), rv.clamp(min=0))
+            res = torch.where(self.feasible, res, P.bounds_residual(self.u.detach()))
+        rv = P.rule(self.u, convex=False) if self.u.requires_grad else rv
+        self.info["interior_point_iterations"] = self.iterations
+        return QPResult(
+            u=self.u, feasible=self.feasible, rule_value=rv, solver=self.solver,
+            fallback=self.fallback, convexified=P.convexified.clone(), primal_residual=res,
+            max_primal_residual=float(res.max()) if res.numel() else 0.0,
+            cutting_plane_iterations=self.cut_iters, qpth_calls=self.qpth_calls,
+            iterations=self.iterations, info=self.info,
+        )
+
+
+def _scalar_ok(P: Problem) -> torch.Tensor:
+    """Agents the scalar closed form takes: H = h I, no rows, moderate magnitudes."""
+    if P.k > 0:
+        return torch.zeros(P.N, dtype=torch.bool, device=P.u_nom.device)
+    lo, hi = _SCALAR_RANGE
+    mags = [P.h_scalar, P.p.abs().amax(-1), P.s.abs(), P.u_nom.abs().amax(-1)]
+    if P.kind == "box":
+        mags += [P.lo.abs().amax(-1), P.hi.abs().amax(-1)]
+    elif P.kind == "norm":
+        mags.append(P.r)
+    big = torch.stack(mags, -1).amax(-1)
+    nz = torch.stack([torch.where(x > 0, x, torch.full_like(x, hi)) for x in mags], -1).amin(-1)
+    return P.is_scalar & (big < hi) & (nz > lo)
+
+
+def exact_answers(P: Problem, tol: float):
+    """The exact solver's answers for all agents of ``P`` (no graph).
+
+    Returns ``(u, feasible, fallback, iterations)``.
+    """
+    dev = P.u_nom.device
+    N = P.N
+    u = torch.zeros(N, P.m, dtype=torch.float64, device=dev)
+    feas = torch.zeros(N, dtype=torch.bool, device=dev)
+    fb = torch.zeros(N, dtype=torch.int8, device=dev)
+    todo = torch.ones(N, dtype=torch.bool, device=dev)
+    sc = _scalar_ok(P)
+    if bool(sc.any()):
+        idx = sc.nonzero().squeeze(-1)
+        Q = P.subset(idx)
+        us, fs, infs, _ = _exact.solve_exact_problem(Q, tol)
+        ok = _certify.certificate(Q, us, CERT_TOL)[0] & fs & ~infs
+        # infeasible verdicts of the closed form are exact (closed-form minimum over U)
+        ok = ok | infs
+        u[idx] = us
+        feas[idx] = fs & ~infs
+        fb[idx] = torch.where(infs, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
+        todo[idx] = ~ok
+    its = 0
+    if bool(todo.any()):
+        idx = todo.nonzero().squeeze(-1)
+        ug, fg, fbg, its = solve_general(P.subset(idx), tol)
+        u[idx] = ug
+        feas[idx] = fg
+        fb[idx] = fbg
+    return u, feas, fb, its
+
+
+def _with_gradients(P: Problem, u: torch.Tensor, feas: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
+    """Attach implicit derivatives: the scalar closed form's own, the general KKT step else."""
+    from ._exact import detached
+
+    sc = _scalar_ok(P)
+    out = u.clone()
+    if bool(sc.any()):
+        idx = sc.nonzero().squeeze(-1)
+        Q = P.subset(idx)
+        infs = fb[idx] == int(Fallback.INFEASIBLE)
+        out = out.index_put((idx,), _exact.attach_gradients(Q, u[idx], feas[idx], infs))
+    rest = (~sc).nonzero().squeeze(-1)
+    if rest.numel():
+        Q = P.subset(rest)
+        with torch.no_grad():
+            _, active = _certify.certificate(detached(Q), u[rest], CERT_TOL)
+        use = feas[rest] & (fb[rest] == int(Fallback.NONE))
+        out = out.index_put((rest,), _certify.attach(Q, u[rest], active, use))
+    return out
+
+
+class QPSolver:
+    """Base class: ``solver.solve(P, tol=..., max_iter=...) -> QPResult`` on a validated
+    problem; ``name`` is its key in :data:`SOLVERS`, ``code`` its ``Solver`` code."""
+
+    name = ""
+    code = Solver.EXACT
+
+    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:  # pragma: no cover
+        raise NotImplementedError
+
+    def __call__(self, H, p, s, u_nom, *, bounds=None, A=None, b=None, tol=1e-9, max_iter=50) -> QPResult:
+        from . import solve
+
+        kw = {} if bounds is None else {"bounds": bounds}
+        return solve(H, p, s, u_nom, A=A, b=b, solver=self.name, tol=tol, max_iter=max_iter, **kw)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class ExactSolver(QPSolver):
+    """Exact for every agent: closed form for ``H = h I`` without rows, else the batched
+    interior point with an active-set Newton polish; every answer KKT-certified, the
+    infeasible ones replaced by the certified violation minimiser (docs/solvers.md)."""
+
+    name = "exact"
+    code = Solver.EXACT
+
+    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:
+        from ._exact import detached, wants_grad
+
+        acc = _Acc(P)
+        grad = wants_grad(P)
+        Pd = detached(P) if grad else P
+        with torch.no_grad():
+            u, feas, fb, its = exact_answers(Pd, tol)
+        acc.u = _with_gradients(P, u, feas, fb) if grad else u
+        acc.feasible, acc.fallback, acc.iterations = feas, fb, its
+        acc.solver[:] = int(Solver.EXACT)
+        return acc.finish(P)
+
+
+class AutoSolver(ExactSolver):
+    """The exact solver (it applies to every agent); kept as the default name."""
+
+    name = "auto"
+
+
+class QpthSolver(QPSolver):
+    """The qpth layer: SQP iterations, each one batched qpth call; every answer certified,
+    the failures replaced by the exact answer (``Fallback.EXACT``)."""
+
+    name = "qpth"
+    code = Solver.QPTH
+
+    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:
+        from ._exact import detached, wants_grad
+        from . import _qpth
+
+        if wants_grad(P):
+            warnings.warn("netalt.qp: the qpth path is not differentiable; its answers carry no gradient "
+                          "(use solver='exact' or 'auto' for gradients)", RuntimeWarning, stacklevel=4)
+            P = detached(P)
+        acc = _Acc(P)
+        with torch.no_grad():
+            _qpth.run(P, acc, tol, max_iter)
+        acc.solver[:] = int(Solver.QPTH)
+        return acc.finish(P)
+
+
+#: Registry of solvers by name.
+SOLVERS = {cls.name: cls() for cls in (ExactSolver, QpthSolver, AutoSolver)}
