@@ -129,8 +129,8 @@ def test_wrong_V_shape_rejected():
 # ----------------------------------------------------------------------------- added with docs/reliability.md
 def test_qpth_non_convergence_falls_back_and_is_counted():
     """qpth's cutting planes stopped after one iteration (max_iter=1) have not converged for most
-    agents: those fail the check and get the exact answer (fallback 2) where H = h I, or a safe
-    input that still meets the rule (fallback 3) elsewhere; QPResult.counts() reports them."""
+    agents: those fail the certificate and get the exact answer (fallback 2), for H = h I and
+    for any other H alike (the exact solver takes every agent); QPResult.counts() reports them."""
     from netalt import qp as Q
 
     rng = np.random.default_rng(7)
@@ -146,10 +146,12 @@ def test_qpth_non_convergence_falls_back_and_is_counted():
     assert c["fallback:qpth_failed_exact"] > N // 4 and r.info["qpth_check_failed"] >= c["fallback:qpth_failed_exact"]
     assert torch.equal(r.feasible, ex.feasible)
     assert (r.u - ex.u).norm(dim=-1).max() < 1e-8
-    # H not h I (no exact solver): the safe fallback, and the rule holds wherever feasible
+    # H not h I: the exact (interior point) answer replaces the failures too
     Hd = torch.diag(torch.tensor([1.0, 3.0], dtype=torch.float64)).expand(N, m, m).clone()
     r2 = Q.solve(Hd, p, s, u0, bounds=b, solver="qpth", max_iter=1)
-    assert r2.counts()["fallback:qpth_failed_safe"] > 0
+    ex2 = Q.solve(Hd, p, s, u0, bounds=b, solver="exact")
+    assert r2.counts()["fallback:qpth_failed_exact"] > 0 and r2.counts()["fallback:qpth_failed_safe"] == 0
+    assert torch.equal(r2.feasible, ex2.feasible) and (r2.u - ex2.u).norm(dim=-1).max() < 1e-8
     assert torch.isfinite(r2.u).all() and (r2.u.norm(dim=-1) <= 1.0 + 1e-9).all()
     assert (r2.rule_value[r2.feasible] <= 1e-6).all()
 
