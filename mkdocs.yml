@@ -32,6 +32,7 @@ nav:
       - Figures and animations: figures.md
       - Watching a run in Rerun: rerun.md
       - Sweeps: sweeps.md
+      - Safety barriers: barriers.md
       - Bicycle platoons: platoon.md
       - Differentiable runs: differentiable.md
   - Theory: theory.md

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .edges import EdgeIndex
 from .importance import Importance
 from .network import Network
@@ -38,6 +39,7 @@ class FilterOutput:
     edges : list of EdgeIndex, one per coupling
     team : TeamResult or None
         What the team rule did (``RuleOptions(team=...)``); None with the paper's filter.
+    barrier : BarrierOutput or None (no barriers): values, rows, re-solved / relaxed agents
     """
 
     u: torch.Tensor
@@ -49,6 +51,7 @@ class FilterOutput:
     weights: torch.Tensor
     edges: list[EdgeIndex]
     team: TeamResult | None = None
+    barrier: BarrierOutput | None = None
 
 
 class HamiltonFilter:
@@ -70,6 +73,10 @@ class HamiltonFilter:
         A name in :data:`netalt.qp.SOLVERS`; checked here (``ValueError`` with a suggestion).
     objective : {"track", "min_norm"}
         ``min |u - u_nom|^2`` (default) or the problem statement's ``min |u|^2``.
+    barriers : sequence of Barrier
+        Safety constraints (:mod:`netalt.barriers`), hard rows ``A u <= b`` of every QP, the
+        baseline's too; where a barrier and the rule cannot both hold the rule is relaxed
+        (reported in ``FilterOutput.barrier``). Default none.
     """
 
     def __init__(
@@ -83,6 +90,7 @@ class HamiltonFilter:
         bounds: InputBounds = InputBounds(),
         solver: str = "auto",
         objective: str = "track",
+        barriers=(),
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
@@ -99,6 +107,7 @@ class HamiltonFilter:
         self.bounds = bounds
         self.solver = solver
         self.objective = objective
+        self.barriers = _check_barriers(barriers, net)
 
     def __call__(self, x: torch.Tensor, u_prev: torch.Tensor, t: float = 0.0, *, create_graph: bool = False) -> FilterOutput:
         """Filtered inputs at state ``x: (B, n, d)`` given the previous inputs ``u_prev: (B, n, m)``."""
@@ -116,8 +125,9 @@ class HamiltonFilter:
         rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
         if not self.rule.enabled:
             u = _project_bounds(u_nom, self.bounds)
+            u, bout = self._barriers(x, edges, terms, w, u, u_nom, u_nom, None, mask)
             udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges)
+            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout)
         target = u_nom if self.objective == "track" else torch.zeros_like(u_nom)
         res = solve(
             rows.H.reshape(B * n, m, m),
@@ -133,8 +143,52 @@ class HamiltonFilter:
             team = team_inputs(rows, w, target, u, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)
             u = team.u
         u = u * mask
+        u, bout = self._barriers(x, edges, terms, w, u, u_nom, target, (rows.H, rows.p, rows.s), mask)
+        if bout is not None and bout.qp is not None:
+            res = _merge(res, bout.qp, bout.resolved.reshape(-1))
         udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team)
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout)
+
+    def _barriers(self, x, edges, terms, w, u, u_nom, target, rule, mask):
+        """The barrier rows at ``x`` applied to the inputs ``u`` chosen without them."""
+        if not self.barriers:
+            return u, None
+        bt = [barrier_terms(self.net, b, x, edges=edges, fbar=terms.fbar, g=terms.g) for b in self.barriers]
+        brows = barrier_rows(bt, self.barriers, w, self.net.input_mask(), u_nom)
+        return enforce(bt, brows, u, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
+
+
+def _check_barriers(barriers, net: Network) -> list:
+    if isinstance(barriers, Barrier):
+        barriers = [barriers]
+    out = list(barriers)
+    for k, b in enumerate(out):
+        if not isinstance(b, Barrier):
+            raise TypeError(f"barriers[{k}] must be a netalt Barrier, got {type(b).__name__}")
+        b.check(net.n, net.p)
+    return out
+
+
+def _merge(res: QPResult, sub: QPResult, sel: torch.Tensor) -> QPResult:
+    """``res`` with the agents ``sel`` (bool over the batch) replaced by the re-solve ``sub``."""
+    idx = sel.nonzero().squeeze(-1)
+
+    def put(full, part):
+        out = full.clone()
+        out[idx] = part.to(out.dtype)
+        return out
+
+    pr = put(res.primal_residual, sub.primal_residual)
+    info = dict(res.info)
+    info["barrier_resolved"] = int(idx.numel())
+    return QPResult(
+        u=put(res.u, sub.u), feasible=put(res.feasible, sub.feasible), rule_value=put(res.rule_value, sub.rule_value),
+        solver=put(res.solver, sub.solver), fallback=put(res.fallback, sub.fallback),
+        convexified=put(res.convexified, sub.convexified), primal_residual=pr,
+        max_primal_residual=float(pr.detach().max()) if pr.numel() else 0.0,
+        cutting_plane_iterations=res.cutting_plane_iterations + sub.cutting_plane_iterations,
+        qpth_calls=res.qpth_calls + sub.qpth_calls, info=info,
+    )
 
 
 def _project_bounds(u: torch.Tensor, bounds: InputBounds) -> torch.Tensor:

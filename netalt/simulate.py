@@ -91,8 +91,8 @@ def simulate(
     if resume is not None and resume.T >= steps:
         return resume
     run = _new_run(filt, x0, steps=steps, integrator=integrator, u_init=u_init, t0=t0, resume=resume, meta=meta)
-    run.start(default_recorders(theorem_tol=theorem_tol, record_edges=record_edges) + list(recorders)
-              + _service_recorders(steps, progress, checkpoint, checkpoint_every))
+    run.start(default_recorders(theorem_tol=theorem_tol, record_edges=record_edges) + _barrier_recorders(filt)
+              + list(recorders) + _service_recorders(steps, progress, checkpoint, checkpoint_every))
     try:
         for k in range(run.first, steps):
             s = take_step(filt, run.x, run.u_prev, k, run.t0 + k * run.dt, integrate=integrate)
@@ -111,6 +111,15 @@ def simulate(
         raise SimulationError(run.cut_reason, run.trajectory()) from exc
     run.finish()
     return run.trajectory()
+
+
+def _barrier_recorders(filt) -> list:
+    """The barriers' fields (docs/barriers.md), recorded when the filter has barriers."""
+    if not getattr(filt, "barriers", None):
+        return []
+    from .barriers.record import BarrierFields
+
+    return [BarrierFields()]
 
 
 def _service_recorders(steps, progress, checkpoint, every) -> list:

@@ -22,6 +22,8 @@ MODULES = [
     ("netalt.qp", ["solve", "InputBounds", "QPResult"]),
     ("netalt.recorders", ["Recorder", "Run", "default_recorders", "StepFields", "Theorem1Monitor", "EventCounts", "EdgeLog", "Checkpoint", "Progress"]),
     ("netalt.step", ["Step", "take_step"]),
+    ("netalt.barriers", ["Barrier", "BarrierIndex", "PairwiseDistance", "CircularObstacles", "ArenaWalls",
+                         "BarrierOutput", "BarrierTerms", "BarrierRows", "shares", "barrier_terms", "barrier_rows"]),
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
     ("netalt.neighbors", ["radius_edges", "fixed_edges_from_digraph"]),

@@ -162,6 +162,12 @@ def _coupling(table: dict, i: int, goals0: np.ndarray):
     return _make(cls, kwargs, where)
 
 
+def _barrier(table: dict, i: int):
+    where = f"barriers[{i}]"
+    cls = resolve("barrier", table["type"], f"{where}.type")
+    return _make(cls, {k: v for k, v in table.items() if k != "type"}, where)
+
+
 def _bounds(table: dict, n: int, B: int) -> InputBounds:
     kw = {k: v for k, v in table.items() if v is not None}
     if B > 1 and n > 1:  # per-agent bounds (one row / entry per agent) repeat for every scenario
@@ -230,7 +236,8 @@ def build(spec, *, batched: bool = False) -> Built:
     bounds = _bounds(f0["bounds"], n, B)
     try:
         filt = HamiltonFilter(net, weights=_weights(fulls, n, batched), dt=f0["dt"], rule=RuleOptions(**f0["rule"]),
-                              nominal=nominal, bounds=bounds, solver=f0["solver"], objective=f0["objective"])
+                              nominal=nominal, bounds=bounds, solver=f0["solver"], objective=f0["objective"],
+                              barriers=[_barrier(c, i) for i, c in enumerate(f0["barriers"])])
     except (ValueError, TypeError) as exc:
         raise ScenarioError(str(exc)) from None
     return Built(f0, net, filt, torch.as_tensor(x0), f0["steps"], f0["integrator"], fulls)

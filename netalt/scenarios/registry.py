@@ -16,6 +16,7 @@ import inspect
 
 from ..agents import AGENTS, Agent
 from ..agents.rider import CruiseGoal
+from ..barriers import BARRIERS, Barrier
 from ..certificates import Certificate, LookaheadGoal, QuadraticGoal
 from ..couplings import COUPLINGS, Coupling, Formation
 from ..integrators import INTEGRATORS
@@ -32,13 +33,14 @@ CERTIFICATES = {"quadratic": QuadraticGoal, "lookahead": LookaheadGoal, "cruise"
 REGISTRIES = {
     "agent": (AGENTS, Agent),
     "coupling": (COUPLINGS, Coupling),
+    "barrier": (BARRIERS, Barrier),
     "certificate": (CERTIFICATES, Certificate),
     "nominal": (NOMINALS, NominalController),
     "solver": (SOLVERS, None),
     "integrator": (INTEGRATORS, None),
 }
 #: Kinds a scenario may name by ``"package.module:ClassName"``.
-IMPORTABLE = ("agent", "coupling", "certificate", "nominal")
+IMPORTABLE = ("agent", "coupling", "barrier", "certificate", "nominal")
 
 
 def _kind(kind: str):
@@ -52,11 +54,11 @@ def register(kind: str, name: str, obj) -> None:
 
     Parameters
     ----------
-    kind : {'agent', 'coupling', 'certificate', 'nominal', 'solver', 'integrator'}
+    kind : {'agent', 'coupling', 'barrier', 'certificate', 'nominal', 'solver', 'integrator'}
     name : str
         The name a TOML file uses (``type = name``, ``solver = name``, ``integrator = name``).
     obj :
-        A subclass of :class:`~netalt.Agent`, :class:`~netalt.Coupling`,
+        A subclass of :class:`~netalt.Agent`, :class:`~netalt.Coupling`, :class:`~netalt.barriers.Barrier`,
         :class:`~netalt.Certificate` or :class:`~netalt.nominal.NominalController`; for
         ``'solver'`` an entry of the form :data:`netalt.qp.SOLVERS` holds; for
         ``'integrator'`` a function ``(net, x: (B, n, d), u: (B, n, m), dt) -> (B, n, d)``.

@@ -20,6 +20,9 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
                        | "drafting" (r_max, decay, bike_length, range, mode, guard_gap, guard_decel,
                                      rho, cda, mass)
                        | "package.module:ClassName" (its constructor's keywords)
+    [[barriers]]  type = "pairwise" (distance, sensing) | "obstacles" (centers, radii, margin)
+                       | "walls" (lower, upper, margin) | "package.module:ClassName"
+                  and alpha1, alpha2, relative_degree (split for pairwise)   (docs/barriers.md)
     [rule]     enabled, order, quadratic, rate, accounting, team    (netalt.RuleOptions)
     [nominal]  type = "clf" (eps) | "goto" (gain, vmax) | "package.module:ClassName"
     [bounds]   kind = "none" | "box" (lower, upper) | "norm" (radius)
@@ -58,6 +61,7 @@ DEFAULTS = {
                "goals": None, "weights": None, "jitter": 0.0},
     "certificate": {"type": "quadratic"},
     "couplings": [],
+    "barriers": [],
     "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out", "team": "off"},
     "nominal": {"type": "clf"},
     "bounds": {"kind": "none", "radius": None, "lower": None, "upper": None},
@@ -104,6 +108,12 @@ def validate_spec(spec: dict) -> dict:
         if not isinstance(c, dict):
             raise ScenarioError(f"couplings[{i}] must be a table, got {c!r}")
         _check_typed(c, "coupling", f"couplings[{i}]", n)
+    if not isinstance(full["barriers"], list):
+        raise ScenarioError(f"barriers must be a list of tables, got {full['barriers']!r}")
+    for i, c in enumerate(full["barriers"]):
+        if not isinstance(c, dict):
+            raise ScenarioError(f"barriers[{i}] must be a table, got {c!r}")
+        _check_typed(c, "barrier", f"barriers[{i}]", n)
     _check_typed(full["nominal"], "nominal", "nominal", n)
     try:
         RuleOptions(**full["rule"])
