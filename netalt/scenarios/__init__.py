@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import os
 
-from .builder import BATCHABLE, Built, build, initial_states, structure_key
+import importlib
+
 from .builtin import BUILTIN, get_builtin
 from .errors import ScenarioError
-from .registry import CERTIFICATES, register
-from .spec import DEFAULTS, apply_overrides, set_path, validate_spec
+
+# The rest needs torch: resolved on first use, so that `netalt list` starts fast.
+_WHERE = {"BATCHABLE": "builder", "Built": "builder", "build": "builder", "initial_states": "builder",
+          "structure_key": "builder", "CERTIFICATES": "registry", "register": "registry", "DEFAULTS": "spec",
+          "apply_overrides": "spec", "set_path": "spec", "validate_spec": "spec"}
 
 __all__ = ["BUILTIN", "get_builtin", "load_scenario", "build", "Built", "ScenarioError", "apply_overrides",
            "validate_spec", "DEFAULTS", "register", "CERTIFICATES", "BATCHABLE", "structure_key", "initial_states",
@@ -45,3 +49,16 @@ def load_scenario(name_or_file: str) -> dict:
         raise ScenarioError(f"scenario file {name_or_file!r} is not valid TOML: {exc}") from None
     spec.setdefault("name", os.path.splitext(os.path.basename(name_or_file))[0])
     return spec
+
+
+def __getattr__(name):
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))
