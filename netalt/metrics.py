@@ -6,6 +6,7 @@ import math
 import numpy as np
 
 from .qp.types import FALLBACK_NAMES, SOLVER_NAMES
+from .runview import as_view
 from .trajectory import Trajectory
 
 __all__ = ["compute_metrics"]
@@ -22,7 +23,8 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
 
     Parameters
     ----------
-    traj : Trajectory
+    traj : Trajectory, RunView, dict or path
+        Read through :func:`netalt.runview.as_view`, like the figures and Rerun.
     scenario : int
     arrive_tol : float
         An agent has arrived once its output is within this distance of its goal.
@@ -40,23 +42,22 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     ``bound_holds_steps``, ``residual_alarm_steps``, ``deficit_steps``, ``budget_infeasible_steps``,
     ``max_team_bound``.
     """
-    goals = traj.goals[scenario]
-    p = goals.shape[-1]
-    y = traj.x[:, scenario, :, :p] if outputs is None else outputs
+    v = as_view(traj, scenario=scenario, outputs=outputs, with_edges=False)
+    goals, y, t = v.goals, v.y, v.t
     dist = np.linalg.norm(y - goals[None], axis=-1)  # (T+1, n)
     arrived = dist <= arrive_tol
     first = np.where(arrived.any(0), arrived.argmax(0), -1)
-    arrival = [float(traj.t[k]) if k >= 0 else None for k in first]
+    arrival = [float(t[k]) if k >= 0 else None for k in first]
     seg = np.linalg.norm(np.diff(y, axis=0), axis=-1)
     path = seg.sum(0)
     # Detour: path length beyond the straight line from start to where the agent ended.
     straight = np.linalg.norm(y[0] - y[-1], axis=-1)
-    T = traj.T
+    T = v.T
     out = {
         "steps": T,
-        "duration": float(traj.t[-1] - traj.t[0]),
-        "cut": bool(traj.cut),
-        "cut_reason": traj.cut_reason,
+        "duration": float(t[-1] - t[0]),
+        "cut": bool(v.cut),
+        "cut_reason": v.cut_reason,
         "arrive_tol": arrive_tol,
         "arrival_time": arrival,
         "all_arrived": bool(all(a is not None for a in arrival)),
@@ -68,11 +69,11 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     }
     if T == 0:
         return out
-    s = {k: v[:, scenario] for k, v in traj.steps.items()}
+    s = v.fields
     feas = s["feasible"].astype(bool)
     # Deadlock: not arrived at the end and (nearly) still over the last 10% of the run.
     tail = max(1, T // 10)
-    speed_tail = seg[-tail:].mean(0) / (traj.t[1] - traj.t[0]) if T > 1 else np.zeros_like(path)
+    speed_tail = seg[-tail:].mean(0) / (t[1] - t[0]) if T > 1 else np.zeros_like(path)
     out.update({
         "min_separation": _nan_to_none(float(s["min_separation"].min())),
         "infeasible_agent_steps": int((~feas).sum()),
@@ -94,7 +95,7 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
             "at_goal_agent_steps": int(s["at_goal"].sum()) if "at_goal" in s else 0,
             "weight_ratio_max": float((s["weights"].max(-1) / s["weights"].min(-1)).max()),
         },
-        "deadlocked": [bool(a is None and v < 1e-3) for a, v in zip(arrival, speed_tail)],
+        "deadlocked": [bool(a is None and sp < 1e-3) for a, sp in zip(arrival, speed_tail)],
     })
     return out
 

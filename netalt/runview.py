@@ -70,7 +70,7 @@ class RunView:
         :data:`netalt.recorders.STEP_FIELDS`, plus any extra field a recorder saved).
     edges : list of T ``(src, dst)`` int arrays (empty arrays when none were recorded).
     meta, spec : dict (``spec`` is ``meta['spec']`` unless given).
-    cut : bool, the run stopped early.
+    cut : bool, the run stopped early; ``cut_reason`` says why.
     """
 
     t: np.ndarray
@@ -82,6 +82,7 @@ class RunView:
     meta: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
     cut: bool = False
+    cut_reason: str = ""
 
     @property
     def T(self) -> int:
@@ -166,10 +167,10 @@ def _split_edges(et, es, ed, T: int) -> list:
     return [(es[bounds[k]:bounds[k + 1]], ed[bounds[k]:bounds[k + 1]]) for k in range(T)]
 
 
-def _from_trajectory(traj, scenario: int):
+def _from_trajectory(traj, scenario: int, with_edges: bool):
     arrays = {k: np.asarray(v) for k, v in traj.scenario(scenario).items()}
     edges = []
-    for k in range(traj.T):
+    for k in range(traj.T if with_edges else 0):
         if k < len(traj.edges):
             b, s, d = (np.asarray(a) for a in traj.edges[k])
             sel = b == scenario
@@ -197,7 +198,8 @@ def _from_dict(d: dict, scenario: int):
     return arrays, edges, dict(d.get("meta") or {}), bool(d.get("cut", False))
 
 
-def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.ndarray | None = None) -> RunView:
+def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.ndarray | None = None,
+            with_edges: bool = True) -> RunView:
     """A :class:`RunView` of ``run``.
 
     Parameters
@@ -212,6 +214,9 @@ def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.nda
         The scenario spec (colours, name); default ``meta['spec']``.
     outputs : (T+1, n, p) array, optional
         Agent outputs; default the first ``p = goals.shape[-1]`` state entries.
+    with_edges : bool
+        Split the recorded edges per step (False skips it: ``edges`` is then empty, which is
+        what the metrics of a large batch want).
     """
     from .trajectory import Trajectory, load_trajectory
 
@@ -225,7 +230,8 @@ def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.nda
             raise FileNotFoundError(f"no trajectory at {path!r} (expected a run folder or a trajectory.npz)")
         run = load_trajectory(path)
     if isinstance(run, Trajectory):
-        arrays, edges, meta, cut = _from_trajectory(run, scenario)
+        arrays, edges, meta, cut = _from_trajectory(run, scenario, with_edges)
+        meta.setdefault("cut_reason", run.cut_reason)
     elif isinstance(run, dict):
         arrays, edges, meta, cut = _from_dict(run, scenario)
     else:
@@ -241,4 +247,4 @@ def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.nda
     fields = {k: v for k, v in arrays.items() if k not in _NOT_FIELDS}
     spec = spec if spec is not None else (meta.get("spec") or {})
     return RunView(t=np.asarray(arrays["t"], dtype=np.float64), x=x, y=y, goals=goals, fields=fields, edges=edges,
-                   meta=meta, spec=spec, cut=cut)
+                   meta=meta, spec=spec, cut=cut, cut_reason=str(meta.get("cut_reason", "")))

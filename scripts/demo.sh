@@ -5,5 +5,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MPLBACKEND=Agg
-.venv/bin/netalt run swap8-weighted --out runs/swap8-weighted --baseline --rerun runs/swap8-weighted/run.rrd "$@"
-echo "figures: runs/swap8-weighted/{trajectories,phi2,comparison}.png; Rerun: .venv/bin/rerun runs/swap8-weighted/run.rrd"
+.venv/bin/netalt run swap8-weighted --out runs/swap8-weighted --baseline --animate --rerun runs/swap8-weighted/run.rrd "$@"
+echo "figures: runs/swap8-weighted/{trajectories,graph,phi2,comparison}.png, animation.gif (docs/figures.md); Rerun: .venv/bin/rerun runs/swap8-weighted/run.rrd"

@@ -45,3 +45,20 @@ def test_every_rule_option_value_is_in_scenarios_md():
     for key, allowed in _CHOICES.items():
         for value in allowed:
             assert re.search(rf'{key} = .*"{re.escape(value)}"', DOC), f"rule.{key} = {value!r} undocumented"
+
+
+def test_examples_readme_lists_every_notebook_and_a_runner_that_exists():
+    root = pathlib.Path(__file__).resolve().parents[1]
+    text = (root / "examples" / "README.md").read_text()
+    for nb in sorted((root / "examples").glob("*.ipynb")):
+        assert f"`{nb.name}`" in text, f"examples/README.md does not list {nb.name}"
+    assert "nbconvert --" not in text  # not installed; `jupyter execute` is
+    assert "jupyter execute" in text
+
+
+def test_no_doc_command_depends_on_one_machines_paths():
+    root = pathlib.Path(__file__).resolve().parents[1]
+    pages = [*sorted((root / "docs").glob("*.md")), root / "README.md", root / "examples" / "README.md"]
+    for page in pages:
+        for i, line in enumerate(page.read_text().splitlines(), 1):
+            assert not re.search(r"\bcd /|/work/|/home/|/root/", line), f"{page.name}:{i}: {line.strip()}"
