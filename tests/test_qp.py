@@ -336,7 +336,7 @@ def test_fault_injection_general_H_gets_the_exact_answer(monkeypatch):
 def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch):
     """If the interior point certifies nothing, the answer is Proj_U(u_t), fallback 3, and it
     is labelled infeasible (never 'feasible' without a certificate)."""
-    from netalt.qp import _general
+    from netalt.qp import _certify, _general
 
     rng = np.random.default_rng(5)
     N, m = 10, 2
@@ -345,13 +345,14 @@ def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch)
     s = -torch.ones(N, dtype=DT)
     u0 = torch.tensor(rng.normal(size=(N, m)) * 3)
     b = InputBounds("box", lower=-1.0, upper=1.0)
-    real = _general._certified_solve
+    real = _general.certify
 
-    def broken(K, tol):
-        e, z, ok, it = real(K, tol)
-        return e * 0 + 0.123, z, torch.zeros_like(ok), it
+    def never(K, e, z, **kw):
+        ok, *rest = real(K, e, z, **kw)
+        return (torch.zeros_like(ok), *rest)
 
-    monkeypatch.setattr(_general, "_certified_solve", broken)
+    monkeypatch.setattr(_general, "certify", never)
+    monkeypatch.setattr(_certify, "certify", never)
     r = Q.solve(H, p, s, u0, bounds=b)
     assert (r.fallback == Q.FALLBACK_SAFE).all() and not r.feasible.any()
     assert torch.equal(r.u, u0.clamp(-1, 1))

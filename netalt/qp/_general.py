@@ -15,6 +15,7 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
+from ._certify import primal_ok, refine, restore
 from ._ipm import Conic, certify, ipm, polish, values
 from ._scale import Scaled
 from .types import Fallback
@@ -27,16 +28,25 @@ _SLACK = 1e-12  # relative loosening of the violation level in stage 2
 
 
 def _certified_solve(K: Conic, tol: float):
-    """Interior point + polish + certificate; the certified one of the two answers."""
+    """Interior point + polish + certificate; the certified one of the two answers. Agents
+    whose start ``e = 0`` meets every constraint and minimises the objective there (the main
+    problem with a feasible target) are answered by it without iterating."""
     N, m = K.phi.shape
-    e, z, w, done, iters = ipm(K, torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device))
+    zero = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
+    trivial = (values(K, zero) <= 0).all(-1) & (K.phi == 0).all(-1)
+    if bool(trivial.all()):
+        return zero, torch.zeros(N, K.C, dtype=zero.dtype, device=zero.device), trivial, \
+            torch.zeros(N, dtype=torch.long, device=zero.device)
+    e, z, w, done, iters = ipm(K, zero)
     active = z > w
     ep, zp, okp = polish(K, e, z, active)
-    cp = certify(K, ep, zp, tol=tol)[0] & okp
-    ci = certify(K, e, z, tol=tol)[0]
+    cp = certify(K, ep, zp, tol=tol, primal=False)[0] & okp
+    ci = certify(K, e, z, tol=tol, primal=False)[0]
     e_out = torch.where(cp[:, None], ep, e)
     z_out = torch.where(cp[:, None], zp, z)
-    return e_out, z_out, cp | ci, iters
+    e_out = torch.where(trivial[:, None], zero, e_out)
+    z_out = torch.where(trivial[:, None], torch.zeros_like(z_out), z_out)
+    return e_out, z_out, cp | ci | trivial, iters
 
 
 def _drop_rule(K: Conic) -> Conic:
@@ -51,7 +61,8 @@ def _drop_rule(K: Conic) -> Conic:
 
 def _violation_problem(K: Conic) -> Conic:
     """min rule over the other constraints of ``K`` (the rule becomes the objective)."""
-    return Conic(F=K.Q[:, 0], phi=K.a[:, 0], Q=K.Q[:, 1:], a=K.a[:, 1:], d=K.d[:, 1:], G=K.G, h=K.h)
+    return Conic(F=K.Q[:, 0], phi=K.a[:, 0], Q=K.Q[:, 1:], a=K.a[:, 1:], d=K.d[:, 1:], G=K.G, h=K.h,
+                 f0=K.d[:, 0])
 
 
 def _shift_rule(K: Conic, level: torch.Tensor) -> Conic:
@@ -91,9 +102,12 @@ def solve_general(P: Problem, tol: float):
                   torch.where(const[:, None, None], Kd.a, K.a), torch.where(const[:, None], Kd.d, K.d), K.G, K.h)
     e, z, ok, it = _certified_solve(K, CERT_TOL)
     n_it = int(it.max()) if it.numel() else 0
-    feasible = ok & ~const_bad
     fallback = torch.where(const_bad, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
-    u = S.to_u(e)
+    # polish and certify again centred on the answer: the translation to u_t leaves
+    # cancellation in the constraint values when u_t is far from the answer
+    u, okc = refine(P, S.to_u(e), CERT_TOL)
+    ok = okc
+    feasible = ok & ~const_bad
     todo = ~ok
     if bool(todo.any()):
         idx = todo.nonzero().squeeze(-1)
@@ -109,23 +123,33 @@ def solve_general(P: Problem, tol: float):
                   + dr.abs())
         # infeasible: the least violation exceeds tol in the rule's units (the caller's
         # absolute tolerance) and the rounding level of its terms
-        f_abs = Pi.rule(Si.to_u(ev), convex=True)
-        infeas = okv & (fstar > CERT_TOL * fterms) & ~(f_abs <= tol)
+        # (both judged in untranslated coordinates, free of the translation's cancellation)
+        uv = Si.to_u(ev)
+        f_abs = Pi.rule(uv, convex=True)
+        infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
         level = torch.where(infeas, fstar, torch.zeros_like(fstar)) + _SLACK * fterms
         e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
         n_it = max(n_it, int(it2.max()))
         ok2 = ok2 & okv
-        # a unique violation minimiser leaves stage 2 a tiny ball (ill-conditioned): there
-        # the certified violation minimiser of stage 1 is the answer
-        use1 = okv & infeas & ~ok2
-        u2 = torch.where(use1[:, None], Si.to_u(ev), Si.to_u(e2))
-        ok2 = ok2 | use1
-        safe = Pi.project_U(Pi.u_nom)
-        ui = torch.where(ok2[:, None], u2, safe)
+        u2 = Si.to_u(e2)
+        # feasible (to tol): certify the stage-2 answer as the main problem's, centred on it
+        u2r, ok2r = refine(Pi, u2, CERT_TOL)
+        held = ok2 & (Pi.rule(u2, convex=True) <= tol) & primal_ok(Pi, u2, CERT_TOL, skip_rule=True)
+        feas_ok = okv & ~infeas & (ok2r | held)
+        u_feas = torch.where(ok2r[:, None], u2r, u2)
+        # infeasible: the stage-2 answer (U and rows exact), or where stage 2 is degenerate (a
+        # unique violation minimiser leaves it a tiny ball) the certified minimiser of stage 1
+        u2s = restore(Pi, u2, skip_rule=True)
+        s2 = ok2 & primal_ok(Pi, u2s, CERT_TOL, skip_rule=True)
+        uvs = restore(Pi, uv, skip_rule=True)
+        inf_ok = okv & infeas & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
+        u_inf = torch.where(s2[:, None], u2s, uvs)
+        cb = const_bad[idx]
+        ui = torch.where(feas_ok[:, None], u_feas, torch.where(inf_ok[:, None], u_inf, Pi.project_U(Pi.u_nom)))
         u[idx] = ui
-        feasible[idx] = ok2 & ~infeas & ~const_bad[idx]
-        fb = torch.where(ok2, torch.where(infeas | const_bad[idx], int(Fallback.INFEASIBLE), int(Fallback.NONE)),
-                         int(Fallback.SAFE)).to(torch.int8)
-        fallback[idx] = fb
+        feasible[idx] = feas_ok & ~cb
+        fallback[idx] = torch.where(feas_ok & ~cb, int(Fallback.NONE),
+                                    torch.where(inf_ok | (feas_ok & cb), int(Fallback.INFEASIBLE),
+                                                int(Fallback.SAFE))).to(torch.int8)
     u = _snap(P, u)
     return u, feasible, fallback, n_it

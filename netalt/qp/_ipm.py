@@ -14,12 +14,13 @@ iterates never depend on the others in its batch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
 __all__ = ["Conic", "ipm", "polish", "certify", "values", "jacobian", "MAX_ITERS"]
 
-MAX_ITERS = 80
+MAX_ITERS = 150
 _STEP = 0.99  # fraction to the boundary
 _EPS = 1e-13  # relative residuals at which the interior point stops
 _DIVERGED = 1e14
@@ -37,13 +38,20 @@ class Conic:
     d: torch.Tensor
     G: torch.Tensor
     h: torch.Tensor
+    f0: Optional[torch.Tensor] = None  # (N,) objective constant: only the size of the terms
+    size: Optional[torch.Tensor] = None  # (N, C) rounding scale of each row's value at e = 0
 
     @property
     def C(self) -> int:
         return self.Q.shape[1] + self.G.shape[1]
 
     def subset(self, idx: torch.Tensor) -> "Conic":
-        return Conic(*(t[idx] for t in (self.F, self.phi, self.Q, self.a, self.d, self.G, self.h)))
+        return Conic(*(t[idx] for t in (self.F, self.phi, self.Q, self.a, self.d, self.G, self.h)),
+                     f0=None if self.f0 is None else self.f0[idx],
+                     size=None if self.size is None else self.size[idx])
+
+    def const(self) -> torch.Tensor:
+        return torch.zeros_like(self.phi[:, 0]) if self.f0 is None else self.f0.abs()
 
 
 def values(K: Conic, e: torch.Tensor) -> torch.Tensor:
@@ -112,8 +120,8 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
         sd = _grad_terms(Ka, ea) + (za.unsqueeze(-1) * Ja).abs().amax((-1, -2)) + 1e-300
         sp = 1 + wa.abs().amax(-1)
         fscale = (torch.einsum("nij,ni,nj->n", Ka.F, ea, ea).abs() + (Ka.phi * ea).sum(-1).abs()
-                  + (za * (ca.abs() + wa)).sum(-1) + 1.0)
-        conv = ((rd.abs().amax(-1) <= _EPS * (sd + 1)) & (rp.abs().amax(-1) <= _EPS * sp)
+                  + (za * (ca.abs() + wa)).sum(-1) + Ka.const() + 1e-300)
+        conv = ((rd.abs().amax(-1) <= _EPS * sd) & (rp.abs().amax(-1) <= _EPS * sp)
                 & (mu * C <= _EPS * fscale))
         done[act] = conv
         # multipliers beyond 1e14 (rows are normalised): an infeasible problem, stop it
@@ -187,11 +195,13 @@ def polish(K: Conic, e: torch.Tensor, z: torch.Tensor, active: torch.Tensor, *, 
     return e, z, ok
 
 
-def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10):
+def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10, primal: bool = True):
     """KKT certificate of ``e`` with multipliers ``z`` (clipped at 0), all relative:
     constraint values ``<= tol`` times their terms' size, stationarity ``<= tol`` times the
     size of the terms summed, and ``sum z_j |c_j| <= tol`` times the objective's terms (a
-    bound on the suboptimality of a convex problem).
+    bound on the suboptimality of a convex problem). ``primal=False`` leaves the primal test
+    to the caller (translated coordinates add cancellation to constraint values: the primal
+    test belongs in untranslated ones, see ``_certify.primal_ok``).
 
     Returns ``(ok (N,), stationarity (N,), complementarity (N,), primal (N,))`` (relative).
     """
@@ -206,12 +216,16 @@ def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10):
         torch.einsum("ncij,ni,nj->nc", K.Q.abs(), e.abs(), e.abs()) + torch.einsum(
             "nci,ni->nc", K.a.abs(), e.abs()) + K.d.abs(),
         torch.einsum("nli,ni->nl", K.G.abs(), e.abs()) + K.h.abs()], 1) + 1e-300
+    if K.size is not None:
+        cterms = cterms + K.size
     prim = (c / cterms).amax(-1).clamp(min=0)
     fterms = (torch.einsum("nij,ni,nj->n", K.F.abs(), e.abs(), e.abs()) + (K.phi * e).abs().sum(-1)
-              + 1e-300)
+              + K.const() + 1e-300)
     comp = (zp * c.abs()).sum(-1) / fterms
     dual_ok = (z >= -tol * (1 + zp.amax(-1, keepdim=True))).all(-1)
     finite = torch.isfinite(e).all(-1) & torch.isfinite(z).all(-1)
-    ok = finite & dual_ok & (stat <= tol) & (prim <= tol) & (comp <= tol)
+    ok = finite & dual_ok & (stat <= tol) & (comp <= tol)
+    if primal:
+        ok &= prim <= tol
     del Cq
     return ok, stat, comp, prim

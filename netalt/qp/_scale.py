@@ -19,7 +19,8 @@ from ._ipm import Conic
 __all__ = ["Scaled", "scale_problem", "TRUST_FACTOR"]
 
 #: the violation minimiser of an infeasible rule without bounds is sought within
-#: ``|u - u_t| <= TRUST_FACTOR * max(|u_t|, g(u_t) / |grad g(u_t)|)``
+#: ``|u - u_t| <= TRUST_FACTOR * max(|u_t|, d)``, ``d`` the first-order distance from ``u_t`` to
+#: the violated constraints (``g(u_t) / |grad g(u_t)|`` for the rule)
 TRUST_FACTOR = 10.0
 _TINY_EXP = -900
 
@@ -40,12 +41,18 @@ def _ld(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
 class Scaled:
     """The scaled data of agents ``P`` and the maps between ``u`` and ``e``.
 
-    Attributes: ``es`` (N,) exponent of sigma, ``et`` (N,) exponent of tau, ``y`` (N, m),
-    ``rule`` (Q (N,m,m), a (N,m), d (N,)) the normalised rule in ``e``, ``conic`` the full
-    main problem (objective ``|e|^2``), ``trust`` whether a trust ball was appended.
+    ``u = sigma (c + tau e)`` with the centre ``c`` (scaled units): the target ``y = u_t /
+    sigma`` by default (``tau`` the first-order distance to the violated constraints), 0 with
+    ``translate=False`` (``tau = 1``: constraint values without the translation's
+    cancellation), or a given point ``centre`` (u units; ``tau ~ |centre - u_t|``), to polish
+    and certify an answer in coordinates centred on it.
+
+    Attributes: ``es`` (N,) exponent of sigma, ``et`` (N,) exponent of tau, ``y`` (N, m) the
+    target, ``c`` (N, m) the centre, ``conic`` the main problem (objective
+    ``|e + (c - y)/tau|^2``), ``trust`` whether a trust ball was appended.
     """
 
-    def __init__(self, P: Problem, *, trust: bool = False):
+    def __init__(self, P: Problem, *, trust: bool = False, translate: bool = True, centre=None):
         N, m = P.N, P.m
         dt, dev = P.u_nom.dtype, P.u_nom.device
         mag = P.u_nom.abs().amax(-1)
@@ -63,72 +70,104 @@ class Scaled:
         p1 = _ld(P.p, es - ec)
         s1 = _ld(P.s, -ec)
         y = _ld(P.u_nom, -es)
-        Hy = torch.einsum("nij,nj->ni", H1, y)
-        g = (y * Hy).sum(-1) + (p1 * y).sum(-1) + s1
-        grad = 2 * Hy + p1
-        gn = torch.linalg.vector_norm(grad, dim=-1)
-        lam = H1.abs().flatten(1).amax(-1) * m if N else gn
-        d_rule = torch.where(gn > 0, g / torch.clamp(gn, min=1e-300),
-                             torch.sqrt(torch.clamp(g, min=0) / torch.clamp(lam, min=1e-300)))
-        d_rule = torch.where(g > 0, torch.nan_to_num(d_rule, posinf=1.0).clamp(max=2.0 ** 60),
-                             torch.zeros_like(g))
-        dist = d_rule
-        rows_G, rows_h = [], []
-        eye = torch.eye(m, dtype=dt, device=dev).expand(N, m, m)
+        lo1 = hi1 = r1 = b1 = None
         if P.kind == "box":
             lo1, hi1 = _ld(P.lo, -es), _ld(P.hi, -es)
-            dist = torch.maximum(dist, torch.maximum(lo1 - y, y - hi1).amax(-1).clamp(min=0))
         elif P.kind == "norm":
             r1 = _ld(P.r, -es)
-            yn = torch.linalg.vector_norm(y, dim=-1)
-            dist = torch.maximum(dist, (yn - r1).clamp(min=0))
         if P.k > 0:
             b1 = _ld(P.b, -es)
-            dist = torch.maximum(dist, (torch.einsum("nkm,nm->nk", P.A, y) - b1).amax(-1).clamp(min=0))
+        d_y = self._distance(P, H1, p1, s1, y, lo1, hi1, r1, b1)
+        if centre is not None:
+            c = _ld(centre, -es)
+            dist = torch.linalg.vector_norm(c - y, dim=-1)
+        elif translate:
+            c = y
+            dist = d_y
+        else:
+            c = torch.zeros_like(y)
+            dist = torch.zeros_like(y[:, 0])
         et = torch.where(dist > 0, _exp(dist), torch.zeros_like(dist, dtype=torch.long)).clamp(min=_TINY_EXP)
-        self.es, self.et, self.y = es, et, y
+        self.es, self.et, self.y, self.c = es, et, y, c
         tau = _ld(torch.ones_like(dist), et)
-        # rule in e: tau^2 H1, tau grad, g; normalised by a power of two
-        Q, a, d = self._norm(_ld(H1, 2 * et), _ld(grad, et), g)
-        self.rule = (Q, a, d)
-        Qs, As, Ds = [Q], [a], [d]
+        Hc_ = torch.einsum("nij,nj->ni", H1, c)
+        g = (c * Hc_).sum(-1) + (p1 * c).sum(-1) + s1
+        eye = torch.eye(m, dtype=dt, device=dev).expand(N, m, m)
+        # rounding scale of every row's value at the centre, in the row's own units
+        g_size = (c * torch.einsum("nij,nj->ni", H1.abs(), c.abs()).abs()).abs().sum(-1) \
+            + (p1 * c).abs().sum(-1) + s1.abs()
+        Q, a, d, sz = self._norm(_ld(H1, 2 * et), _ld(2 * Hc_ + p1, et), g, g_size)
+        Qs, As, Ds, sizes = [Q], [a], [d], [sz]
         if P.kind == "norm":
-            qb, ab, db = self._norm(_ld(eye, 2 * et), _ld(2 * y, et), (yn - r1) * (yn + r1))
+            cn = torch.linalg.vector_norm(c, dim=-1)
+            qb, ab, db, szb = self._norm(_ld(eye, 2 * et), _ld(2 * c, et), (cn - r1) * (cn + r1),
+                                         cn * cn + r1 * r1)
             Qs.append(qb)
             As.append(ab)
             Ds.append(db)
-        if trust:
-            lb = torch.maximum(torch.linalg.vector_norm(y, dim=-1) / tau, torch.ones_like(tau))
-            R = TRUST_FACTOR * lb
-            Qs.append(eye / (R * R)[:, None, None])
-            As.append(torch.zeros(N, m, dtype=dt, device=dev))
-            Ds.append(-torch.ones(N, dtype=dt, device=dev))
+            sizes.append(szb)
+        off = _ld(c - y, -et)  # objective |e + off|^2
+        if trust:  # |u - u_t| <= R: in e, |e + off|^2 <= (R / tau)^2
+            R = TRUST_FACTOR * torch.maximum(torch.linalg.vector_norm(y, dim=-1), d_y) / tau
+            R = torch.where(R > 0, R, torch.ones_like(R))
+            R2 = (R * R)[:, None]
+            Qs.append(eye / R2[..., None])
+            As.append(2 * off / R2)
+            Ds.append((off * off).sum(-1) / R2[:, 0] - 1)
+            sizes.append(torch.ones_like(R))
+        rows_G, rows_h = [], []
         if P.kind == "box":
             rows_G += [eye, -eye]
-            rows_h += [_ld(hi1 - y, -et), _ld(y - lo1, -et)]
+            rows_h += [_ld(hi1 - c, -et), _ld(c - lo1, -et)]
+            sizes += [_ld(hi1.abs() + c.abs(), -et), _ld(lo1.abs() + c.abs(), -et)]
         if P.k > 0:
             rows_G.append(P.A)
-            rows_h.append(_ld(b1 - torch.einsum("nkm,nm->nk", P.A, y), -et))
+            rows_h.append(_ld(b1 - torch.einsum("nkm,nm->nk", P.A, c), -et))
+            sizes.append(_ld(b1.abs() + torch.einsum("nkm,nm->nk", P.A.abs(), c.abs()), -et))
         G = torch.cat(rows_G, 1) if rows_G else torch.zeros(N, 0, m, dtype=dt, device=dev)
         h = torch.cat(rows_h, 1) if rows_h else torch.zeros(N, 0, dtype=dt, device=dev)
-        self.conic = Conic(F=eye.clone(), phi=torch.zeros(N, m, dtype=dt, device=dev),
-                           Q=torch.stack(Qs, 1), a=torch.stack(As, 1), d=torch.stack(Ds, 1), G=G, h=h)
+        sizes = [x if x.dim() == 2 else x.unsqueeze(-1) for x in sizes]
+        self.conic = Conic(F=eye.clone(), phi=2 * off, Q=torch.stack(Qs, 1), a=torch.stack(As, 1),
+                           d=torch.stack(Ds, 1), G=G, h=h, f0=(off * off).sum(-1),
+                           size=torch.cat(sizes, 1))
         self.trust = trust
 
     @staticmethod
-    def _norm(Q, a, d):
+    def _distance(P, H1, p1, s1, y, lo1, hi1, r1, b1):
+        """Largest first-order distance from ``y`` to a violated constraint (0: none)."""
+        m = y.shape[-1]
+        Hy = torch.einsum("nij,nj->ni", H1, y)
+        g = (y * Hy).sum(-1) + (p1 * y).sum(-1) + s1
+        gn = torch.linalg.vector_norm(2 * Hy + p1, dim=-1)
+        lam = H1.abs().flatten(1).amax(-1) * m
+        d_rule = torch.where(gn > 0, g / torch.clamp(gn, min=1e-300),
+                             torch.sqrt(torch.clamp(g, min=0) / torch.clamp(lam, min=1e-300)))
+        dist = torch.where(g > 0, torch.nan_to_num(d_rule, posinf=1.0).clamp(max=2.0 ** 60), torch.zeros_like(g))
+        if P.kind == "box":
+            dist = torch.maximum(dist, torch.maximum(lo1 - y, y - hi1).amax(-1).clamp(min=0))
+        elif P.kind == "norm":
+            dist = torch.maximum(dist, (torch.linalg.vector_norm(y, dim=-1) - r1).clamp(min=0))
+        if P.k > 0:
+            dist = torch.maximum(dist, (torch.einsum("nkm,nm->nk", P.A, y) - b1).amax(-1).clamp(min=0))
+        return dist
+
+    @staticmethod
+    def _norm(Q, a, d, size=None):
+        """Row divided by a power of two ~ its largest coefficient; ``size`` (the rounding
+        scale of its value at the centre) divided alike and returned last."""
         k = torch.maximum(torch.maximum(_exp(Q.abs().flatten(1).amax(-1)), _exp(a.abs().amax(-1))),
                           _exp(d.abs()))
         k = torch.where(k < -50000, torch.zeros_like(k), k)
-        return _ld(Q, -k), _ld(a, -k), _ld(d, -k)
+        out = (_ld(Q, -k), _ld(a, -k), _ld(d, -k))
+        return out if size is None else out + (_ld(size, -k),)
 
     def to_u(self, e: torch.Tensor) -> torch.Tensor:
-        """``u = sigma (y + tau e)``, shape (N, m)."""
-        return _ld(self.y + _ld(e, self.et), self.es)
+        """``u = sigma (c + tau e)``, shape (N, m)."""
+        return _ld(self.c + _ld(e, self.et), self.es)
 
     def to_e(self, u: torch.Tensor) -> torch.Tensor:
-        """``e = (u / sigma - y) / tau``, shape (N, m)."""
-        return _ld(_ld(u, -self.es) - self.y, -self.et)
+        """``e = (u / sigma - c) / tau``, shape (N, m)."""
+        return _ld(_ld(u, -self.es) - self.c, -self.et)
 
 
 def scale_problem(P: Problem, *, trust: bool = False) -> Scaled:

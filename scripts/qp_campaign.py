@@ -1,0 +1,308 @@
+"""Campaign: netalt.qp against independent solvers on random per-agent problems.
+
+Run:  OMP_NUM_THREADS=1 .venv/bin/python scripts/qp_campaign.py --problems 10000 [--seed 0]
+      [--solver auto] [--batch 250]
+
+Every problem: m in 1..6, H PSD / rank-deficient / indefinite / h I / 0 / negative, bounds
+none / box / norm, 0-3 extra rows, |p| and |s| from 1e-6 to 1e12, |u_t| from 1e-3 to 1e3; each
+batch mixes all of them. The reference is cvxpy + Clarabel on the convexified problem (the
+problem docs/solvers.md says is solved), refined by SLSQP from Clarabel's point; infeasible
+verdicts are checked against Clarabel's, and infeasible answers against the reference minimum
+of the violation (Clarabel on ``min rule`` over U ∩ rows, within the documented trust ball when
+U is unbounded). Batch independence: every batch is solved again reversed and in chunks of 7.
+Prints the counts; exit status 1 if any criterion fails.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import torch
+
+import netalt.qp as Q
+from netalt.qp._scale import TRUST_FACTOR
+
+SUB_TOL = 1e-8  # relative suboptimality allowed
+FEAS_TOL = 1e-9  # relative feasibility of a reference point
+
+
+def random_problem(rng, N, m, kind, k):
+    """One batch of N agents of input dimension m (numpy arrays)."""
+    H = np.zeros((N, m, m))
+    for i in range(N):
+        t = rng.integers(6)
+        M = rng.normal(size=(m, m))
+        if t == 0:  # PSD full rank
+            H[i] = M @ M.T / m
+        elif t == 1:  # PSD rank one (the unicycle case)
+            v = rng.normal(size=m)
+            H[i] = np.outer(v, v)
+        elif t == 2:  # indefinite
+            H[i] = (M + M.T) / 2
+        elif t == 3:
+            H[i] = rng.uniform(0, 2) * np.eye(m)
+        elif t == 4:
+            H[i] = 0.0
+        else:  # negative semidefinite
+            H[i] = -M @ M.T / m
+        H[i] *= 10.0 ** rng.uniform(-6, 6) if rng.random() < 0.3 else 1.0
+    p = rng.normal(size=(N, m)) * (10.0 ** rng.uniform(-6, 12, size=(N, 1)))
+    s = rng.normal(size=N) * 10.0 ** rng.uniform(-6, 12, size=N)
+    u0 = rng.normal(size=(N, m)) * 10.0 ** rng.uniform(-3, 3, size=(N, 1))
+    b = dict(kind=kind)
+    if kind == "box":
+        sc = 10.0 ** rng.uniform(-2, 2, size=(N, 1))
+        b.update(lower=-rng.uniform(0.1, 2, size=(N, m)) * sc, upper=rng.uniform(0.1, 2, size=(N, m)) * sc)
+    elif kind == "norm":
+        b.update(radius=rng.uniform(0.1, 2, size=N) * 10.0 ** rng.uniform(-2, 2, size=N))
+    A = bb = None
+    if k:
+        A = rng.normal(size=(N, k, m))
+        # rows through a random point of U (so U ∩ rows is not empty), shifted outward
+        x = rng.normal(size=(N, m)) * 0.3
+        if kind == "box":
+            x = np.clip(x, b["lower"], b["upper"])
+        elif kind == "norm":
+            x = x * np.minimum(1, b["radius"] / np.maximum(np.linalg.norm(x, axis=1), 1e-300))[:, None]
+        bb = np.einsum("nkm,nm->nk", A, x) + rng.uniform(0, 1, size=(N, k))
+    return H, p, s, u0, b, A, bb
+
+
+def _bounds(b, N):
+    kw = {key: torch.tensor(v) for key, v in b.items() if key != "kind"}
+    return Q.InputBounds(b["kind"], **kw)
+
+
+def _psd(H):
+    ev, V = np.linalg.eigh(H)
+    sc = max(np.abs(ev).max(), 1e-300)
+    ev = np.where(ev < -1e-13 * (1 + np.abs(H).max()), 0.0, ev)
+    ev = np.clip(ev, 0, None)
+    return V, ev, sc
+
+
+def reference(Hi, pi, si, ui, b, i, Ai, bi, objective="distance", trust=None):
+    """cvxpy + Clarabel on the convexified problem (rule normalised by its largest
+    coefficient, a plain conditioning step). ``objective='violation'``: min rule over U ∩ rows.
+    Returns (x or None, status)."""
+    import cvxpy as cp
+
+    m = ui.size
+    V, ev, _ = _psd(Hi)
+    c = max(np.abs(Hi).max(), np.abs(pi).max(), abs(si), 1e-300)
+    L = V * np.sqrt(ev / c)
+    u = cp.Variable(m)
+    rule = cp.sum_squares(L.T @ u) + (pi / c) @ u + si / c
+    cons = []
+    if b["kind"] == "box":
+        cons += [u >= b["lower"][i], u <= b["upper"][i]]
+    elif b["kind"] == "norm":
+        cons += [cp.norm(u) <= b["radius"][i]]
+    if Ai is not None:
+        cons += [Ai @ u <= bi]
+    if trust is not None:
+        cons += [cp.norm(u - ui) <= trust]
+    if objective == "distance":
+        pr = cp.Problem(cp.Minimize(cp.sum_squares(u - ui) / max(1.0, float(ui @ ui))), cons + [rule <= 0])
+    else:
+        pr = cp.Problem(cp.Minimize(rule), cons)
+    try:
+        pr.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    except Exception as exc:  # noqa: BLE001 - a reference failure is counted, not fatal
+        return None, f"error {type(exc).__name__}"
+    if u.value is None:
+        return None, pr.status
+    return np.asarray(u.value), pr.status
+
+
+def conv_rule(Hi, pi, si, x):
+    V, ev, _ = _psd(Hi)
+    y = V.T @ x
+    terms = np.abs(ev) @ (y * y) + np.abs(pi) @ np.abs(x) + abs(si)
+    return (ev @ (y * y) + pi @ x + si), terms
+
+
+def feasible_rel(Hi, pi, si, x, b, i, Ai, bi, tol=FEAS_TOL):
+    g, t = conv_rule(Hi, pi, si, x)
+    ok = g <= tol * t
+    if b["kind"] == "box":
+        sc = np.abs(b["lower"][i]).max() + np.abs(b["upper"][i]).max()
+        ok &= (x >= b["lower"][i] - tol * sc).all() and (x <= b["upper"][i] + tol * sc).all()
+    elif b["kind"] == "norm":
+        ok &= np.linalg.norm(x) <= b["radius"][i] * (1 + tol)
+    if Ai is not None:
+        ok &= (Ai @ x - bi <= tol * (np.abs(bi) + np.abs(Ai) @ np.abs(x) + 1e-300)).all()
+    return bool(ok)
+
+
+def refine(Hi, pi, si, ui, b, i, Ai, bi, x0):
+    """SLSQP from Clarabel's point (an independent second opinion, kept if better and feasible)."""
+    from scipy.optimize import minimize
+
+    V, ev, _ = _psd(Hi)
+    c = max(np.abs(Hi).max(), np.abs(pi).max(), abs(si), 1e-300)
+    Hc = (V * ev) @ V.T / c
+    sc = max(1.0, float(ui @ ui))
+    cons = [{"type": "ineq", "fun": lambda u: -(u @ Hc @ u + pi / c @ u + si / c), "jac": lambda u: -(2 * Hc @ u + pi / c)}]
+    if b["kind"] == "box":
+        cons += [{"type": "ineq", "fun": lambda u: u - b["lower"][i]}, {"type": "ineq", "fun": lambda u: b["upper"][i] - u}]
+    elif b["kind"] == "norm":
+        cons += [{"type": "ineq", "fun": lambda u: b["radius"][i] ** 2 - u @ u}]
+    if Ai is not None:
+        cons += [{"type": "ineq", "fun": lambda u: bi - Ai @ u, "jac": lambda u: -Ai}]
+    try:
+        r = minimize(lambda u: (u - ui) @ (u - ui) / sc, x0, jac=lambda u: 2 * (u - ui) / sc, method="SLSQP",
+                     constraints=cons, options={"ftol": 1e-16, "maxiter": 200})
+        return r.x
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def run(args) -> int:
+    rng = np.random.default_rng(args.seed)
+    counts = dict(problems=0, feasible=0, infeasible=0, suboptimal=0, false_infeasible=0,
+                  false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
+                  unbounded_answer=0, safe=0, worst_rel_sub=0.0)
+    t_solve = 0.0
+    examples = []
+    dumps = []
+    while counts["problems"] < args.problems:
+        N = args.batch
+        m = int(rng.integers(1, 7))
+        kind = ["none", "box", "norm"][int(rng.integers(3))]
+        k = int(rng.choice([0, 0, 1, 3]))
+        H, p, s, u0, b, A, bb = random_problem(rng, N, m, kind, k)
+        bt = _bounds(b, N)
+        At = None if A is None else torch.tensor(A)
+        bbt = None if bb is None else torch.tensor(bb)
+        t0 = time.perf_counter()
+        r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0), bounds=bt, A=At, b=bbt,
+                    solver=args.solver)
+        t_solve += time.perf_counter() - t0
+        u = r.u.numpy()
+        # batch independence: reversed, and in chunks of 7
+        rev = np.arange(N)[::-1].copy()
+        bt_r = _bounds({kk: (v[rev] if kk != "kind" else v) for kk, v in b.items()}, N)
+        rr = Q.solve(torch.tensor(H[rev]), torch.tensor(p[rev]), torch.tensor(s[rev]), torch.tensor(u0[rev]),
+                     bounds=bt_r, A=None if A is None else torch.tensor(A[rev]),
+                     b=None if bb is None else torch.tensor(bb[rev]), solver=args.solver)
+        u_alt = np.empty_like(u)
+        u_alt[rev] = rr.u.numpy()
+        for c0 in range(0, N, 7):
+            sl = slice(c0, min(N, c0 + 7))
+            bc = _bounds({kk: (v[sl] if kk != "kind" else v) for kk, v in b.items()}, N)
+            rc = Q.solve(torch.tensor(H[sl]), torch.tensor(p[sl]), torch.tensor(s[sl]), torch.tensor(u0[sl]),
+                         bounds=bc, A=None if A is None else torch.tensor(A[sl]),
+                         b=None if bb is None else torch.tensor(bb[sl]), solver=args.solver)
+            dep = np.linalg.norm(rc.u.numpy() - u[sl], axis=1) > 1e-12 * (1 + np.linalg.norm(u[sl], axis=1))
+            counts["batch_dependent"] += int(dep.sum())
+        dep = np.linalg.norm(u_alt - u, axis=1) > 1e-12 * (1 + np.linalg.norm(u, axis=1))
+        counts["batch_dependent"] += int(dep.sum())
+        feas = r.feasible.numpy()
+        fb = r.fallback.numpy()
+
+        def record(i, info):
+            examples.append(info)
+            dumps.append((info, dict(H=H[i], p=p[i], s=s[i], u0=u0[i], fb=int(fb[i]),
+                                     b={kk: (v[i] if kk != "kind" else v) for kk, v in b.items()},
+                                     A=None if A is None else A[i], bb=None if bb is None else bb[i])))
+
+        for i in range(N):
+            counts["problems"] += 1
+            Ai = None if A is None else A[i]
+            bi = None if bb is None else bb[i]
+            counts["safe"] += int(fb[i] == Q.FALLBACK_SAFE)
+            if not np.isfinite(u[i]).all():
+                counts["unbounded_answer"] += 1
+                continue
+            x, st = reference(H[i], p[i], s[i], u0[i], b, i, Ai, bi)
+            ref_feasible = x is not None and st in ("optimal", "optimal_inaccurate")
+            if ref_feasible:
+                cand = [x]
+                y = refine(H[i], p[i], s[i], u0[i], b, i, Ai, bi, x)
+                if y is not None:
+                    cand.append(y)
+                cand = [c for c in cand if feasible_rel(H[i], p[i], s[i], c, b, i, Ai, bi)]
+                if not cand:
+                    ref_feasible = None  # the reference could not produce a feasible point
+            if feas[i]:
+                counts["feasible"] += 1
+                if not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9):
+                    # within the caller's absolute tol: allowed (documented); else a false feasible
+                    g, _ = conv_rule(H[i], p[i], s[i], u[i])
+                    if g > 1e-9:
+                        counts["false_feasible"] += 1
+                        record(i, ("false_feasible", m, kind, k, i))
+                        continue
+                if ref_feasible:
+                    f = float((u[i] - u0[i]) @ (u[i] - u0[i]))
+                    fr = min(float((c - u0[i]) @ (c - u0[i])) for c in cand)
+                    rel = (f - fr) / max(fr, 1e-300)
+                    if fr == 0.0:
+                        rel = 0.0 if f == 0.0 else np.inf
+                    counts["worst_rel_sub"] = max(counts["worst_rel_sub"], rel)
+                    if rel > SUB_TOL:
+                        counts["suboptimal"] += 1
+                        record(i, ("suboptimal", rel, m, kind, k, i))
+                elif ref_feasible is None:
+                    counts["reference_failed"] += 1
+            else:
+                counts["infeasible"] += 1
+                if ref_feasible:
+                    counts["false_infeasible"] += 1
+                    record(i, ("false_infeasible", m, kind, k, i, st))
+                    continue
+                if ref_feasible is None:
+                    counts["reference_failed"] += 1
+                    continue
+                trust = None
+                if kind == "none":
+                    gy, _ = conv_rule(H[i], p[i], s[i], u0[i])
+                    V, ev, _ = _psd(H[i])
+                    grad = 2 * (V * ev) @ V.T @ u0[i] + p[i]
+                    trust = TRUST_FACTOR * max(np.linalg.norm(u0[i]), gy / max(np.linalg.norm(grad), 1e-300))
+                xv, stv = reference(H[i], p[i], s[i], u0[i], b, i, Ai, bi, objective="violation", trust=trust)
+                if xv is None:
+                    counts["reference_failed"] += 1
+                    continue
+                gv, tv = conv_rule(H[i], p[i], s[i], xv)
+                go, to = conv_rule(H[i], p[i], s[i], u[i])
+                if go > gv + 1e-8 * max(tv, to):
+                    counts["not_violation_minimiser"] += 1
+                    record(i, ("not_violation_minimiser", go, gv, m, kind, k, i))
+                if trust is not None and np.linalg.norm(u[i] - u0[i]) > trust * (1 + 1e-9):
+                    counts["unbounded_answer"] += 1
+        if args.verbose:
+            print(counts, flush=True)
+    counts["solve_seconds"] = round(t_solve, 2)
+    if args.dump:
+        import pickle
+
+        with open(args.dump, "wb") as fh:
+            pickle.dump(dumps, fh)
+    for key, v in counts.items():
+        print(f"{key}: {v}")
+    for ex in examples[:20]:
+        print("example:", ex)
+    bad = sum(counts[c] for c in ("suboptimal", "false_infeasible", "false_feasible", "not_violation_minimiser",
+                                   "batch_dependent", "unbounded_answer"))
+    return 1 if bad else 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--problems", type=int, default=10000)
+    ap.add_argument("--batch", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solver", default="auto")
+    ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--dump", default="", help="pickle the failing problems to this file")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    return run(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
