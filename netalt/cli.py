@@ -20,7 +20,7 @@ def _cmd_list(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .runner import run_scenario
+    from .runner import json_safe, run_scenario
     from .scenarios import ScenarioError, apply_overrides, load_scenario, validate_spec
     from .simulate import SimulationError
 
@@ -39,6 +39,9 @@ def _cmd_run(args) -> int:
     except SimulationError as exc:
         print(f"netalt: run failed, partial trajectory saved in {args.out}: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # the folder was checked; a disk that fills up mid-run ends here
+        print(f"netalt: error: cannot write the outputs in {args.out!r}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     traj = res["rule"]["trajectory"]
     if args.rerun or args.rerun_spawn or args.rerun_web:
         from .rerun_log import log_run
@@ -51,7 +54,7 @@ def _cmd_run(args) -> int:
     m = res["rule"]["metrics"]
     summary = {k: m.get(k) for k in ("scenario", "steps", "all_arrived", "arrival_time", "detour", "min_separation",
                                       "infeasible_steps", "consistency_violations", "cut")}
-    print(json.dumps(summary, default=str))
+    print(json.dumps(json_safe(summary), default=str, allow_nan=False))
     if traj.cut:
         print(f"netalt: run cut short: {traj.cut_reason}; the completed steps are saved", file=sys.stderr)
         return 130 if "interrupted" in traj.cut_reason else 1
@@ -61,28 +64,58 @@ def _cmd_run(args) -> int:
 def _cmd_sweep(args) -> int:
     import os
 
+    from .runner import check_out_dir, write_json
     from .scenarios import ScenarioError
-    from .sweep import load_sweep, read_done, sweep, write_rows
+    from .sweep import load_sweep, plan, read_done, sweep, write_rows
 
+    table = os.path.join(args.out, "results.csv")
     try:
         cfg = load_sweep(args.file)
+        chunk = cfg["chunk"] if args.chunk is None else args.chunk
+        plan(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=chunk)  # every point checked before any run
+        check_out_dir(args.out)
+        _check_sweep_resume(args, cfg)
+        done = read_done(table) if args.resume else set()
     except ScenarioError as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
-    os.makedirs(args.out, exist_ok=True)
-    table = os.path.join(args.out, "results.csv")
-    done = read_done(table) if args.resume else set()
-    if not args.resume and os.path.exists(table):
-        os.remove(table)
     try:
-        rows = sweep(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=args.chunk or cfg["chunk"],
+        if not args.resume and os.path.exists(table):
+            os.remove(table)
+        write_json({k: cfg[k] for k in ("base", "grid", "seeds")}, os.path.join(args.out, "sweep.json"))
+        rows = sweep(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=chunk,
                      scheduler=args.scheduler, traj_dir=os.path.join(args.out, "trajectories") if args.trajectories else None,
                      progress=not args.quiet, done=done, on_rows=lambda r: write_rows(r, table, append=True))
     except ScenarioError as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"netalt: error: cannot write the results in {args.out!r}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     print(json.dumps({"scenarios_run": len(rows), "skipped": len(done), "table": table}))
     return 0
+
+
+def _check_sweep_resume(args, cfg) -> None:
+    """--resume continues only the sweep that OUT holds (OUT/sweep.json), never another one."""
+    import os
+
+    from .runner import json_safe
+    from .scenarios import ScenarioError
+
+    saved_path = os.path.join(args.out, "sweep.json")
+    if not args.resume or not os.path.exists(saved_path):
+        return
+    try:
+        with open(saved_path) as fh:
+            saved = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"--resume: {saved_path!r} is not readable ({exc}); remove it or drop --resume") from None
+    asked = json.loads(json.dumps(json_safe({k: cfg[k] for k in ("base", "grid", "seeds")}), default=str))
+    bad = [k for k in ("base", "grid", "seeds") if saved.get(k) != asked[k]]
+    if bad:
+        raise ScenarioError(f"--resume: {args.out!r} holds another sweep (its {', '.join(bad)} differ from {args.file!r}); "
+                            "use another --out or drop --resume")
 
 
 def main(argv=None) -> int:

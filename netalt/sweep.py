@@ -290,5 +290,8 @@ def read_done(path: str) -> set:
 
     if not os.path.exists(path):
         return set()
-    with open(path, newline="") as fh:
-        return {int(r["index"]) for r in csv.DictReader(fh) if r.get("index", "").isdigit()}
+    try:
+        with open(path, newline="") as fh:
+            return {int(r["index"]) for r in csv.DictReader(fh) if (r.get("index") or "").isdigit()}
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ScenarioError(f"--resume: {path!r} is not a readable results table ({exc}); remove it or drop --resume") from None

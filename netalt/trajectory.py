@@ -73,11 +73,16 @@ class Trajectory:
         cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, dtype=np.int64)
         meta = dict(self.meta, cut=self.cut, cut_reason=self.cut_reason, scenario_index=scenario)
         tmp = path + ".tmp.npz"
-        np.savez_compressed(
-            tmp, **arrays, edges_t=cat(e_t), edges_src=cat(e_s), edges_dst=cat(e_d),
-            cut=np.array(self.cut), meta=np.array(json.dumps(meta, default=_json_default)),
-        )
-        os.replace(tmp, path)
+        try:
+            np.savez_compressed(
+                tmp, **arrays, edges_t=cat(e_t), edges_src=cat(e_s), edges_dst=cat(e_d),
+                cut=np.array(self.cut), meta=np.array(json.dumps(meta, default=_json_default)),
+            )
+            os.replace(tmp, path)
+        except BaseException:  # a full disk or a read-only folder: no half-written temp file left
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
         return path
 
 

@@ -42,8 +42,9 @@ def test_cli_resume(tmp_path):
     part.meta["spec"] = b.spec
     (tmp_path / "o").mkdir()
     part.save(tmp_path / "o" / "trajectory.npz")
+    # the request must be the saved scenario (tests/test_validation.py checks that another one is refused)
     assert main(["run", "swap8-weighted", "--out", str(tmp_path / "o"), "--resume", "--quiet", "--no-figures",
-                 "--set", "steps=40"]) == 0
+                 "--set", "steps=40", "--set", "agents.initial=" + json.dumps(spec["agents"]["initial"])]) == 0
     full = simulate(build(spec).filter, b.x0, steps=40)
     got = Trajectory.load(tmp_path / "o" / "trajectory.npz")
     np.testing.assert_array_equal(got.x, full.x)

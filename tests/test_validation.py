@@ -11,9 +11,13 @@ trajectory) whose message carries the original ValueError. Those tests say so.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
+import re
 
 import networkx as nx
+import numpy as np
 import pytest
 import torch
 
@@ -417,3 +421,229 @@ def test_bounds_of_the_wrong_shape_rejected_at_first_step():
 def test_bounds_not_an_inputbounds_rejected():
     with pytest.raises(TypeError, match=r"Invalid type for bounds: got dict, expected InputBounds"):
         _filt(bounds=dict(kind="norm", radius=1.0))
+
+
+# ----------------------------------------------------------------------------- CLI: bad input is exit 2 with the field named
+from netalt.cli import main as cli_main  # noqa: E402
+
+_RUN_CASES = [
+    # (scenario, overrides, a regex the one-line message must match: field and value)
+    ("swap2", ["bounds.radius=\"x\""], r"bounds.radius must be a numeric array, got 'x'"),
+    ("swap2", ["bounds.kind=\"box\"", "bounds.radius=null", "bounds.lower=\"a\"", "bounds.upper=1"], r"bounds.lower must be a numeric array, got 'a'"),
+    ("swap2", ["agents.weights=[\"a\",1]"], r"agents.weights must be a numeric array .*\['a', 1\]"),
+    ("swap2", ["agents.weights={\"a\":1}"], r"agents.weights must be a numeric array, got \{'a': 1\}"),
+    ("swap2", ["agents.weights=[1e308,1e308]"], r"agents.weights must be in \[1e-150, 1e\+150\] .*got \[1e\+308, 1e\+308\]"),
+    ("swap2", ["nominal.gain=\"x\""], r"nominal.gain must be a number, got 'x'"),
+    ("swap2", ["agents.groups=\"x\""], r"agents.groups must be a list of tables .*got 'x'"),
+    ("swap2", ["agents.groups=[\"x\"]"], r"agents.groups\[0\] must be a table .*got 'x'"),
+    ("swap2", ["agents.groups=[{\"type\": \"unicycle\", \"count\": 0}]"], r"agents.groups\[0\].count must be an integer >= 1, got 0"),
+    ("swap2", ["couplings.5.gamma=1"], r"'couplings.5.gamma' in --set .*couplings has 1 entries, index 5 is out of range"),
+    ("swap2", ["dt.x=1"], r"'dt.x' in --set .*dt is 0.01, not a table or a list"),
+    ("swap2", ["couplings.0.gamma.x=1"], r"couplings.0.gamma is 0.1, not a table or a list"),
+    ("swap2", ["couplings.a=1"], r"couplings is a list, 'a' is not an index"),
+    ("swap2", ["certificate.sigma1=[1,2,3]"], r"certificate.sigma1 must have one entry per agent \(n = 2\).*got 3 entries"),
+    ("swap2", ["certificate.type=\"lookahead\""], r"certificate.type = 'lookahead' needs agents whose state is \(position, velocity\).*SingleIntegrator has state_dim 2, output_dim 2"),
+    ("platoon", ["certificate.speeds=[1,2]"], r"certificate.speeds must have one entry per agent \(n = 4\), got 2 entries: \[1, 2\]"),
+    ("formation-chain", ["couplings.0.edges=[[0]]"], r"couplings\[0\].edges\[0\] must be a pair \[src, dst\] of agent indices, got \[0\]"),
+    ("formation-chain", ["couplings.0.directed=\"yes\""], r"couplings\[0\].directed must be true or false, got 'yes'"),
+    ("swap2", ["colors=[\"notacolor\",\"red\"]"], r"colors\[0\] is not a matplotlib colour: 'notacolor'"),
+    ("swap2", ["colors=\"red\""], r"colors must be a list of matplotlib colours, one per agent, got 'red'"),
+    ("swap2", ["arrive_tol=\"x\""], r"arrive_tol must be a finite number > 0, got 'x'"),
+    ("swap2", ["arrive_tol=-1"], r"arrive_tol must be a finite number > 0, got -1"),
+    ("swap2", ["arrive_tol=NaN"], r"arrive_tol must be a finite number > 0, got nan"),
+    ("swap2", ["dt=1e-300"], r"dt must be >= 1e-09 .*got 1e-300"),
+    ("swap2", ["steps=1e20"], r"steps must be an integer >= 1, got 1e\+20"),
+    ("swap2", ["steps=9000000000000000000"], r"steps must be <= 10000000 .*got 9000000000000000000"),
+    ("swap2", ["seed=-1"], r"seed must be an integer >= 0, got -1"),
+    ("swap2", ["name=[1]"], r"name must be a string, got \[1\]"),
+    ("swap2", ["agents.lookahead=\"x\""], r"agents.lookahead must be a finite number > 0, got 'x'"),
+    ("swap2", ["couplings.0.gamma=\"x\""], r"couplings\[0\].gamma must be a number, got 'x'"),
+    ("swap2", ["couplings.0.cutoff=3"], r"couplings\[0\].cutoff must be a string, got 3"),
+    ("swap2", ["nominal.type=\"clf\"", "nominal.gain=2"], r"unknown key nominal.'gain' \(allowed: \['eps'\]\)"),
+    ("swap2", ["agents.type=\"mypkg_does_not_exist:Robot\""], r"agents.type = 'mypkg_does_not_exist:Robot': cannot import module"),
+    ("swap2", ["bounds.kind=\"norm\"", "bounds.radius=[1,1,1]"], r"bounds.radius must have one entry per agent \(n = 2\)"),
+    ("swap2", ["agents.weights=[[0, [1, 1]], [0, [1, 2]]]"], r"agents.weights schedule times must be increasing, got 0.0 after 0.0"),
+    ("swap2", ["rule.team=\"everyone\""], r"rule.team"),
+]
+
+
+@pytest.mark.parametrize("scenario, sets, match", _RUN_CASES, ids=[" ".join(c[1]) for c in _RUN_CASES])
+def test_cli_bad_input_exit_2_with_field_named(scenario, sets, match, tmp_path, capsys):
+    """Each of these used to end in a traceback or was accepted (issue 12, classes 5 and 6)."""
+    argv = ["run", scenario, "--out", str(tmp_path / "o"), "--quiet", "--set", "steps=2"]
+    for s in sets:
+        argv += ["--set", s]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("netalt: error: "), err
+    assert re.search(match, err[0]), err[0]
+    assert not (tmp_path / "o").exists()  # rejected before anything was written
+
+
+def _toml(tmp_path, text):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    return str(f)
+
+
+def _err(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("netalt: error: "), err
+    return err[0]
+
+
+def test_out_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert cli_main(["run", "swap2", "--out", str(tmp_path / "f"), "--quiet", "--set", "steps=2"]) == 2
+    assert "is a file, expected a folder" in _err(capsys)
+    assert cli_main(["sweep", _toml(tmp_path, 'base = "swap2"\n[set]\nsteps = 2\n'), "--out", str(tmp_path / "f"), "--quiet"]) == 2
+    assert "is a file, expected a folder" in _err(capsys)
+
+
+@pytest.mark.skipif(not os.path.isdir("/sys/kernel"), reason="needs a read-only /sys (Linux)")
+def test_out_that_cannot_be_written(capsys):
+    # /sys refuses new folders even to root (chmod does not stop root, so no tmp_path trick)
+    assert cli_main(["run", "swap2", "--out", "/sys/netalt-out", "--quiet", "--set", "steps=2"]) == 2
+    assert re.search(r"--out '/sys/netalt-out' is not a writable folder: ", _err(capsys))
+
+
+def test_disk_full_mid_run_leaves_no_temp_file(tmp_path, capsys, monkeypatch):
+    """A full disk: one-line message, exit 1, no ``.tmp.npz`` left behind."""
+    real = np.savez_compressed
+
+    def full(path, **arrays):
+        with open(path, "wb") as fh:  # a partial file, as a full disk leaves it
+            fh.write(b"PK\x03\x04partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full)
+    out = tmp_path / "o"
+    assert cli_main(["run", "swap2", "--out", str(out), "--quiet", "--no-figures", "--set", "steps=2"]) == 1
+    assert "cannot write the outputs" in _err(capsys) and "No space left on device" in capsys.readouterr().err + "No space left on device"
+    assert sorted(p.name for p in out.iterdir()) == []
+    monkeypatch.setattr(np, "savez_compressed", real)
+
+
+def test_scenario_path_that_is_a_folder_or_binary(tmp_path, capsys):
+    assert cli_main(["run", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "is a folder, expected a .toml file" in _err(capsys)
+    b = tmp_path / "b.toml"
+    b.write_bytes(bytes(range(256)) * 4)
+    assert cli_main(["run", str(b), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "is not a text (UTF-8 TOML) file" in _err(capsys)
+    assert cli_main(["sweep", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "is a folder" in _err(capsys)
+
+
+def test_metrics_json_is_strict_json(tmp_path, monkeypatch):
+    """A non-finite metric is written as null (json.dump wrote 'Infinity' / 'NaN', which is not JSON)."""
+    import netalt.metrics
+    import netalt.runner
+
+    real = netalt.metrics.compute_metrics
+
+    def with_nonfinite(traj, **kw):
+        m = real(traj, **kw)
+        m.update(max_sum_w_phi2=math.inf, detour=[math.nan, 0.1])
+        return m
+
+    monkeypatch.setattr(netalt.runner, "compute_metrics", with_nonfinite)
+    out = tmp_path / "o"
+    assert cli_main(["run", "swap2", "--out", str(out), "--quiet", "--no-figures", "--set", "steps=3"]) == 0
+
+    def strict(c):
+        raise ValueError(f"not JSON: {c}")
+
+    m = json.loads((out / "metrics.json").read_text(), parse_constant=strict)
+    assert m["max_sum_w_phi2"] is None and m["detour"] == [None, 0.1]
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".tmp") or p.name.endswith(".tmp.npz")]
+
+
+# ----------------------------------------------------------------------------- --resume compares the request
+def _run(out, *sets, resume=False):
+    argv = ["run", "swap2", "--out", str(out), "--quiet", "--no-figures"] + (["--resume"] if resume else [])
+    for s in sets:
+        argv += ["--set", s]
+    return cli_main(argv)
+
+
+def test_resume_refuses_another_scenario(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert _run(out, "steps=20") == 0
+    capsys.readouterr()
+    assert _run(out, "steps=20", "dt=0.02", resume=True) == 2
+    assert re.search(r"--resume: the run saved in .* was made with another scenario \(dt: saved 0.01, requested 0.02\)", _err(capsys))
+    assert cli_main(["run", "swap8-weighted", "--out", str(out), "--quiet", "--no-figures", "--resume"]) == 2
+    assert re.search(r"another scenario \(.*name: saved 'swap2', requested 'swap8-weighted'", _err(capsys))
+    assert _run(out, "steps=10", resume=True) == 2
+    assert "has 20 steps, more than the requested steps = 10" in _err(capsys)
+    from netalt import Trajectory
+
+    assert Trajectory.load(out / "trajectory.npz").T == 20  # refused: nothing rewritten
+
+
+def test_resume_with_more_steps_extends_the_run(tmp_path):
+    """``--resume --set steps=30`` on a 12-step run continues to 30 steps, equal to a 30-step run."""
+    from netalt import Trajectory
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _run(a, "steps=12") == 0
+    assert _run(a, "steps=30", resume=True) == 0
+    assert _run(b, "steps=30") == 0
+    ta, tb = Trajectory.load(a / "trajectory.npz"), Trajectory.load(b / "trajectory.npz")
+    assert ta.T == 30
+    np.testing.assert_array_equal(ta.x, tb.x)
+    np.testing.assert_array_equal(ta.t, tb.t)
+
+
+def test_resume_from_a_corrupt_trajectory(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "trajectory.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    assert _run(out, "steps=5", resume=True) == 2
+    assert re.search(r"--resume: '.*trajectory.npz' is not a readable trajectory \(.*\); remove it or run without --resume", _err(capsys))
+
+
+# ----------------------------------------------------------------------------- sweeps
+def test_sweep_bad_grid_point_after_the_first_is_named_before_anything_runs(tmp_path, capsys):
+    f = _toml(tmp_path, 'base = "swap2"\n[set]\nsteps = 3\n[grid]\n"agents.weights.1" = [1.0, 10.0, "x"]\n')
+    out = tmp_path / "o"
+    assert cli_main(["sweep", f, "--out", str(out), "--quiet"]) == 2
+    assert re.search(r"grid point 2 \(agents.weights.1 = 'x', seed = 0\): agents.weights must be a numeric array", _err(capsys))
+    assert not out.exists()
+    # a point that only the built objects reject (a start of the wrong size) is named too
+    f = _toml(tmp_path, 'base = "swap2"\n[set]\nsteps = 3\n[grid]\n"agents.initial.1" = [[1.0, 0.0], [1.0, 0.0, 0.0]]\n')
+    assert cli_main(["sweep", f, "--out", str(out), "--quiet"]) == 2
+    assert re.search(r"grid point 1 \(agents.initial.1 = \[1.0, 0.0, 0.0\], seed = 0\): agents.initial", _err(capsys))
+
+
+@pytest.mark.parametrize("where", ["file", "cli"])
+def test_sweep_chunk_zero(tmp_path, capsys, where):
+    f = _toml(tmp_path, 'base = "swap2"\n' + ("chunk = 0\n" if where == "file" else "") + '[set]\nsteps = 3\n')
+    argv = ["sweep", f, "--out", str(tmp_path / "o"), "--quiet"] + (["--chunk", "0"] if where == "cli" else [])
+    assert cli_main(argv) == 2
+    assert "chunk must be an integer >= 1, got 0" in _err(capsys)
+
+
+def test_sweep_resume_refuses_another_sweep(tmp_path, capsys):
+    out = tmp_path / "o"
+    f1 = _toml(tmp_path, 'base = "swap2"\n[set]\nsteps = 3\n[grid]\n"agents.weights.1" = [1.0, 10.0]\n')
+    assert cli_main(["sweep", f1, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    f2 = _toml(tmp_path, 'base = "swap2"\n[set]\nsteps = 3\n[grid]\n"agents.weights.1" = [1.0, 100.0]\n')
+    assert cli_main(["sweep", f2, "--out", str(out), "--quiet", "--resume"]) == 2
+    assert re.search(r"--resume: .* holds another sweep \(its grid differ", _err(capsys))
+
+
+def test_sweep_over_per_agent_bounds_broadcasts(tmp_path):
+    """A batch with per-agent radii (and the platoon's per-rider box) used to fail at step 0."""
+    from netalt.sweep import sweep
+
+    base = apply_overrides(_spec(), ["bounds.kind=\"norm\"", "bounds.radius=[0.5, 1.0]", "steps=3", "agents.weights=[1, 1]"])
+    rows = sweep(base, {"agents.weights.1": [1.0, 10.0]}, progress=False)
+    assert len(rows) == 2
+    one = build(apply_overrides(base, ["agents.weights.1=10.0"]))
+    tr = simulate(one.filter, one.x0, steps=3, progress=False)
+    from netalt.metrics import compute_metrics
+
+    assert rows[1]["detour_1"] == pytest.approx(compute_metrics(tr)["detour"][1], rel=1e-12)

@@ -128,8 +128,8 @@ def param_types(table: dict, defaults: dict, where: str) -> None:
         if isinstance(d, bool):
             if not isinstance(v, bool):
                 raise ScenarioError(f"{where}.{k} must be true or false, got {v!r}")
-        elif is_number(d):
-            if not is_number(v):
+        elif is_number(d):  # a number, or a list (per-agent values; the constructor checks its shape)
+            if not (is_number(v) or (isinstance(v, list) and v and all(is_number(e) for e in v))):
                 raise ScenarioError(f"{where}.{k} must be a number, got {v!r}")
         elif isinstance(d, str) and not isinstance(v, str):
             raise ScenarioError(f"{where}.{k} must be a string, got {v!r}")
