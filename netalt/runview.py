@@ -118,12 +118,15 @@ class RunView:
         return [f"agent {i} (w={w[k, i]:.3g})" for i in range(self.n)]
 
     def plane(self, pts: np.ndarray | None = None) -> np.ndarray:
-        """Drawing coordinates ``(..., 2)`` of outputs ``(..., p)`` (default ``y``): the first two
-        entries, zero-padded when ``p < 2``."""
+        """Drawing coordinates ``(..., n, 2)`` of outputs ``(..., n, p)`` (default ``y``): the
+        first two entries; for 1-D outputs (a road) the position and one lane per agent
+        (agent ``i`` at height ``-i``), so that the order and the graph's edges show."""
         pts = self.y if pts is None else np.asarray(pts, dtype=np.float64)
         q = min(2, pts.shape[-1])
         out = np.zeros(pts.shape[:-1] + (2,), dtype=np.float64)
         out[..., :q] = pts[..., :q]
+        if pts.shape[-1] == 1:
+            out[..., 1] = -np.arange(pts.shape[-2], dtype=np.float64)
         return out
 
     def extent(self) -> float:

@@ -226,3 +226,21 @@ def test_web_viewer_serves(run):
             assert r.status == 200
     finally:
         rec.disconnect()
+
+
+def test_log_run_one_dimensional_outputs_on_lanes(tmp_path):
+    """A platoon (1-D outputs) is drawn along the road, one lane per rider."""
+    out = tmp_path / "pl"
+    spec = get_builtin("platoon")
+    spec["steps"] = 10
+    run_scenario(spec, str(out), figures=False, progress=False)
+    d = load_trajectory(os.path.join(out, "trajectory.npz"))
+    path = tmp_path / "pl.rrd"
+    log_run(d, path=str(path), quiet=True)
+    s, pos = _series(_read(str(path)), "/world/agents", "Points2D:positions")
+    np.testing.assert_array_equal(s, np.arange(10))
+    for k in (0, 9):
+        p = np.array(pos[k], dtype=np.float32)
+        np.testing.assert_array_equal(p[:, 0], d["x"][k, :, 0].astype(np.float32))
+        np.testing.assert_array_equal(p[:, 1], -np.arange(4, dtype=np.float32))
+    _verify(path)

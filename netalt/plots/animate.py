@@ -24,17 +24,6 @@ def frame_steps(T: int, max_frames: int) -> np.ndarray:
     return np.unique(np.linspace(0, T, k).round().astype(np.int64))
 
 
-def _frame_xy(v: RunView) -> np.ndarray:
-    """Drawing coordinates ``(T+1, n, 2)``: the plane for 2-D outputs; for 1-D outputs, the
-    position along the road and one lane per agent (so the graph's arrows show)."""
-    if v.p >= 2:
-        return v.plane()
-    xy = np.zeros(v.y.shape[:-1] + (2,))
-    xy[..., 0] = v.y[..., 0]
-    xy[..., 1] = -np.arange(v.n)
-    return xy
-
-
 def _limits(xy: np.ndarray, pad: float = 0.08):
     pts = xy.reshape(-1, 2)
     pts = pts[np.isfinite(pts).all(axis=1)]
@@ -65,7 +54,7 @@ def animate_run(run, path: str, *, fps: int = 15, max_frames: int = 120, dpi: in
 
     v = view_of(run)
     plt = _plt()
-    xy = _frame_xy(v)
+    xy = v.plane()  # 1-D outputs: one lane per agent
     frames = frame_steps(v.T, max_frames)
     cols, labs, _ = agent_style(v)
     fig, ax = plt.subplots(figsize=(7.4, 5) if v.p >= 2 else (8, 3))

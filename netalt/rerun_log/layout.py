@@ -22,8 +22,9 @@ _MUTUAL_COLOR = (150, 150, 150, 255)
 
 
 def radius_of(view: RunView) -> float:
-    """The drawn agent radius: 2 % of the largest side of the box around the run."""
-    return 0.02 * view.extent()
+    """The drawn agent radius: 2 % of the largest side of the box around the run (a fifth of
+    the lane spacing for 1-D outputs, whose box is as long as the road)."""
+    return 0.02 * view.extent() if view.p >= 2 else 0.2
 
 
 def star(center, r: float, k: int = 5) -> np.ndarray:
