@@ -93,7 +93,8 @@ def run_batch(specs, **rule_changes):
     weights = torch.tensor([s["agents"]["weights"] for s in specs], dtype=torch.float64)  # (B, n)
     f = b0.filter
     filt = HamiltonFilter(net, weights=weights, dt=f.dt, rule=dataclasses.replace(f.rule, **rule_changes),
-                          nominal=f.nominal, bounds=f.bounds, solver=f.solver, objective=f.objective)
+                          nominal=f.nominal, bounds=f.bounds, solver=f.solver, objective=f.objective,
+                          bounds_on=f.bounds_on)
     x0 = torch.cat([b.x0 for b in built])  # (B, n, d)
     t0 = time.perf_counter()
     traj = simulate(filt, x0, steps=STEPS, integrator=b0.integrator, progress=False)

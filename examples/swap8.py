@@ -86,7 +86,7 @@ labels = ["equal weights", "w_blue=1e6, w_orange=1e3"]
 
 # %%
 batch_filter = HamiltonFilter(built_w.net, weights=weights, dt=f.dt, rule=f.rule, nominal=f.nominal,
-                              bounds=f.bounds, solver=f.solver, objective=f.objective)
+                              bounds=f.bounds, solver=f.solver, objective=f.objective, bounds_on=f.bounds_on)
 x0 = built_w.x0.expand(2, -1, -1).clone()  # (B=2, n=8, d=2)
 
 t0 = time.perf_counter()

@@ -4,6 +4,7 @@ One call is the pipeline ``states -> edges -> fbar, g -> Lie terms -> rule rows 
 """
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from dataclasses import dataclass
 
@@ -20,7 +21,10 @@ from .rule import RuleOptions, RuleRows, input_rate, rule_rows
 from .team import TeamResult, team_inputs
 from .terms import LieTerms, lie_terms
 
-__all__ = ["HamiltonFilter", "FilterOutput"]
+__all__ = ["HamiltonFilter", "FilterOutput", "BOUNDS_ON"]
+
+#: What ``HamiltonFilter(bounds=...)`` limits: the total command ``u + u_N`` or the filtered ``u``.
+BOUNDS_ON = ("command", "input")
 
 
 @dataclass
@@ -40,6 +44,10 @@ class FilterOutput:
     team : TeamResult or None
         What the team rule did (``RuleOptions(team=...)``); None with the paper's filter.
     barrier : BarrierOutput or None (no barriers): values, rows, re-solved / relaxed agents
+        (with ``bounds_on="command"`` and an induced coupling its rows are in the command ``u + u_N``)
+    command : (B, n, m)
+        What each robot receives: ``u + u_N``, the filtered input plus the input command of the
+        induced couplings (``u`` itself when no coupling is induced).
     """
 
     u: torch.Tensor
@@ -52,6 +60,7 @@ class FilterOutput:
     edges: list[EdgeIndex]
     team: TeamResult | None = None
     barrier: BarrierOutput | None = None
+    command: torch.Tensor | None = None
 
 
 class HamiltonFilter:
@@ -77,6 +86,12 @@ class HamiltonFilter:
         Safety constraints (:mod:`netalt.barriers`), hard rows ``A u <= b`` of every QP, the
         baseline's too; where a barrier and the rule cannot both hold the rule is relaxed
         (reported in ``FilterOutput.barrier``). Default none.
+    bounds_on : {"command", "input"}
+        What ``bounds`` limit when a coupling is induced (its velocity is turned into an input
+        command ``u_N`` by :meth:`~netalt.agents.Agent.velocity_to_input`, so the robot receives
+        ``u + u_N``). ``"command"`` (default): the total ``u + u_N``, an actuator limit.
+        ``"input"``: the filtered ``u`` alone, the paper's ``u_i in U_i``. The same when no
+        coupling is induced. See docs/rule.md, "Actuator limits".
     """
 
     def __init__(
@@ -91,11 +106,14 @@ class HamiltonFilter:
         solver: str = "auto",
         objective: str = "track",
         barriers=(),
+        bounds_on: str = "command",
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
         if objective not in ("track", "min_norm"):
             raise ValueError(f"objective must be 'track' or 'min_norm', got {objective!r}")
+        if bounds_on not in BOUNDS_ON:
+            raise ValueError(f"Invalid value for bounds_on: got {bounds_on!r}, expected one of {BOUNDS_ON}")
         _check_solver(solver)
         _check_zero_admissible(bounds, net.m)
         self.net = net
@@ -104,9 +122,11 @@ class HamiltonFilter:
         self.dt = float(dt)
         self.rule = rule
         self.nominal = nominal if nominal is not None else MinNormCLF()
+        _check_input_reaches_certificate(net, self.nominal, rule)
         self.bounds = bounds
         self.solver = solver
         self.objective = objective
+        self.bounds_on = bounds_on
         self.barriers = _check_barriers(barriers, net)
 
     def __call__(self, x: torch.Tensor, u_prev: torch.Tensor, t: float = 0.0, *, create_graph: bool = False) -> FilterOutput:
@@ -123,39 +143,61 @@ class HamiltonFilter:
         m = net.m
         # The rows are built for the baseline too, to record what the rule would have said.
         rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
+        u_n = net.induced_input(x, edges)
+        u_n = None if u_n is None else u_n * mask
+        # In "command" mode every QP is posed in the command v = u + u_N, whose set is U itself.
+        c = u_n if self.bounds_on == "command" and self.bounds.kind != "none" else None
         if not self.rule.enabled:
-            u = _project_bounds(u_nom, self.bounds)
-            u, bout = self._barriers(x, edges, terms, w, u, u_nom, u_nom, None, mask)
+            v = _project_bounds(_shift(u_nom, c), self.bounds)
+            v, bout = self._barriers(x, edges, terms, w, v, u_nom, _shift(u_nom, c), None, mask, c)
+            u = _shift(v, c, -1.0)
             udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout)
-        target = u_nom if self.objective == "track" else torch.zeros_like(u_nom)
+            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout, _shift(u, u_n))
+        target = _shift(u_nom if self.objective == "track" else torch.zeros_like(u_nom), c)
+        qrows = rows if c is None else _in_command(rows, c)
         res = solve(
-            rows.H.reshape(B * n, m, m),
-            rows.p.reshape(B * n, m),
-            rows.s.reshape(B * n),
+            qrows.H.reshape(B * n, m, m),
+            qrows.p.reshape(B * n, m),
+            qrows.s.reshape(B * n),
             target.reshape(B * n, m),
             bounds=self.bounds,
             solver=self.solver,
         )
-        u = res.u.reshape(B, n, m)
+        v = res.u.reshape(B, n, m)
         team = None
         if self.rule.team != "off":
-            team = team_inputs(rows, w, target, u, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)
-            u = team.u
-        u = u * mask
-        u, bout = self._barriers(x, edges, terms, w, u, u_nom, target, (rows.H, rows.p, rows.s), mask)
+            team = team_inputs(qrows, w, target, v, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)
+            v = team.u
+        v = _shift(_shift(v, c, -1.0) * mask, c)
+        v, bout = self._barriers(x, edges, terms, w, v, u_nom, target, (qrows.H, qrows.p, qrows.s), mask, c)
         if bout is not None and bout.qp is not None:
             res = _merge(res, bout.qp, bout.resolved.reshape(-1))
+        u = _shift(v, c, -1.0)
         udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout)
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout, _shift(u, u_n))
 
-    def _barriers(self, x, edges, terms, w, u, u_nom, target, rule, mask):
-        """The barrier rows at ``x`` applied to the inputs ``u`` chosen without them."""
+    def _barriers(self, x, edges, terms, w, v, u_nom, target, rule, mask, c):
+        """The barrier rows at ``x`` applied to the inputs chosen without them; ``v``, ``target``
+        and ``rule`` in the command ``u + c`` when ``c`` is given (``A u <= b`` is ``A v <= b + A c``)."""
         if not self.barriers:
-            return u, None
+            return v, None
         bt = [barrier_terms(self.net, b, x, edges=edges, fbar=terms.fbar, g=terms.g) for b in self.barriers]
         brows = barrier_rows(bt, self.barriers, w, self.net.input_mask(), u_nom)
-        return enforce(bt, brows, u, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
+        if c is not None:
+            brows = dataclasses.replace(brows, b=brows.b + torch.einsum("bnkm,bnm->bnk", brows.A, c))
+        return enforce(bt, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
+
+
+def _shift(u: torch.Tensor, c: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:
+    """``u + sign c`` (``u`` itself when there is no shift ``c``)."""
+    return u if c is None else u + sign * c
+
+
+def _in_command(rows: RuleRows, c: torch.Tensor) -> RuleRows:
+    """The rule in the command ``v = u + c``: ``u^T H u + p.u + s`` at ``u = v - c`` is
+    ``v^T H v + (p - 2 H c).v + (s + c^T H c - p.c)``. ``c: (B, n, m)``."""
+    Hc = (rows.H @ c.unsqueeze(-1)).squeeze(-1)
+    return dataclasses.replace(rows, p=rows.p - 2.0 * Hc, s=rows.s + (c * Hc).sum(-1) - (rows.p * c).sum(-1))
 
 
 def _check_barriers(barriers, net: Network) -> list:
@@ -188,6 +230,45 @@ def _merge(res: QPResult, sub: QPResult, sel: torch.Tensor) -> QPResult:
         max_primal_residual=float(pr.detach().max()) if pr.numel() else 0.0,
         cutting_plane_iterations=res.cutting_plane_iterations + sub.cutting_plane_iterations,
         qpth_calls=res.qpth_calls + sub.qpth_calls, info=info,
+    )
+
+
+def _check_input_reaches_certificate(net: Network, nominal: NominalController, rule: RuleOptions) -> None:
+    """Reject a certificate whose ``L_g V_i`` is 0 at every probed state when the nominal or the
+    rule needs it: the min-norm CLF nominal is then 0 (the agent never sets off) and the first-order
+    rule has no input term (e.g. a double integrator with ``QuadraticGoal`` on its position:
+    relative degree two).  Probed on three random states per scenario around the goals (a fixed
+    generator: the global RNG is not touched); ``L_g V`` counts as 0 below ``1e-12 |dV/dx| |g|``."""
+    needs = isinstance(nominal, MinNormCLF) or (rule.enabled and rule.order == "first")
+    if not needs:
+        return
+    goals = net.certificate.goal_output()
+    B = goals.shape[0] if goals is not None and goals.ndim == 3 else 1  # a batched certificate needs its B
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    dead = torch.ones(net.n, dtype=torch.bool, device=net.device)
+    for _ in range(3):
+        x = torch.randn(B, net.n, net.d, generator=gen, dtype=net.dtype).to(net.device)
+        if goals is not None:  # around the goals, at a distance of order one, whatever their scale
+            x[..., : net.p] += goals.to(x).expand(B, net.n, net.p)
+        with torch.enable_grad():
+            xr = x.requires_grad_(True)
+            (dV,) = torch.autograd.grad(net.V(xr).sum(), xr)
+        G = net.g(x.detach())
+        LgV = torch.einsum("bnd,bndm->bnm", dV, G).norm(dim=-1)
+        scale = dV.norm(dim=-1) * G.flatten(2).norm(dim=-1)
+        dead &= ((LgV <= 1e-12 * scale) & (scale > 0)).all(0)
+    if not bool(dead.any()):
+        return
+    agents = dead.nonzero().flatten().tolist()
+    kinds = sorted({net.agent_types[int(net.type_index[i])].name for i in agents})
+    who = "the min-norm CLF nominal (MinNormCLF) would be 0 and these agents would never set off" \
+        if isinstance(nominal, MinNormCLF) else "the first-order rule would have no input term"
+    raise ValueError(
+        f"Invalid certificate for {', '.join(kinds)}: L_g V = 0 at every probed state for agents {agents[:10]}"
+        f"{' ...' if len(agents) > 10 else ''} ({type(net.certificate).__name__} does not see the input: relative "
+        f"degree two or more), so {who}. Fix: a certificate that sees the input, e.g. LookaheadGoal(goals, tau=0.5) "
+        "for double integrators (certificate.type = \"lookahead\" in a scenario), or a nominal controller of your "
+        "own that does not divide by L_g V (with rule.order = \"second\")"
     )
 
 

@@ -29,7 +29,9 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     arrive_tol : float
         An agent has arrived once its output is within this distance of its goal.
     outputs : (T+1, n, p) array, optional
-        Agent outputs over time; defaults to the first ``p`` state coordinates.
+        Agent outputs over time; default the recorded ``y`` (``Agent.output`` of every state: a
+        unicycle's look-ahead point, a double integrator's position); files without ``y`` fall
+        back to the first ``p`` state coordinates.
 
     Returns
     -------

@@ -144,6 +144,22 @@ class Network:
         """Agent outputs. ``x: (B, n, d) -> (B, n, p)``."""
         return self._nodes("output", x, lambda t: (self.p,))
 
+    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
+        """Every agent's :meth:`Agent.wrap_state` (angles in their principal range). ``x: (B, n, d) -> (B, n, d)``."""
+        B = x.shape[0]
+        out = x
+        for t, idx in zip(self.agent_types, self.groups):
+            if type(t).wrap_state is Agent.wrap_state:
+                continue
+            # Only this type's rows and state slots: padding coordinates are left as they are.
+            k = t.state_dim
+            rows = x[:, idx, :k].reshape(B * len(idx), k)
+            new = t.wrap_state(rows).reshape(B, len(idx), k)
+            if out is x:
+                out = x.clone()
+            out[:, idx, :k] = new
+        return out
+
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Uncoupled drift. ``x: (B, n, d) -> (B, n, d)``."""
         return self._nodes("f", x, lambda t: (self.d,))
@@ -199,21 +215,7 @@ class Network:
         for k, (c, e) in enumerate(zip(self.couplings, edges)):
             if e.num_edges == 0:
                 continue
-            # Gathers along one flattened axis: their backward is an index_add, much cheaper
-            # than the accumulating index_put of two-tensor advanced indexing.
-            xf = x.reshape(B * n, d)
-            x_dst = gather_rows(xf, e.dst_flat)
-            x_src = gather_rows(xf, e.src_flat) if src_states is None else src_states[k]
-            y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
-            y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
-            val = c.pair(x_dst, x_src, y_dst, y_src, e)
-            width = self.p if c.kind == "induced" else d
-            if tuple(val.shape) != (e.num_edges, width):
-                sym = "(E, p)" if c.kind == "induced" else "(E, d)"
-                raise ValueError(
-                    f"Invalid shape for pair() of {c!r}: got {tuple(val.shape)}, expected {sym} = {(e.num_edges, width)}"
-                )
-            agg = scatter_rows(val, e.dst_flat, B * n).reshape(B, n, width)
+            agg = self._coupling_sum(c, e, x, None if src_states is None else src_states[k])
             if c.kind == "induced":
                 induced = agg if induced is None else induced + agg
             else:
@@ -222,6 +224,51 @@ class Network:
             u_n = self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
             fbar = fbar + self._g_times(x, u_n)
         return fbar
+
+    def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
+        """The input command ``u_N(x)`` the induced couplings add (``eq:induced_net_dyn``).
+
+        An agent's robot receives ``u + u_N``: the filtered input plus its coupling's
+        velocity mapped through :meth:`Agent.velocity_to_input`.
+
+        Parameters
+        ----------
+        x : (B, n, d)
+        edges : one EdgeIndex per coupling
+
+        Returns
+        -------
+        (B, n, m), or None when no coupling is induced
+        """
+        B, n, _ = x.shape
+        induced = None
+        for c, e in zip(self.couplings, edges):
+            if c.kind != "induced":
+                continue
+            agg = x.new_zeros(B, n, self.p) if e.num_edges == 0 else self._coupling_sum(c, e, x, None)
+            induced = agg if induced is None else induced + agg
+        if induced is None:
+            return None
+        return self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
+
+    def _coupling_sum(self, c: Coupling, e: EdgeIndex, x: torch.Tensor, x_src: torch.Tensor | None) -> torch.Tensor:
+        """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``."""
+        B, n, d = x.shape
+        # Gathers along one flattened axis: their backward is an index_add, much cheaper
+        # than the accumulating index_put of two-tensor advanced indexing.
+        xf = x.reshape(B * n, d)
+        x_dst = gather_rows(xf, e.dst_flat)
+        x_src = gather_rows(xf, e.src_flat) if x_src is None else x_src
+        y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
+        y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
+        val = c.pair(x_dst, x_src, y_dst, y_src, e)
+        width = self.p if c.kind == "induced" else d
+        if tuple(val.shape) != (e.num_edges, width):
+            sym = "(E, p)" if c.kind == "induced" else "(E, d)"
+            raise ValueError(
+                f"Invalid shape for pair() of {c!r}: got {tuple(val.shape)}, expected {sym} = {(e.num_edges, width)}"
+            )
+        return scatter_rows(val, e.dst_flat, B * n).reshape(B, n, width)
 
     def _g_times(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)`` (no per-agent matrices for a constant g)."""

@@ -136,7 +136,10 @@ class Run:
         T = min([len(self._xs) - 1] + [len(v) for v in self._store.values()])
         t = self.t0 + self.dt * np.arange(T + 1)
         steps = {k: np.stack(v[:T]) if T else np.zeros((0, self.B)) for k, v in self._store.items() if k != "edges"}
-        return Trajectory(t=t, x=torch.stack(self._xs[: T + 1]).numpy(), steps=steps, goals=self.goals,
+        X = torch.stack(self._xs[: T + 1])
+        with torch.no_grad():  # the outputs (look-ahead points, positions) that metrics and figures use
+            Y = self.net.output(X.reshape((T + 1) * self.B, self.n, self.d)).reshape(T + 1, self.B, self.n, self.net.p)
+        return Trajectory(t=t, x=X.numpy(), y=Y.numpy(), steps=steps, goals=self.goals,
                           meta=dict(self.meta, steps_done=T), edges=list(self._store.get("edges", [])[:T]),
                           cut=self.is_cut, cut_reason=self.cut_reason)
 
@@ -153,16 +156,17 @@ def _numpy(v) -> np.ndarray:
 
 class StepFields(Recorder):
     """The inputs, CCLF values, rule residuals, weights, solver statuses, graph size and the
-    closest pair: ``u, u_nom, udot (B, n, m)``; ``phi0, phi1, phi2, rule_lhs, weights, feasible,
+    closest pair: ``u, command, u_nom, udot (B, n, m)`` (``command = u + u_N``, what the robot
+    receives, :attr:`netalt.filter.FilterOutput.command`); ``phi0, phi1, phi2, rule_lhs, weights, feasible,
     active, solver, fallback (B, n)``; ``num_edges, min_separation (B,)``."""
 
-    fields = ("u", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
+    fields = ("u", "command", "u_nom", "udot", "phi0", "phi1", "phi2", "rule_lhs", "weights", "feasible", "active",
               "solver", "fallback", "num_edges", "min_separation")
 
     def step(self, k, s):
         out, p = s.out, s.parts
         active = (out.u - out.u_nom).norm(dim=-1) > 1e-9 * (1 + out.u_nom.norm(dim=-1))
-        return dict(u=out.u, u_nom=out.u_nom, udot=out.udot, phi0=p.phi0, phi1=p.phi1, phi2=p.phi2,
+        return dict(u=out.u, command=out.command, u_nom=out.u_nom, udot=out.udot, phi0=p.phi0, phi1=p.phi1, phi2=p.phi2,
                     rule_lhs=s.lhs, weights=out.weights, feasible=s.feasible, active=active, solver=s.solver,
                     fallback=s.fallback, num_edges=torch.bincount(out.terms.edges.batch, minlength=s.x.shape[0]),
                     min_separation=_min_separation(s.y, out.terms.edges))

@@ -19,7 +19,7 @@ __all__ = ["RunView", "as_view", "agent_colors", "rgba8"]
 TAB10 = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray",
          "tab:olive", "tab:cyan")
 
-_NOT_FIELDS = ("t", "x", "goals", "meta", "cut", "edges_t", "edges_src", "edges_dst")
+_NOT_FIELDS = ("t", "x", "y", "goals", "meta", "cut", "edges_t", "edges_src", "edges_dst")
 
 
 def agent_colors(n: int, colors=None) -> np.ndarray:
@@ -188,6 +188,8 @@ def _from_dict(d: dict, scenario: int):
     if arrays["x"].ndim == 4:  # a batched dict: pick the scenario
         T1 = arrays["x"].shape[0]
         arrays["x"] = arrays["x"][:, scenario]
+        if "y" in arrays and arrays["y"].ndim == 4:
+            arrays["y"] = arrays["y"][:, scenario]
         for k, v in list(arrays.items()):
             if k not in _NOT_FIELDS and v.ndim >= 2 and v.shape[0] == T1 - 1:
                 arrays[k] = v[:, scenario]
@@ -216,7 +218,7 @@ def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.nda
     spec : dict, optional
         The scenario spec (colours, name); default ``meta['spec']``.
     outputs : (T+1, n, p) array, optional
-        Agent outputs; default the first ``p = goals.shape[-1]`` state entries.
+        Agent outputs; default the recorded ``y``, else the first ``p = goals.shape[-1]`` state entries.
     with_edges : bool
         Split the recorded edges per step (False skips it: ``edges`` is then empty, which is
         what the metrics of a large batch want).
@@ -242,7 +244,9 @@ def as_view(run, *, scenario: int = 0, spec: dict | None = None, outputs: np.nda
     x = np.asarray(arrays["x"], dtype=np.float64)
     goals = arrays.get("goals")
     goals = None if goals is None else np.asarray(goals, dtype=np.float64)
-    if outputs is None:
+    if outputs is None and "y" in arrays:  # recorded outputs (Agent.output: a unicycle's look-ahead point)
+        y = np.asarray(arrays["y"], dtype=np.float64)
+    elif outputs is None:
         p = goals.shape[-1] if goals is not None else min(2, x.shape[-1])
         y = x[..., :p]
     else:

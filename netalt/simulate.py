@@ -163,7 +163,7 @@ def _run_meta(filt, x, u_prev, *, steps, integrator, t0) -> dict:
     return dict(
         dt=filt.dt, steps=steps, integrator=integrator, t0=t0, B=B, n=n, d=d, m=net.m,
         rule=filt.rule.to_dict(), solver=filt.solver, objective=filt.objective,
-        bounds=dict(kind=b.kind, lower=_tolist(b.lower), upper=_tolist(b.upper), radius=_tolist(b.radius)),
+        bounds=dict(kind=b.kind, on=filt.bounds_on, lower=_tolist(b.lower), upper=_tolist(b.upper), radius=_tolist(b.radius)),
         sigma1=s1[0].tolist(), sigma2=s2[0].tolist(),
         nominal=filt.nominal.to_dict() if hasattr(filt.nominal, "to_dict") else repr(filt.nominal),
         couplings=[repr(c) for c in net.couplings], agents=[repr(a) for a in net.agent_types],

@@ -93,7 +93,8 @@ def take_step(filt: HamiltonFilter, x: torch.Tensor, u_prev: torch.Tensor, k: in
     parts = phi_fn(out.terms, out.u, out.udot, s1, s2, quadratic=True)
     lhs = out.rows.value(out.u)
     feas, solver, fb = _statuses(out, B, n, x.device)
-    x_new = integrate(net, x, out.u, filt.dt)
+    # Angles back to their principal range (Agent.wrap_state: the same state, e.g. a unicycle's heading).
+    x_new = net.wrap_state(integrate(net, x, out.u, filt.dt))
     return Step(k, t, x, u_prev, out, parts, lhs, feas, solver, fb, s1, s2, x_new, net)
 
 

@@ -11,14 +11,15 @@ __all__ = ["Trajectory", "load_trajectory"]
 
 #: Keys of ``trajectory.npz`` that are not per-step fields (those are whatever the run's
 #: recorders declared, see :mod:`netalt.recorders`).
-_FILE_KEYS = frozenset(("t", "x", "goals", "edges_t", "edges_src", "edges_dst", "cut", "meta"))
+_FILE_KEYS = frozenset(("t", "x", "y", "goals", "edges_t", "edges_src", "edges_dst", "cut", "meta"))
 
 
 @dataclass
 class Trajectory:
     """Everything recorded in a (batched) run.
 
-    Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, per-step
+    Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, the agents'
+    outputs ``y (T+1, B, n, p)`` (``Agent.output``: what goals and metrics refer to), per-step
     fields ``(T, B, n[, m])`` (the recorders' fields, see :mod:`netalt.recorders`), ``goals (B, n, p)``.  ``meta`` holds
     every parameter needed to recompute ``phi2``.  ``cut`` is True when the run stopped early
     (interrupt, error, or non-finite state) and ``cut_reason`` says why.
@@ -28,6 +29,7 @@ class Trajectory:
     x: np.ndarray
     steps: dict = field(default_factory=dict)
     goals: np.ndarray | None = None
+    y: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     edges: list = field(default_factory=list)
     cut: bool = False
@@ -46,6 +48,8 @@ class Trajectory:
     def scenario(self, b: int) -> dict:
         """Arrays of scenario ``b`` in the file layout (time first, no scenario axis)."""
         out = {"t": self.t, "x": self.x[:, b]}
+        if self.y is not None:
+            out["y"] = self.y[:, b]
         for k, v in self.steps.items():
             out[k] = v[:, b]
         if self.goals is not None:
@@ -55,7 +59,7 @@ class Trajectory:
     def save(self, path: str | os.PathLike, *, scenario: int = 0) -> str:
         """Write ``trajectory.npz`` for one scenario (atomically: a temp file then a rename).
 
-        Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``u, u_nom, udot (T, n, m)``,
+        Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``y (T+1, n, p)``, ``u, command, u_nom, udot (T, n, m)``,
         ``phi0, phi1, phi2, rule_lhs, weights, feasible, active, solver, fallback (T, n)``,
         ``sum_w_phi2, consistency_checked, consistency_violation, num_edges, min_separation (T,)``,
         ``goals (n, p)``, ``edges_t, edges_src, edges_dst (E_total,)`` (the interaction graph of
@@ -98,7 +102,8 @@ class Trajectory:
             m = int(sel.sum())
             edges.append((np.zeros(m, dtype=np.int64), z["edges_src"][sel], z["edges_dst"][sel]))
         meta = dict(z["meta"])
-        return Trajectory(t=z["t"], x=z["x"][:, None], steps=steps, goals=z["goals"][None], meta=meta,
+        y = z["y"][:, None] if "y" in z else None
+        return Trajectory(t=z["t"], x=z["x"][:, None], y=y, steps=steps, goals=z["goals"][None], meta=meta,
                           edges=edges, cut=z["cut"], cut_reason=meta.get("cut_reason", ""))
 
 

@@ -149,11 +149,17 @@ def test_in_out_accounting_bound(seed):
 def test_baseline_applies_nominal_within_bounds():
     x, goals, w, u_prev, _ = _config(5)
     net = _net(goals)
-    filt = HamiltonFilter(net, weights=w, dt=DT, rule=RuleOptions(enabled=False), bounds=InputBounds("norm", radius=0.3))
+    filt = HamiltonFilter(net, weights=w, dt=DT, rule=RuleOptions(enabled=False), bounds=InputBounds("norm", radius=0.3),
+                          bounds_on="input")
     out = filt(x, u_prev)
     assert out.qp is None
     nrm = out.u_nom.norm(dim=-1, keepdim=True)
     torch.testing.assert_close(out.u, out.u_nom * torch.clamp(0.3 / nrm, max=1.0))
+    # Default: the total command u + u_N is the nominal total, clipped to the ball.
+    filt = HamiltonFilter(net, weights=w, dt=DT, rule=RuleOptions(enabled=False), bounds=InputBounds("norm", radius=0.3))
+    out = filt(x, u_prev)
+    tot = out.u_nom + net.induced_input(x, out.edges)
+    torch.testing.assert_close(out.command, tot * torch.clamp(0.3 / tot.norm(dim=-1, keepdim=True), max=1.0))
 
 
 def test_rule_holds_at_applied_input_for_unicycles():

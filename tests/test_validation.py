@@ -120,8 +120,9 @@ def test_float32_V_rejected_when_network_is_built():
     (GoalFreeScalarV(), r"Invalid shape for V\(x, y\) of GoalFreeScalarV: got \(\), expected \(B, n\) = \(1, 2\)"),
 ])
 def test_bad_goal_free_V_rejected_at_first_step(cert, match):
-    filt = HamiltonFilter(Network(SingleIntegrator(), n=2, certificate=cert), weights=[1.0, 1.0], dt=0.01)
-    _first_step_error(filt, match)
+    # With the min-norm CLF nominal, HamiltonFilter's L_g V probe meets the bad V at construction.
+    with pytest.raises(ValueError, match=match):
+        HamiltonFilter(Network(SingleIntegrator(), n=2, certificate=cert), weights=[1.0, 1.0], dt=0.01)
 
 
 # ----------------------------------------------------------------------------- non-finite data

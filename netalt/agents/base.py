@@ -64,6 +64,15 @@ class Agent(ABC):
             )
         return v
 
+    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
+        """The state with periodic coordinates (angles) in their principal range.
+
+        ``x: (N, d) -> (N, d)``; the default returns ``x``.  :func:`~netalt.simulate` applies
+        it after every step, so an override must describe the same physical state: ``f``,
+        ``g``, :meth:`output` and the certificates must not change under it.
+        """
+        return x
+
     # ------------------------------------------------------------------ validation
     def check(self, *, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> None:
         """Probe ``f``, ``g``, ``output`` and ``velocity_to_input`` on random states.

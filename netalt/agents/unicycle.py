@@ -1,6 +1,8 @@
 """Unicycle steered through a look-ahead point."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .base import Agent
@@ -15,6 +17,11 @@ class Unicycle(Agent):
     velocity ``y' = T(theta) u`` with ``T = [[cos, -l sin], [sin, l cos]]`` is invertible for
     ``l > 0``: a certificate on ``y`` has relative degree one.  ``g`` depends on the state,
     so ``L_g^2 V`` has a ``dg/dx`` part.
+
+    The heading is kept in ``[-pi, pi]`` (:meth:`wrap_state`, applied by ``simulate`` after
+    every step): the trajectory's ``x[..., 2]`` never drifts to many turns.  ``f``, ``g`` and
+    the output are 2 pi-periodic in ``theta``, so this is the same state; a certificate of your
+    own on ``theta`` must be periodic too (``1 - cos(theta - theta*)``, not ``(theta - theta*)^2``).
     """
 
     state_dim = 3
@@ -37,6 +44,15 @@ class Unicycle(Agent):
     def output(self, x: torch.Tensor) -> torch.Tensor:
         l = self.lookahead
         return torch.stack([x[:, 0] + l * torch.cos(x[:, 2]), x[:, 1] + l * torch.sin(x[:, 2])], -1)
+
+    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
+        """The heading moved into ``[-pi, pi]`` by whole turns (left bit for bit where it is already there)."""
+        th = x[:, 2]
+        out = th.abs() > math.pi
+        if not bool(out.any()):
+            return x
+        turns = torch.round(th / (2 * math.pi))
+        return torch.cat([x[:, :2], torch.where(out, th - 2 * math.pi * turns, th).unsqueeze(-1), x[:, 3:]], -1)
 
     def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         c, s, l = torch.cos(x[:, 2]), torch.sin(x[:, 2]), self.lookahead

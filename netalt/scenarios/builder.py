@@ -169,7 +169,7 @@ def _barrier(table: dict, i: int):
 
 
 def _bounds(table: dict, n: int, B: int) -> InputBounds:
-    kw = {k: v for k, v in table.items() if v is not None}
+    kw = {k: v for k, v in table.items() if v is not None and k != "on"}
     if B > 1 and n > 1:  # per-agent bounds (one row / entry per agent) repeat for every scenario
         if "radius" in kw and np.ndim(kw["radius"]) == 1 and len(kw["radius"]) == n:
             kw["radius"] = np.tile(np.asarray(kw["radius"], dtype=np.float64), B)
@@ -237,7 +237,7 @@ def build(spec, *, batched: bool = False) -> Built:
     try:
         filt = HamiltonFilter(net, weights=_weights(fulls, n, batched), dt=f0["dt"], rule=RuleOptions(**f0["rule"]),
                               nominal=nominal, bounds=bounds, solver=f0["solver"], objective=f0["objective"],
-                              barriers=[_barrier(c, i) for i, c in enumerate(f0["barriers"])])
+                              barriers=[_barrier(c, i) for i, c in enumerate(f0["barriers"])], bounds_on=f0["bounds"]["on"])
     except (ValueError, TypeError) as exc:
         raise ScenarioError(str(exc)) from None
     return Built(f0, net, filt, torch.as_tensor(x0), f0["steps"], f0["integrator"], fulls)

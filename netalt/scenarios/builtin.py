@@ -6,6 +6,9 @@ import math
 __all__ = ["BUILTIN", "get_builtin"]
 
 _REPULSION = {"type": "repulsion", "gamma": 0.1, "delta": 0.5, "cutoff": "hard"}
+# The paper bounds the filtered input u_i in U_i (the modification of the induced behaviour),
+# not the total command u_i + u_N the robot receives (netalt's default, docs/rule.md).
+_PAPER_BOUNDS = {"kind": "norm", "radius": 1.0, "on": "input"}
 
 
 def _swap8(weights, name, description, jitter=0.0):
@@ -21,7 +24,7 @@ def _swap8(weights, name, description, jitter=0.0):
         "agents": {"type": "single_integrator", "initial": init, "goals": goals, "weights": weights, "jitter": jitter},
         "certificate": {"sigma1": 1.0, "sigma2": 1.0},
         "couplings": [dict(_REPULSION)],
-        "bounds": {"kind": "norm", "radius": 1.0},
+        "bounds": dict(_PAPER_BOUNDS),
     }
 
 
@@ -42,7 +45,7 @@ def _swap2(weights, offset, name, description):
         "couplings": [dict(_REPULSION)],
         "rule": {"order": "first"},
         "nominal": {"type": "goto", "gain": 2.0, "vmax": 1.0},
-        "bounds": {"kind": "norm", "radius": 1.0},
+        "bounds": dict(_PAPER_BOUNDS),
     }
 
 

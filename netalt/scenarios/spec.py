@@ -25,7 +25,8 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
                   and alpha1, alpha2, relative_degree (split for pairwise)   (docs/barriers.md)
     [rule]     enabled, order, quadratic, rate, accounting, team    (netalt.RuleOptions)
     [nominal]  type = "clf" (eps) | "goto" (gain, vmax) | "package.module:ClassName"
-    [bounds]   kind = "none" | "box" (lower, upper) | "norm" (radius)
+    [bounds]   kind = "none" | "box" (lower, upper) | "norm" (radius),
+               on = "command" (u + u_N, what the robot receives) | "input" (u alone, the paper)
 
 Every problem is a :class:`ScenarioError` naming the field and the value.  Checks that need
 the built objects (state and input sizes) are made by :func:`netalt.scenarios.build`.
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import copy
 
+from ..filter import BOUNDS_ON
 from ..rule import RuleOptions
 from . import checks as C
 from .errors import ScenarioError, suggest
@@ -64,7 +66,7 @@ DEFAULTS = {
     "barriers": [],
     "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out", "team": "off"},
     "nominal": {"type": "clf"},
-    "bounds": {"kind": "none", "radius": None, "lower": None, "upper": None},
+    "bounds": {"kind": "none", "radius": None, "lower": None, "upper": None, "on": "command"},
 }
 _GROUP_KEYS = {"type", "count", "lookahead", "params"}
 _TYPED = {"certificate": "certificate", "nominal": "nominal"}  # sections whose keys depend on their type
@@ -221,6 +223,8 @@ def _check_bounds(b: dict, n: int) -> None:
     kind = b["kind"]
     if kind not in ("none", "box", "norm"):
         raise ScenarioError(f"bounds.kind must be 'none', 'box' or 'norm', got {kind!r}{suggest(kind, ('none', 'box', 'norm'))}")
+    if b["on"] not in BOUNDS_ON:
+        raise ScenarioError(f"bounds.on must be one of {BOUNDS_ON}, got {b['on']!r}{suggest(b['on'], BOUNDS_ON)}")
     if b["radius"] is not None:
         C.per_agent(b["radius"], "bounds.radius", n, gt=0)
     for key in ("lower", "upper"):
