@@ -34,7 +34,7 @@ def _cmd_plot(args) -> int:
         print(f"netalt: error: {d!r} holds neither a trajectory.npz (a run) nor a results.csv (a sweep)",
               file=sys.stderr)
         return 2
-    params = sweep_parameters(rows)
+    params = sweep_parameters(rows, d)
     x = args.x or (params[0] if params else None)
     y = args.y or (params[1] if len(params) > 1 and params[1] != x else None)
     if x is None:

@@ -338,3 +338,34 @@ def test_plot_cli_on_a_sweep_and_a_run(tmp_path, s8):
     res = subprocess.run([sys.executable, "-m", "netalt.cli", "plot", str(tmp_path / "empty")],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "neither" in res.stderr
+
+
+def test_sweep_parameters_from_the_sweep_manifest(tmp_path):
+    """With sweep.json (written by `netalt sweep`) the grid keys are the parameters, in grid order,
+    even a plain key such as `dt` that the column heuristic cannot tell from a metric."""
+    from netalt.plots import read_results, sweep_parameters
+
+    rows = _synthetic_sweep(tmp_path)
+    assert sweep_parameters(read_results(str(tmp_path))) == ["agents.initial.1.1,agents.goals.1.1",
+                                                             "agents.weights.1"]
+    (tmp_path / "sweep.json").write_text(json.dumps(
+        {"base": {}, "seeds": [0, 1, 2], "grid": {"agents.weights.1": [], "agents.initial.1.1,agents.goals.1.1": []}}))
+    assert sweep_parameters(read_results(str(tmp_path)), str(tmp_path)) == [
+        "agents.weights.1", "agents.initial.1.1,agents.goals.1.1"]
+    assert sweep_parameters(rows, rows) == sweep_parameters(rows)  # rows, not a folder: the heuristic
+
+
+def test_netalt_sweep_then_plot(tmp_path):
+    """End to end: a tiny `netalt sweep`, then `netalt plot` on its folder (axes from sweep.json)."""
+    (tmp_path / "s.toml").write_text('base = "swap2-weighted"\nseeds = [0]\n[set]\nsteps = 20\n'
+                                     '[grid]\n"dt" = [0.01, 0.02]\n"agents.weights.1" = [1.0, 10.0]\n')
+    env = dict(os.environ, MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, "-m", "netalt.cli", "sweep", str(tmp_path / "s.toml"), "--out",
+                          str(tmp_path / "sw"), "--quiet"], capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    res = subprocess.run([sys.executable, "-m", "netalt.cli", "plot", str(tmp_path / "sw"), "--metric", "detour_1",
+                          "--kind", "heatmap"], capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert (out["x"], out["y"]) == ("dt", "agents.weights.1")
+    assert [os.path.basename(p) for p in out["plots"]] == ["detour_1_heatmap.png"]

@@ -46,10 +46,26 @@ def read_results(source) -> list[dict]:
         return [{k: _parse(v) for k, v in r.items()} for r in csv.DictReader(fh)]
 
 
-def sweep_parameters(rows: list[dict]) -> list[str]:
-    """The grid columns of a results table: every column that is not a known metric, the
-    scenario ``index``, the ``seed`` or a ``trajectory`` file name, in the table's order."""
+def sweep_parameters(rows: list[dict], source=None) -> list[str]:
+    """The grid columns of a results table.
+
+    The keys of ``grid`` in the folder's ``sweep.json`` (written by ``netalt sweep``) when
+    ``source`` is a sweep folder that has one; otherwise every column that is not a known
+    metric, the scenario ``index``, the ``seed`` or a ``trajectory`` file name, in the table's
+    order.
+    """
     cols = list(rows[0]) if rows else []
+    if source is not None and not isinstance(source, list):
+        d = os.fspath(source)
+        d = d if os.path.isdir(d) else os.path.dirname(d)
+        try:
+            with open(os.path.join(d, "sweep.json")) as fh:
+                grid = json.load(fh).get("grid") or {}
+        except (OSError, ValueError):
+            grid = {}
+        keys = [k for k in grid if k in cols]
+        if keys:
+            return keys
     return [c for c in cols if c not in _NOT_PARAMS and not _METRIC.match(c)]
 
 
