@@ -63,7 +63,7 @@ def _legend(ax, cols, labels, step, *, goals=True):
 
 
 def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None, path=None, labels=None,
-                      style="-", t=None, weights=None, legend: bool = True, time_ticks: bool = True,
+                      style="-", t=None, weights=None, legend: bool | None = None, time_ticks: bool = True,
                       arrows=(0.35, 0.7)):
     """Paths in the plane: start (hollow circle, drawn over any goal), goal (star in the agent's
     colour), direction arrows, a dot every ``nice`` seconds, and a legend with each agent's
@@ -75,6 +75,10 @@ def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None,
         With an array, ``goals (n, >=2)`` and optionally ``t (T+1,)`` and ``weights (n,)``.
     ax : matplotlib Axes, optional
         Draw into it (no file is written); else a new figure, saved to ``path`` when given.
+    legend : bool, optional
+        Draw the legend (or colour bar) to the right of the axes; default only for a figure of
+        its own (in a grid of panels it would cover the next one: pass ``legend=True`` for the
+        rightmost).
 
     Returns
     -------
@@ -85,6 +89,8 @@ def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None,
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(6.4, 5))
+    if legend is None:
+        legend = own
     cols, labs, cbar = agent_style(v)
     step = _draw_paths(ax, v, cols, style=style, arrows=arrows, time_ticks=time_ticks)
     if legend and labs is not None:
