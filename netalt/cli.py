@@ -27,6 +27,14 @@ def _cmd_run(args) -> int:
     try:
         spec = apply_overrides(load_scenario(args.scenario), args.set)
         validate_spec(spec)
+        if args.check:  # everything a run checks before its first step, and nothing else
+            from .scenarios import build
+
+            b = build(spec)
+            print(json.dumps({"scenario": b.spec["name"], "valid": True, "n": b.net.n, "steps": b.steps}))
+            return 0
+        if args.out is None:
+            raise ScenarioError("--out DIR is required (except with --check)")
     except ScenarioError as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
@@ -125,7 +133,8 @@ def main(argv=None) -> int:
     p_list.set_defaults(fn=_cmd_list)
     p_run = sub.add_parser("run", help="run a built-in scenario or a TOML file")
     p_run.add_argument("scenario", help="built-in name (see `netalt list`) or path to a .toml file")
-    p_run.add_argument("--out", required=True, help="output folder")
+    p_run.add_argument("--out", help="output folder (required unless --check)")
+    p_run.add_argument("--check", action="store_true", help="validate and build the scenario, run nothing (exit 0 or 2)")
     p_run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a scenario field, dotted keys (e.g. rule.quadratic=false, couplings.0.gamma=0.2)")
     p_run.add_argument("--baseline", action="store_true", help="also run without the rule into OUT/baseline and draw comparison.png")

@@ -137,6 +137,9 @@ class Theorem1Monitor:
     fields = MONITOR_FIELDS
 
     def __init__(self, tol: float = 1e-9):
+        # NaN would compare False everywhere and switch the check off without a word
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < float("inf")):
+            raise ValueError(f"theorem_tol must be a finite number >= 0, got {tol!r}")
         self.tol = tol
         self.exact = False
         self.bounds = None

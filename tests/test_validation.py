@@ -465,6 +465,17 @@ _RUN_CASES = [
     ("swap2", ["bounds.kind=\"norm\"", "bounds.radius=[1,1,1]"], r"bounds.radius must have one entry per agent \(n = 2\)"),
     ("swap2", ["agents.weights=[[0, [1, 1]], [0, [1, 2]]]"], r"agents.weights schedule times must be increasing, got 0.0 after 0.0"),
     ("swap2", ["rule.team=\"everyone\""], r"rule.team"),
+    # found by scripts/fuzz_cli.py (seeds 1233, 1655): NumPy read "1.0" as a number, torch did not
+    ("swap2-weighted", ["agents.weights.0=\"1.0\""], r"agents.weights must be a numeric array, got strings in \['1.0', 10.0\]"),
+    # found by scripts/fuzz_cli.py (seeds 101594, 200043): finite but huge coordinates overflowed the rule's rows
+    ("swap8-weighted", ["agents.goals.6.1=1e308"], r"agents.goals must have entries of magnitude <= 1e\+100 .*got 1e\+308"),
+    ("swap8", ["agents.initial.3.1=7e299"], r"agents.initial must have entries of magnitude <= 1e\+100 .*got 7e\+299"),
+    ("swap8", ["agents.jitter=1e300"], r"agents.jitter must be <= 1e\+100 .*got 1e\+300"),
+    ("platoon", ["certificate.speeds.1=1e301"], r"certificate.speeds must have entries of magnitude <= 1e\+100"),
+    ("swap8", ["certificate.sigma2=1e308"], r"certificate.sigma2 must be <= 1e\+50 .*got 1e\+308"),  # seed 105179
+    # found by scripts/fuzz_cli.py (seed 200581): failed at step 0 with the run started
+    ("platoon-equal", ["bounds.upper=[]"], r"bounds.upper of shape \(0,\) does not fit the team: expected one number, \(m,\) = \(1,\) or \(n, m\) = \(4, 1\)"),
+    ("swap2", ["bounds.kind=\"box\"", "bounds.radius=null", "bounds.lower=[-1, -1, -1]", "bounds.upper=1"], r"bounds.lower of shape \(3,\) does not fit"),
 ]
 
 
@@ -648,3 +659,10 @@ def test_sweep_over_per_agent_bounds_broadcasts(tmp_path):
     from netalt.metrics import compute_metrics
 
     assert rows[1]["detour_1"] == pytest.approx(compute_metrics(tr)["detour"][1], rel=1e-12)
+
+
+@pytest.mark.parametrize("tol", [math.nan, -1e-9, math.inf, "1e-9", None])
+def test_theorem_tol_rejected(tol):
+    """theorem_tol = NaN used to switch the Theorem 1 check off (every comparison False)."""
+    with pytest.raises(ValueError, match=r"theorem_tol must be a finite number >= 0, got "):
+        simulate(_filt(), X0, steps=1, theorem_tol=tol)

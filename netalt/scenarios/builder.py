@@ -168,7 +168,19 @@ def _barrier(table: dict, i: int):
     return _make(cls, {k: v for k, v in table.items() if k != "type"}, where)
 
 
-def _bounds(table: dict, n: int, B: int) -> InputBounds:
+def _fits(kw: dict, table: dict, n: int, m: int, B: int) -> None:
+    """Bounds must broadcast to (B n, m) (box) or (B n,) (radius): checked here, not at step 0."""
+    for key, shape in (("lower", (B * n, m)), ("upper", (B * n, m)), ("radius", (B * n,))):
+        if key in kw:
+            arr = np.asarray(kw[key], dtype=np.float64)
+            try:
+                np.broadcast_to(arr.reshape(-1) if key == "radius" else arr, shape)
+            except ValueError:
+                want = "one number, or one per agent" if key == "radius" else f"one number, (m,) = ({m},) or (n, m) = ({n}, {m})"
+                raise ScenarioError(f"bounds.{key} of shape {np.shape(table[key])} does not fit the team: expected {want}") from None
+
+
+def _bounds(table: dict, n: int, m: int, B: int) -> InputBounds:
     kw = {k: v for k, v in table.items() if v is not None and k != "on"}
     if B > 1 and n > 1:  # per-agent bounds (one row / entry per agent) repeat for every scenario
         if "radius" in kw and np.ndim(kw["radius"]) == 1 and len(kw["radius"]) == n:
@@ -176,6 +188,7 @@ def _bounds(table: dict, n: int, B: int) -> InputBounds:
         for key in ("lower", "upper"):
             if key in kw and np.ndim(kw[key]) == 2 and len(kw[key]) == n:
                 kw[key] = np.tile(np.asarray(kw[key], dtype=np.float64), (B, 1))
+    _fits(kw, table, n, m, B)
     return _make(InputBounds, kw, "bounds")
 
 
@@ -233,7 +246,7 @@ def build(spec, *, batched: bool = False) -> Built:
                             f"got {goals.shape[1:]}")
     nom = f0["nominal"]
     nominal = _make(resolve("nominal", nom["type"], "nominal.type"), {k: v for k, v in nom.items() if k != "type"}, "nominal")
-    bounds = _bounds(f0["bounds"], n, B)
+    bounds = _bounds(f0["bounds"], n, net.m, B)
     try:
         filt = HamiltonFilter(net, weights=_weights(fulls, n, batched), dt=f0["dt"], rule=RuleOptions(**f0["rule"]),
                               nominal=nominal, bounds=bounds, solver=f0["solver"], objective=f0["objective"],

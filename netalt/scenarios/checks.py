@@ -8,12 +8,17 @@ import numpy as np
 
 from .errors import ScenarioError
 
-__all__ = ["REQUIRED", "WEIGHT_RANGE", "is_int", "is_number", "number", "array", "per_agent", "weights",
+__all__ = ["REQUIRED", "WEIGHT_RANGE", "COORD_MAX", "GAIN_MAX", "is_int", "is_number", "number", "array", "per_agent", "weights",
            "colors", "edges", "param_types"]
 
 REQUIRED = inspect.Parameter.empty
 #: Accepted magnitudes of an importance weight: ``sum_i w_i phi2_i`` must stay finite.
 WEIGHT_RANGE = (1e-150, 1e150)
+#: Largest accepted |coordinate| of states, goals and offsets: ``V = 0.5 |y - y*|^2`` and its
+#: derivatives must stay finite (goals of 1e308 overflowed the rule's rows at step 0).
+COORD_MAX = 1e100
+#: Largest accepted class-K gain: ``sigma1 sigma2 V`` must stay finite for every accepted state.
+GAIN_MAX = 1e50
 
 
 def is_int(v) -> bool:
@@ -32,8 +37,9 @@ def number(v, field: str, *, gt=None, ge=None, what: str = "a finite number"):
     return float(v)
 
 
-def array(value, field: str, ndim) -> np.ndarray:
-    """A finite float64 array of ``ndim`` dimensions (an int or a tuple of allowed ones)."""
+def array(value, field: str, ndim, *, max_abs: float | None = None) -> np.ndarray:
+    """A finite float64 array of ``ndim`` dimensions (an int or a tuple of allowed ones),
+    entries of magnitude ``<= max_abs`` if given."""
     allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
     if isinstance(value, (str, bytes, dict)) or isinstance(value, bool):
         raise ScenarioError(f"{field} must be a numeric array, got {value!r}")
@@ -43,12 +49,25 @@ def array(value, field: str, ndim) -> np.ndarray:
         raise ScenarioError(f"{field} must be a numeric array (nested lists of numbers of equal length), got {value!r}") from None
     if _has_bool(value):
         raise ScenarioError(f"{field} must be a numeric array, got booleans in {value!r}")
+    if _has_str(value):  # NumPy would read "1.0" as 1.0; later stages would not
+        raise ScenarioError(f"{field} must be a numeric array, got strings in {value!r}")
     if arr.ndim not in allowed:
         want = " or ".join(f"{d}-D" for d in allowed)
         raise ScenarioError(f"{field} must be {want}, got shape {arr.shape} from {value!r}")
     if not np.isfinite(arr).all():
         raise ScenarioError(f"{field} must be finite, got {arr.tolist()}")
+    if max_abs is not None and arr.size and np.abs(arr).max() > max_abs:
+        raise ScenarioError(f"{field} must have entries of magnitude <= {max_abs:g} (V = 0.5 |y - y*|^2 and its "
+                            f"derivatives must stay finite), got {np.abs(arr).max():g}")
     return arr
+
+
+def _has_str(value) -> bool:
+    if isinstance(value, (str, bytes)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_has_str(v) for v in value)
+    return False
 
 
 def _has_bool(value) -> bool:

@@ -155,15 +155,17 @@ def _check_agents(ag: dict) -> int:
     for key in ("initial", "goals"):
         if ag[key] is None:
             raise ScenarioError(f"agents.{key} is required")
-    x0 = C.array(ag["initial"], "agents.initial", 2)
+    x0 = C.array(ag["initial"], "agents.initial", 2, max_abs=C.COORD_MAX)
     n = x0.shape[0]
     if n < 1:
         raise ScenarioError("agents.initial must have at least one row (one agent)")
-    goals = C.array(ag["goals"], "agents.goals", 2)
+    goals = C.array(ag["goals"], "agents.goals", 2, max_abs=C.COORD_MAX)
     if goals.shape[0] != n:
         raise ScenarioError(f"agents.goals has {goals.shape[0]} rows but agents.initial has {n}")
     C.number(ag["lookahead"], "agents.lookahead", gt=0, what="a finite number > 0")
     C.number(ag["jitter"], "agents.jitter", ge=0, what="a finite number >= 0")
+    if ag["jitter"] > C.COORD_MAX:
+        raise ScenarioError(f"agents.jitter must be <= {C.COORD_MAX:g} (the states must stay finite), got {ag['jitter']!r}")
     if not isinstance(ag["groups"], list):
         raise ScenarioError(f"agents.groups must be a list of tables {{type, count}}, got {ag['groups']!r}")
     if ag["groups"]:
@@ -210,13 +212,16 @@ def _check_typed(table: dict, kind: str, where: str, n: int) -> None:
     C.param_types(rest, allowed, where)
     for g in ("sigma1", "sigma2"):
         if g in rest:
-            C.per_agent(rest[g], f"{where}.{g}", n, ge=0)
+            arr = C.per_agent(rest[g], f"{where}.{g}", n, ge=0)
+            if arr.size and arr.max() > C.GAIN_MAX:
+                raise ScenarioError(f"{where}.{g} must be <= {C.GAIN_MAX:g} (sigma1 sigma2 V must stay finite), got {rest[g]!r}")
     if kind == "certificate" and "speeds" in rest:
         C.per_agent(rest["speeds"], f"{where}.speeds", n, scalar=False)
+        C.array(rest["speeds"], f"{where}.speeds", 1, max_abs=C.COORD_MAX)
     if kind == "coupling" and table.get("type") == "formation":
         C.edges(rest["edges"], f"{where}.edges", n)
         if rest.get("offsets") is not None:
-            C.array(rest["offsets"], f"{where}.offsets", 2)
+            C.array(rest["offsets"], f"{where}.offsets", 2, max_abs=C.COORD_MAX)
 
 
 def _check_bounds(b: dict, n: int) -> None:
