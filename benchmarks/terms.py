@@ -4,7 +4,8 @@ For ``n`` single integrators with the paper's repulsion, uniformly random in a s
 side ``L = sqrt(n pi delta^2 / 6)`` (about 6 neighbours per agent on average), time:
 
 * ``edges``    -- the neighbour search ``net.edges(x)`` alone;
-* ``autograd`` -- ``net.edges(x)`` + ``lie_terms(net, x, edges=...)``;
+* ``autograd`` -- ``net.edges(x)`` + ``lie_terms(net, x, edges=...)`` (Repulsion's closed-form
+  per-edge derivatives, ``Repulsion.pair_vjp``, the default);
 * ``analytic`` -- ``net.edges(x)`` + ``analytic.repulsion_terms`` on the same edges;
 * ``an_fast``  -- the same formulas hand-vectorized for speed (``benchmarks/_ref.py``: flat
   ``index_select`` gathers, 2-term dots written out): the honest reference, because
@@ -14,7 +15,9 @@ side ``L = sqrt(n pi delta^2 / 6)`` (about 6 neighbours per agent on average), t
 Both full columns include the edge search, so ``ratio = autograd / analytic`` is the ratio of
 the whole per-step term computation.  ``ag_terms`` / ``an_terms`` time the terms alone on a
 fixed edge list (``ratio_t``; ``ratio_f`` = ``ag_terms / an_fast``): the search is shared
-code, so these are the ratios that measure ``terms.py``.  Each entry is the median process CPU
+code, so these are the ratios that measure ``terms.py``.  ``ag_plain`` is ``ag_terms`` with
+``Repulsion(closed_form=False)`` (autograd differentiates the field itself: the plain
+reference path), ``cf_gain = ag_plain / ag_terms``.  Each entry is the median process CPU
 time (``time.process_time``, steadier than the wall clock on a shared machine) of ``--reps``
 repetitions after two warm-up calls, with the columns interleaved rep by rep.  ``us/agent`` is ``ag_terms`` per agent (flat =
 linear growth); ``rel.diff`` is the largest autograd/analytic difference over the term scale.
@@ -58,6 +61,12 @@ def setup(n: int, seed: int = 0):
     return net, x, goals, L
 
 
+def plain_network(goals):
+    """The same team with the field differentiated by autograd (no closed-form pair_vjp)."""
+    return Network(SingleIntegrator(2), n=goals.shape[0], couplings=[Repulsion(GAMMA, DELTA, closed_form=False)],
+                   certificate=QuadraticGoal(goals))
+
+
 def interleaved_medians(fns: dict, reps: int) -> dict:
     """Median process CPU time of each callable; the reps are interleaved (a, b, c, a, b, c, ...)
     so that a load change on a shared machine hits every column alike."""
@@ -75,21 +84,23 @@ def interleaved_medians(fns: dict, reps: int) -> dict:
 
 def bench(n: int, reps: int) -> dict:
     net, x, goals, L = setup(n)
+    plain = plain_network(goals)
     edges = net.edges(x)
     E = edges[0].num_edges
     fns = {
         "edges": lambda: net.edges(x),
         "ag_terms": lambda: lie_terms(net, x, edges=edges),
+        "ag_plain": lambda: lie_terms(plain, x, edges=edges),
         "an_terms": lambda: analytic.repulsion_terms(x, goals, edges[0], GAMMA),
         "an_fast": lambda: fast_repulsion_terms(x, goals, edges[0], GAMMA),
         "autograd": lambda: lie_terms(net, x, edges=net.edges(x)),
         "analytic": lambda: analytic.repulsion_terms(x, goals, net.edges(x)[0], GAMMA),
     }
     # sanity: the two agree on this configuration (relative to the term magnitude)
-    a, b, c = fns["ag_terms"](), fns["an_terms"](), fns["an_fast"]()
+    a, b, c, p = fns["ag_terms"](), fns["an_terms"](), fns["an_fast"](), fns["ag_plain"]()
     err = max(
         float((getattr(a, k) - getattr(r, k)).abs().max()) / max(1.0, float(getattr(r, k).abs().max()))
-        for k in ("V", "LfV", "LgV", "Lf2V", "LgLfV", "LfLgV", "Lg2V", "cross_f", "cross_g") for r in (b, c)
+        for k in ("V", "LfV", "LgV", "Lf2V", "LgLfV", "LfLgV", "Lg2V", "cross_f", "cross_g") for r in (b, c, p)
     )
     out = interleaved_medians(fns, reps)
     out.update(n=n, L=L, nbrs=E / n, err=err)
@@ -123,15 +134,16 @@ def main(argv=None) -> None:
     print("ms per step, median of interleaved reps. edges = neighbour search alone;")
     print("autograd / analytic = search + terms; *_terms = terms alone on the same fixed edges")
     cols = ["n", "nbrs", "edges", "autograd", "analytic", "ratio", "ag_terms", "an_terms", "ratio_t",
-            "an_fast", "ratio_f", "us/agent", "rel.diff"]
+            "an_fast", "ratio_f", "ag_plain", "cf_gain", "us/agent", "rel.diff"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "|".join("---:" for _ in cols) + "|")
     for n in args.sizes:
         r = bench(n, args.reps)
-        ms = {k: 1e3 * r[k] for k in ("edges", "autograd", "analytic", "ag_terms", "an_terms", "an_fast")}
+        ms = {k: 1e3 * r[k] for k in ("edges", "autograd", "analytic", "ag_terms", "an_terms", "an_fast", "ag_plain")}
         vals = [f"{n}", f"{r['nbrs']:.2f}", f"{ms['edges']:.2f}", f"{ms['autograd']:.2f}", f"{ms['analytic']:.2f}",
                 f"{r['autograd'] / r['analytic']:.2f}", f"{ms['ag_terms']:.2f}", f"{ms['an_terms']:.2f}",
                 f"{r['ag_terms'] / r['an_terms']:.2f}", f"{ms['an_fast']:.2f}", f"{r['ag_terms'] / r['an_fast']:.2f}",
+                f"{ms['ag_plain']:.2f}", f"{r['ag_plain'] / r['ag_terms']:.2f}",
                 f"{1e3 * ms['ag_terms'] / n:.2f}", f"{r['err']:.1e}"]
         print("| " + " | ".join(vals) + " |")
     if args.profile:

@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import torch
 
-from .edges import EdgeIndex
+from .edges import EdgeIndex, scatter_nodes
 from .terms import LieTerms
-from .cclf import scatter_nodes
 
 __all__ = ["repulsion_terms", "formation_terms"]
 

@@ -9,15 +9,10 @@ from dataclasses import dataclass
 
 import torch
 
+from .edges import scatter_nodes
 from .terms import LieTerms
 
 __all__ = ["q_c", "a_edges", "b_nodes", "phi", "Phi", "scatter_nodes"]
-
-
-def scatter_nodes(values: torch.Tensor, index_flat: torch.Tensor, B: int, n: int) -> torch.Tensor:
-    """Sum edge values onto nodes. ``values: (E, ...)``, ``index_flat: (E,)`` into ``B*n`` ``-> (B, n, ...)``."""
-    out = values.new_zeros((B * n, *values.shape[1:])).index_add(0, index_flat, values)
-    return out.reshape(B, n, *values.shape[1:])
 
 
 def q_c(terms: LieTerms, sigma1: torch.Tensor, sigma2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -5,7 +5,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
-from ._fast import dot
+from .ops import dot
 
 __all__ = ["Certificate", "QuadraticGoal", "LookaheadGoal"]
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["EdgeIndex"]
+__all__ = ["EdgeIndex", "scatter_nodes"]
 
 
 @dataclass(frozen=True)
@@ -82,9 +82,30 @@ class EdgeIndex:
             self.num_agents,
         )
 
+    def has_reverse(self) -> torch.Tensor:
+        """(E,) bool: edge ``src -> dst`` of scenario ``b`` comes with ``dst -> src`` in this list."""
+        if self.num_edges == 0:
+            return torch.zeros(0, dtype=torch.bool, device=self.src.device)
+        n = self.num_agents
+        fwd = (self.batch * n + self.src) * n + self.dst
+        rev = (self.batch * n + self.dst) * n + self.src
+        fs = torch.sort(fwd).values
+        pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
+        return fs[pos] == rev
+
     def sorted(self) -> "EdgeIndex":
         """The same edges ordered by (batch, dst, src): a deterministic order."""
         n = self.num_agents
         key = (self.batch * n + self.dst) * n + self.src
         order = torch.argsort(key, stable=True)
         return EdgeIndex(self.batch[order], self.src[order], self.dst[order], self.num_batch, n)
+
+
+def scatter_nodes(values: torch.Tensor, index_flat: torch.Tensor, B: int, n: int) -> torch.Tensor:
+    """Sum edge values onto nodes: row ``e`` of ``values`` is added to node ``index_flat[e]``.
+
+    ``values: (E, ...)``, ``index_flat: (E,)`` into the ``B * n`` flattened node axis (an
+    :class:`EdgeIndex`'s ``src_flat`` or ``dst_flat``) ``-> (B, n, ...)``.  Differentiable to any order.
+    """
+    out = values.new_zeros((B * n, *values.shape[1:])).index_add(0, index_flat, values)
+    return out.reshape(B, n, *values.shape[1:])

@@ -1,17 +1,66 @@
 """A team of agents, their couplings and certificates: the stacked ``fbar(X)``, ``g(X)``."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 
-from ._fast import constant_matrix, gather_rows, mat_vec, scatter_rows
 from .agents.base import Agent
 from .certificates import Certificate
-from .couplings.base import Coupling
-from .edges import EdgeIndex
+from .couplings.base import Coupling, coupling_pair
+from .edges import EdgeIndex, scatter_nodes
 
-__all__ = ["Network"]
+__all__ = ["Network", "AgentGroup"]
+
+
+class AgentGroup:
+    """The agents of one type in a team, and that type's functions padded to the team's sizes.
+
+    A heterogeneous team is padded to the largest state size ``d`` and input size ``m``: the
+    padding coordinates of an agent have zero drift and zero input columns, so they stay put
+    and carry no input.  Every method takes the rows of this group's agents only.
+
+    Attributes
+    ----------
+    agent : Agent
+        The agent type.
+    index : (n_k,) int64
+        The team indices of the agents of this type, increasing.
+    d, m, p : int
+        The team's (padded) state, input and output sizes.
+    """
+
+    def __init__(self, agent: Agent, index: torch.Tensor, d: int, m: int, p: int):
+        self.agent, self.index = agent, index
+        self.d, self.m, self.p = d, m, p
+
+    def __len__(self) -> int:
+        return int(self.index.numel())
+
+    def _own(self, x: torch.Tensor) -> torch.Tensor:
+        sd = self.agent.state_dim
+        return x if x.shape[1] == sd else x[:, :sd]
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (N, d) -> (N, p)``."""
+        return self.agent.output(self._own(x))
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift, zero in the padding. ``x: (N, d) -> (N, d)``."""
+        return _pad_to(self.agent.f(self._own(x)), (self.d,))
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input matrices, zero in the padding. ``x: (N, d) -> (N, d, m)``."""
+        return _pad_to(self.agent.g(self._own(x)), (self.d, self.m))
+
+    def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``x: (N, d), v: (N, p) -> (N, m)``."""
+        return _pad_to(self.agent.velocity_to_input(self._own(x), v), (self.m,))
+
+    def constant_g(self) -> torch.Tensor | None:
+        """The type's :meth:`~netalt.agents.Agent.constant_g`, padded to ``(d, m)``, or ``None``."""
+        G0 = self.agent.constant_g()
+        return None if G0 is None else _pad_to(G0.unsqueeze(0), (self.d, self.m))[0]
 
 
 class Network:
@@ -36,6 +85,15 @@ class Network:
         Team size when ``agents`` is a single type.
     dtype, device :
         Of every tensor netalt makes (float64 on the CPU by default).
+
+    Attributes
+    ----------
+    groups : list of AgentGroup
+        One per agent type, in order of first appearance.
+    agent_types : list of Agent
+        ``[g.agent for g in groups]``.
+    type_index : (n,) int64
+        The group of each agent.
     """
 
     def __init__(
@@ -54,13 +112,11 @@ class Network:
         types: list[Agent] = []
         type_of: list[int] = []
         for a in per_agent:
-            for k, t in enumerate(types):
-                if t is a:
-                    type_of.append(k)
-                    break
-            else:
+            k = next((k for k, t in enumerate(types) if t is a), None)
+            if k is None:
                 types.append(a)
-                type_of.append(len(types) - 1)
+                k = len(types) - 1
+            type_of.append(k)
         for t in types:
             t.check(dtype=dtype)
         ps = {t.output_dim for t in types}
@@ -74,81 +130,92 @@ class Network:
             if c.kind not in ("induced", "natural"):
                 raise ValueError(f"{c!r}.kind must be 'induced' or 'natural', got {c.kind!r}")
             c.check(len(per_agent), next(iter(ps)))
-        self.agent_types = types
-        self.type_index = torch.tensor(type_of, dtype=torch.int64, device=device)
-        self.groups = [torch.nonzero(self.type_index == k).flatten() for k in range(len(types))]
         self.n = len(per_agent)
         self.d = max(t.state_dim for t in types)
         self.m = max(t.input_dim for t in types)
         self.p = ps.pop()
+        self.type_index = torch.tensor(type_of, dtype=torch.int64, device=device)
+        self.groups = [AgentGroup(t, torch.nonzero(self.type_index == k).flatten(), self.d, self.m, self.p)
+                       for k, t in enumerate(types)]
+        self.agent_types = types
         self.couplings = list(couplings)
         self.certificate = certificate
         self.dtype, self.device = dtype, torch.device(device)
-        goals = certificate.goal_output()
-        probe = torch.zeros(1, self.n, self.d, dtype=dtype, device=device)
-        if goals is not None and goals.ndim == 2 and goals.shape == (self.n, self.p):
-            self.V(probe)
-        if goals is not None:
-            if goals.shape[-2:] != (self.n, self.p):
-                raise ValueError(
-                    f"certificate goals have shape {tuple(goals.shape)}, expected (n, p) = ({self.n}, {self.p}) "
-                    "or (B, n, p)"
-                )
+        self._G0 = _common_constant_g(self.groups, dtype, self.device)
+        self._g_eye = self._G0 is not None and self.d == self.m and torch.equal(
+            self._G0, torch.eye(self.d, dtype=dtype, device=self.device))
+        self._check_certificate()
+
+    def _check_certificate(self) -> None:
+        goals = self.certificate.goal_output()
+        if goals is not None and goals.shape[-2:] != (self.n, self.p):
+            raise ValueError(
+                f"certificate goals have shape {tuple(goals.shape)}, expected (n, p) = ({self.n}, {self.p}) "
+                "or (B, n, p)"
+            )
+        if goals is not None and goals.ndim == 2:
+            self.V(torch.zeros(1, self.n, self.d, dtype=self.dtype, device=self.device))
 
     # ------------------------------------------------------------------ helpers
     @property
     def homogeneous(self) -> bool:
-        return len(self.agent_types) == 1
+        return len(self.groups) == 1
+
+    def constant_g(self) -> torch.Tensor | None:
+        """``(d, m)``: the input matrix every agent shares, if every agent type declares a
+        constant one (:meth:`~netalt.agents.Agent.constant_g`) and they agree; else ``None``."""
+        return self._G0
+
+    @property
+    def g_is_identity(self) -> bool:
+        """True when :meth:`constant_g` is the identity (single integrators): ``g(x) u = u``."""
+        return self._g_eye
 
     def input_mask(self) -> torch.Tensor:
         """(n, m) bool: which padded input slots are real inputs of each agent."""
         mask = torch.zeros(self.n, self.m, dtype=torch.bool, device=self.device)
-        for t, idx in zip(self.agent_types, self.groups):
-            mask[idx, : t.input_dim] = True
+        for grp in self.groups:
+            mask[grp.index, : grp.agent.input_dim] = True
         return mask
 
-    def _rows(self, fn_name: str, x: torch.Tensor, agent: torch.Tensor, out_shape, *extra) -> torch.Tensor:
-        """Apply each agent type's ``fn_name`` to the rows of ``x: (R, d)`` belonging to it.
+    def rows(self, fn: Callable[..., torch.Tensor], x: torch.Tensor, agent: torch.Tensor | None, *extra: torch.Tensor):
+        """Apply ``fn(group, rows, *extra_rows)`` (an :class:`AgentGroup` method) to each
+        group's rows of ``x: (R, d)`` and stack the results back in row order.
 
-        ``agent: (R,)`` gives the agent index of each row; the result is padded to
-        ``out_shape`` (a function of the type) and stacked back in row order.
+        ``agent: (R,)`` is the team index of each row (unused for a homogeneous team).
         """
         if self.homogeneous:
-            t = self.agent_types[0]
-            return getattr(t, fn_name)(x if x.shape[1] == t.state_dim else x[:, : t.state_dim], *extra)
+            return fn(self.groups[0], x, *extra)
         tid = self.type_index[agent]
         out = None
-        for k, t in enumerate(self.agent_types):
+        for k, grp in enumerate(self.groups):
             sel = torch.nonzero(tid == k).flatten()
             if sel.numel() == 0:
                 continue
-            args = [e[sel] for e in extra]
-            val = getattr(t, fn_name)(x[sel, : t.state_dim], *args)
-            pad = out_shape(t)
-            if val.shape[1:] != pad:
-                val = _pad_to(val, pad)
+            val = fn(grp, x[sel], *[e[sel] for e in extra])
             if out is None:
-                out = x.new_zeros((x.shape[0], *pad))
+                out = x.new_zeros((x.shape[0], *val.shape[1:]))
             out = out.index_put((sel,), val)
         return out
 
-    def _nodes(self, fn_name: str, x: torch.Tensor, out_shape, *extra) -> torch.Tensor:
+    def nodes(self, fn: Callable[..., torch.Tensor], x: torch.Tensor, *extra: torch.Tensor) -> torch.Tensor:
+        """:meth:`rows` over every agent of every scenario: ``x: (B, n, d)``, ``extra: (B, n, ...)``."""
         B, n = x.shape[:2]
-        # The agent index of each row is only needed to split a heterogeneous team.
         agent = None if self.homogeneous else torch.arange(n, device=x.device).repeat(B)
-        flat = self._rows(fn_name, x.reshape(B * n, -1), agent, out_shape, *[e.reshape(B * n, *e.shape[2:]) for e in extra])
+        flat = self.rows(fn, x.reshape(B * n, -1), agent, *[e.reshape(B * n, *e.shape[2:]) for e in extra])
         return flat.reshape(B, n, *flat.shape[1:])
 
     # ------------------------------------------------------------------ pieces of the dynamics
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """Agent outputs. ``x: (B, n, d) -> (B, n, p)``."""
-        return self._nodes("output", x, lambda t: (self.p,))
+        return self.nodes(AgentGroup.output, x)
 
     def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
         """Every agent's :meth:`Agent.wrap_state` (angles in their principal range). ``x: (B, n, d) -> (B, n, d)``."""
         B = x.shape[0]
         out = x
-        for t, idx in zip(self.agent_types, self.groups):
+        for grp in self.groups:
+            t, idx = grp.agent, grp.index
             if type(t).wrap_state is Agent.wrap_state:
                 continue
             # Only this type's rows and state slots: padding coordinates are left as they are.
@@ -162,11 +229,25 @@ class Network:
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Uncoupled drift. ``x: (B, n, d) -> (B, n, d)``."""
-        return self._nodes("f", x, lambda t: (self.d,))
+        return self.nodes(AgentGroup.f, x)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrices. ``x: (B, n, d) -> (B, n, d, m)``."""
-        return self._nodes("g", x, lambda t: (self.d, self.m))
+        if self._G0 is not None:
+            return self._G0.to(x.dtype).expand(*x.shape[:2], self.d, self.m)
+        return self.nodes(AgentGroup.g, x)
+
+    def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The inputs that move the outputs with velocities ``v``. ``x: (B, n, d), v: (B, n, p) -> (B, n, m)``."""
+        return self.nodes(AgentGroup.velocity_to_input, x, v)
+
+    def g_times(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)``."""
+        if self._g_eye:
+            return u
+        if self._G0 is not None:
+            return u @ self._G0.to(u.dtype).transpose(0, 1)
+        return (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
 
     def V(self, x: torch.Tensor) -> torch.Tensor:
         """Certificates. ``x: (B, n, d) -> (B, n)``."""
@@ -209,7 +290,6 @@ class Network:
         -------
         (B, n, d)
         """
-        B, n, d = x.shape
         fbar = self.f(x)
         induced = None
         for k, (c, e) in enumerate(zip(self.couplings, edges)):
@@ -221,8 +301,7 @@ class Network:
             else:
                 fbar = fbar + agg
         if induced is not None:
-            u_n = self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
-            fbar = fbar + self._g_times(x, u_n)
+            fbar = fbar + self.g_times(x, self.velocity_to_input(x, induced))
         return fbar
 
     def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
@@ -249,7 +328,7 @@ class Network:
             induced = agg if induced is None else induced + agg
         if induced is None:
             return None
-        return self._nodes("velocity_to_input", x, lambda t: (self.m,), induced)
+        return self.velocity_to_input(x, induced)
 
     def _coupling_sum(self, c: Coupling, e: EdgeIndex, x: torch.Tensor, x_src: torch.Tensor | None) -> torch.Tensor:
         """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``."""
@@ -257,29 +336,23 @@ class Network:
         # Gathers along one flattened axis: their backward is an index_add, much cheaper
         # than the accumulating index_put of two-tensor advanced indexing.
         xf = x.reshape(B * n, d)
-        x_dst = gather_rows(xf, e.dst_flat)
-        x_src = gather_rows(xf, e.src_flat) if x_src is None else x_src
-        y_dst = self._rows("output", x_dst, e.dst, lambda t: (self.p,))
-        y_src = self._rows("output", x_src, e.src, lambda t: (self.p,))
-        val = c.pair(x_dst, x_src, y_dst, y_src, e)
+        x_dst = xf.index_select(0, e.dst_flat)
+        x_src = xf.index_select(0, e.src_flat) if x_src is None else x_src
+        y_dst = self.rows(AgentGroup.output, x_dst, e.dst)
+        y_src = self.rows(AgentGroup.output, x_src, e.src)
+        val = coupling_pair(c, x_dst, x_src, y_dst, y_src, e)
         width = self.p if c.kind == "induced" else d
         if tuple(val.shape) != (e.num_edges, width):
             sym = "(E, p)" if c.kind == "induced" else "(E, d)"
             raise ValueError(
                 f"Invalid shape for pair() of {c!r}: got {tuple(val.shape)}, expected {sym} = {(e.num_edges, width)}"
             )
-        return scatter_rows(val, e.dst_flat, B * n).reshape(B, n, width)
-
-    def _g_times(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)`` (no per-agent matrices for a constant g)."""
-        G = self.g(x)
-        G0, eye = constant_matrix(G)
-        return mat_vec(G, u, G0, eye)
+        return scatter_nodes(val, e.dst_flat, B, n)
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:
         """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``."""
         edges = self.edges(x) if edges is None else edges
-        return self.drift(x, edges) + self._g_times(x, u)
+        return self.drift(x, edges) + self.g_times(x, u)
 
     def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
         """Validate a state tensor and return it as ``(B, n, d)`` in the network's dtype."""
@@ -294,8 +367,16 @@ class Network:
         return x
 
     def __repr__(self) -> str:
-        team = ", ".join(f"{t.name} x{len(g)}" for t, g in zip(self.agent_types, self.groups))
+        team = ", ".join(f"{g.agent.name} x{len(g)}" for g in self.groups)
         return f"Network(n={self.n}, d={self.d}, m={self.m}, p={self.p}; {team}; couplings={self.couplings})"
+
+
+def _common_constant_g(groups: list[AgentGroup], dtype, device) -> torch.Tensor | None:
+    mats = [grp.constant_g() for grp in groups]
+    if any(M is None for M in mats):
+        return None
+    G0 = mats[0].to(dtype=dtype, device=device)
+    return G0 if all(torch.equal(M.to(dtype=dtype, device=device), G0) for M in mats[1:]) else None
 
 
 def _expand_agents(agents, n):
@@ -319,6 +400,9 @@ def _expand_agents(agents, n):
 
 
 def _pad_to(val: torch.Tensor, shape) -> torch.Tensor:
+    """Zero-pad the trailing axes of ``val: (N, ...)`` to ``shape`` (no copy when they fit)."""
+    if tuple(val.shape[1:]) == tuple(shape):
+        return val
     pads = []
     for have, want in zip(reversed(val.shape[1:]), reversed(shape)):
         pads += [0, want - have]

@@ -68,7 +68,7 @@ class GoToGoal(NominalController):
         speed = v.norm(dim=-1, keepdim=True)
         if math.isfinite(self.vmax):
             v = v * torch.clamp(self.vmax / torch.clamp(speed, min=1e-300), max=1.0)
-        return net._nodes("velocity_to_input", x, lambda a: (net.m,), v)
+        return net.velocity_to_input(x, v)
 
 
 NOMINALS = {"clf": MinNormCLF, "goto": GoToGoal}

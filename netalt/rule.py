@@ -15,7 +15,7 @@ from typing import Literal
 
 import torch
 
-from ._fast import dot, scale_rows
+from .ops import dot
 from .cclf import q_c, scatter_nodes
 from .terms import LieTerms
 
@@ -153,10 +153,10 @@ def rule_rows(
     r = relatedness(terms, weights)
     if options.accounting == "in":
         # Only out-edges that are also in-edges (the reverse edge exists) are known to the source.
-        r = r * _has_reverse(e).to(r.dtype)
+        r = r * e.has_reverse().to(r.dtype)
     # Out-neighbour effects, collected at the source: sum_{j in N_i^-} r_ij a_ji(u_i).
     # One scatter of [r cross_g, r cross_f] (the same additions, in the same order, as two).
-    both = torch.cat([scale_rows(terms.cross_g, r), (r * terms.cross_f).unsqueeze(-1)], -1)
+    both = torch.cat([terms.cross_g * r.unsqueeze(-1), (r * terms.cross_f).unsqueeze(-1)], -1)
     agg = scatter_nodes(both, e.src_flat, B, n)
     p_out, s_out = agg[..., :m], agg[..., m]
     if options.accounting == "in_out":
@@ -178,18 +178,6 @@ def rule_rows(
     else:
         H = terms.Lg2V.new_zeros(B, n, m, m)
     return RuleRows(H=H, p=q + p_out + p_rate, s=c + s_out + s_rate, r=r)
-
-
-def _has_reverse(e) -> torch.Tensor:
-    """(E,) bool: edge ``src -> dst`` of scenario ``b`` has a reverse ``dst -> src`` (any coupling)."""
-    if e.num_edges == 0:
-        return torch.zeros(0, dtype=torch.bool)
-    n = e.num_agents
-    fwd = (e.batch * n + e.src) * n + e.dst
-    rev = (e.batch * n + e.dst) * n + e.src
-    fs = torch.sort(fwd).values
-    pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
-    return fs[pos] == rev
 
 
 def input_rate(u: torch.Tensor, *, u_prev: torch.Tensor, u_nom: torch.Tensor, dt: float, options: RuleOptions) -> torch.Tensor:

@@ -18,9 +18,9 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ._fast import _eye, constant_matrix, dot, gather_rows, ones, vec_mat, vjp
 from .edges import EdgeIndex
 from .network import Network
+from .ops import dot, vec_mat
 
 __all__ = ["LieTerms", "lie_terms"]
 
@@ -105,6 +105,8 @@ def lie_terms(
     """
     B, n, d = x.shape
     edges = net.edges(x) if edges is None else edges
+    live = [k for k, e in enumerate(edges) if e.num_edges > 0]
+    G0, eye = net.constant_g(), net.g_is_identity
     with torch.enable_grad():
         # With a graph to keep (x depends on parameters), X is a copy of x and the per-edge
         # source states are gathered from x itself: derivatives taken with respect to X and to
@@ -113,77 +115,77 @@ def lie_terms(
         keep = create_graph and x.requires_grad
         X = x.clone() if keep else x.detach().requires_grad_(True)
         V = net.V(X)
-        # Backward passes call the engine directly (netalt._fast.vjp) with ones as the output
-        # gradient: the same as differentiating the sum, without the sum.
-        (gradV,) = vjp((V,), (ones(V.shape, V),), (X,), retain_graph=True, create_graph=True)
+        (gradV,) = _vjp(V, torch.ones_like(V), [X], create_graph=True)
         if gradV is None:
             raise RuntimeError(f"the certificate V of {type(net.certificate).__name__} does not depend on the state")
         G = net.g(X)
-        # A constant g (single integrators: one matrix broadcast over the agents) is never
-        # gathered per edge; the identity is not even multiplied by.
-        G0, eye = constant_matrix(G)
-        LgV = vec_mat(gradV, G, G0, eye)
-        Xf = X.detach().reshape(B * n, d)
-        src_flat = [e.src_flat for e in edges]
-        if keep:
-            xf = x.reshape(B * n, d)
-            src_leaves = [gather_rows(xf, sf) for sf in src_flat]
-        else:
-            src_leaves = [gather_rows(Xf, sf).requires_grad_(True) for sf in src_flat]
-        fbar = net.drift(X, edges, src_states=src_leaves)
+        LgV = vec_mat(gradV, G, G0, eye=eye)
+        xf = x.reshape(B * n, d) if keep else X.detach().reshape(B * n, d)
+        src_states: list = [None] * len(edges)
+        for k in live:
+            leaf = xf.index_select(0, edges[k].src_flat)
+            src_states[k] = leaf if keep else leaf.requires_grad_(True)
+        fbar = net.drift(X, edges, src_states=src_states)
         LfV = dot(gradV, fbar)
 
-        live = [leaf for leaf, e in zip(src_leaves, edges) if e.num_edges > 0]
-        grads = vjp((LfV,), (ones(LfV.shape, LfV),), [X] + live, retain_graph=True, create_graph=create_graph)
+        grads = _vjp(LfV, torch.ones_like(LfV), [X] + [src_states[k] for k in live], create_graph=create_graph)
         dF_dxi = _zero_if_none(grads[0], X)
         fb = fbar if create_graph else fbar.detach()
         Gd = G if create_graph else G.detach()
         Lf2V = dot(dF_dxi, fb)
-        LgLfV = vec_mat(dF_dxi, Gd, G0, eye)
-        fb_flat = fb.reshape(B * n, d)
-        G_flat = Gd.reshape(B * n, d, -1) if G0 is None else None
+        LgLfV = vec_mat(dF_dxi, Gd, G0, eye=eye)
+        cross_f, cross_g = _cross_terms(edges, live, grads[1:], src_states, fb, Gd, G0, eye)
 
-        cross_f, cross_g = [], []
-        k = 1
-        for leaf, e, sf in zip(src_leaves, edges, src_flat):
-            if e.num_edges == 0:
-                continue
-            dF_dxj = _zero_if_none(grads[k], leaf)
-            k += 1
-            cross_f.append(dot(dF_dxj, gather_rows(fb_flat, sf)))
-            cross_g.append(vec_mat(dF_dxj, None if G_flat is None else gather_rows(G_flat, sf), G0, eye))
+        # d(L_gk V)/dx for each input column k: a backward pass of L_g V with the k-th unit
+        # vector as its output gradient.  For a constant g, L_g V = gradV G0 and the same pass
+        # starts at gradV with the column G0[:, k] (the chain rule through the product).
         m = G.shape[-1]
-        cf = cross_f[0] if len(cross_f) == 1 else torch.cat(cross_f) if cross_f else X.new_zeros(0)
-        cg = cross_g[0] if len(cross_g) == 1 else torch.cat(cross_g) if cross_g else X.new_zeros(0, m)
-
         LfLgV, Lg2V_rows = [], []
         for col in range(m):
-            retain = col < m - 1 or create_graph
             if G0 is not None:
-                # Constant g: L_g V = gradV G0, so d(L_gk V)/dx is the vector-Jacobian product of
-                # gradV with the column G0[:, k] (exactly what the backward of the product gives).
-                c = _eye(d, X.dtype, X.device)[col] if eye else G0[:, col]
-                (dGk,) = vjp((gradV,), (c.expand(gradV.shape),), (X,), retain_graph=retain, create_graph=create_graph)
+                (dGk,) = _vjp(gradV, G0[:, col].to(X.dtype).expand(gradV.shape), [X], create_graph=create_graph)
             else:
-                (dGk,) = vjp((LgV[..., col].sum(),), (ones((), LgV),), (X,), retain_graph=retain, create_graph=create_graph)
+                unit = torch.zeros(m, dtype=X.dtype, device=X.device)
+                unit[col] = 1.0
+                (dGk,) = _vjp(LgV, unit.expand(LgV.shape), [X], create_graph=create_graph)
             dGk = _zero_if_none(dGk, X)
             LfLgV.append(dot(dGk, fb))
-            Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye))
-        LfLgV_t = torch.stack(LfLgV, -1)
-        Lg2V = torch.stack(Lg2V_rows, -2)
+            Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye=eye))
 
     terms = dict(
-        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV_t, Lg2V=Lg2V, cross_f=cf, cross_g=cg,
-        fbar=fbar if create_graph else fb, g=G if create_graph else Gd,
+        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=torch.stack(LfLgV, -1), Lg2V=torch.stack(Lg2V_rows, -2),
+        cross_f=cross_f, cross_g=cross_g, fbar=fb, g=Gd,
     )
     if not create_graph:
         # (Only V, LfV and LgV carry a graph: the other terms came out of backward passes without one.)
-        terms = {k: _detach(v) for k, v in terms.items()}
-    return LieTerms(**terms, edges=_join([e for e in edges if e.num_edges > 0], B, n, x.device))
+        terms = {k: v.detach() for k, v in terms.items()}
+    return LieTerms(**terms, edges=_join([edges[k] for k in live], B, n, x.device))
 
 
-def _detach(t: torch.Tensor) -> torch.Tensor:
-    return t.detach() if t.requires_grad else t
+def _vjp(output: torch.Tensor, grad_output: torch.Tensor, inputs: list, *, create_graph: bool):
+    """``torch.autograd.grad`` keeping the graph of ``output`` (later passes reuse it);
+    ``None`` for an input ``output`` does not depend on."""
+    return torch.autograd.grad(output, inputs, grad_output, retain_graph=True, create_graph=create_graph,
+                               allow_unused=True)
+
+
+def _cross_terms(edges, live, grads, src_states, fb, Gd, G0, eye):
+    """``cross_f: (E,)`` and ``cross_g: (E, m)`` of the live couplings, from ``dF_dst/dx_src``."""
+    B, n, d = fb.shape
+    m = Gd.shape[-1]
+    fb_flat = fb.reshape(B * n, d)
+    G_flat = Gd.reshape(B * n, d, m) if G0 is None else None
+    cross_f, cross_g = [], []
+    for k, grad in zip(live, grads):
+        dF_dxj = _zero_if_none(grad, src_states[k])
+        src = edges[k].src_flat
+        cross_f.append(dot(dF_dxj, fb_flat.index_select(0, src)))
+        cross_g.append(vec_mat(dF_dxj, None if G_flat is None else G_flat.index_select(0, src), G0, eye=eye))
+    if not cross_f:
+        return fb.new_zeros(0), fb.new_zeros(0, m)
+    if len(cross_f) == 1:
+        return cross_f[0], cross_g[0]
+    return torch.cat(cross_f), torch.cat(cross_g)
 
 
 def _zero_if_none(t, like):

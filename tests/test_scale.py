@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, simulate
-from netalt._fast import dot, rowsum, scale_rows, vec_mat, mat_vec, constant_matrix, gather_rows, scatter_rows
+from netalt.ops import dot, vec_mat
 from netalt.neighbors import NeighborCache, radius_edges
 
 
@@ -82,96 +82,21 @@ def test_simulation_with_cache_equals_without(integrator):
     assert rep.neighbors.rebuilds < rep.neighbors.queries
 
 
-def test_fast_contractions_match_torch():
+def test_ops_match_torch():
+    """netalt.ops.dot / vec_mat give torch's sum and einsum, values and derivatives (twice)."""
     gen = torch.Generator().manual_seed(0)
-    for shape in [(5, 1), (7, 2), (3, 4, 3), (6, 4), (5, 6)]:
+    for shape in [(5, 1), (7, 2), (3, 4, 3), (6, 4), (5, 6), (0, 2)]:
         a = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
         b = torch.randn(shape, generator=gen, dtype=torch.float64, requires_grad=True)
-        s = torch.randn(shape[:-1], generator=gen, dtype=torch.float64, requires_grad=True)
         assert torch.allclose(dot(a, b), (a * b).sum(-1), rtol=1e-15, atol=1e-15)
-        assert torch.equal(rowsum(a), a.sum(-1)) or torch.allclose(rowsum(a), a.sum(-1), rtol=1e-15)
-        assert torch.equal(scale_rows(a, s), a * s.unsqueeze(-1))
-        torch.autograd.gradgradcheck(lambda a, b, s: dot(scale_rows(a, s), b) + rowsum(a * b), (a, b, s))
+        if a.numel():
+            torch.autograd.gradgradcheck(lambda a, b: dot(a, b) ** 2, (a, b))
+    # two coordinates: the same single rounding as p0 + p1
+    a, b = torch.randn(50, 2, generator=gen, dtype=torch.float64), torch.randn(50, 2, generator=gen, dtype=torch.float64)
+    assert torch.equal(dot(a, b), a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
     M = torch.randn(4, 3, 2, generator=gen, dtype=torch.float64)
     v = torch.randn(4, 3, generator=gen, dtype=torch.float64)
-    u = torch.randn(4, 2, generator=gen, dtype=torch.float64)
-    assert torch.allclose(vec_mat(v, M), torch.einsum("nd,ndm->nm", v, M))
-    assert torch.allclose(mat_vec(M, u), torch.einsum("ndm,nm->nd", M, u))
-    E = torch.eye(2, dtype=torch.float64).expand(5, 3, 2, 2)
-    M0, eye = constant_matrix(E)
-    assert eye and torch.equal(M0, torch.eye(2, dtype=torch.float64))
-    assert constant_matrix(M)[0] is None
-
-
-def test_gather_scatter_rows_match_index_ops():
-    """The complex-view gather / scatter of 2-wide rows are bit-identical to index_select /
-    index_add, values and gradients, and differentiable twice."""
-    gen = torch.Generator().manual_seed(0)
-    for k in (1, 2, 3):
-        x = torch.randn(20, k, generator=gen, dtype=torch.float64, requires_grad=True)
-        v = torch.randn(90, k, generator=gen, dtype=torch.float64, requires_grad=True)
-        idx = torch.randint(0, 20, (90,), generator=gen)
-        assert torch.equal(gather_rows(x, idx), x.index_select(0, idx))
-        assert torch.equal(scatter_rows(v, idx, 20), v.new_zeros(20, k).index_add(0, idx, v))
-        vt = torch.randn(k, 90, generator=gen, dtype=torch.float64).t()  # not contiguous
-        assert torch.equal(scatter_rows(vt, idx, 20), vt.new_zeros(20, k).index_add(0, idx, vt))
-        w, w2 = torch.randn(90, k, generator=gen, dtype=torch.float64), torch.randn(20, k, generator=gen, dtype=torch.float64)
-        assert torch.equal(torch.autograd.grad((gather_rows(x, idx) * w).sum(), x)[0],
-                           torch.autograd.grad((x.index_select(0, idx) * w).sum(), x)[0])
-        assert torch.equal(torch.autograd.grad((scatter_rows(v, idx, 20) * w2).sum(), v)[0],
-                           torch.autograd.grad((v.new_zeros(20, k).index_add(0, idx, v) * w2).sum(), v)[0])
-        torch.autograd.gradgradcheck(lambda t: gather_rows(t, idx) ** 2, (x,))
-        torch.autograd.gradgradcheck(lambda t: scatter_rows(t, idx, 20) ** 3, (v,))
-
-
-def test_fused_hard_repulsion_is_the_composite():
-    """Repulsion.pair's fused hard-cutoff node gives the composite field's values and first
-    derivatives bit for bit, falls back to the composite for coincident agents, and stays
-    twice differentiable (create_graph)."""
-    from netalt.couplings import Repulsion
-    from netalt.couplings.repulsion import _field, _hard_field
-
-    gen = torch.Generator().manual_seed(0)
-    for eps in (0.0, 0.05):
-        rep = Repulsion(0.3, 0.5, eps=eps)
-        diff = torch.randn(200, 2, generator=gen, dtype=torch.float64).requires_grad_(True)
-        w = torch.randn(200, 2, generator=gen, dtype=torch.float64)
-        fused = rep.pair(None, None, diff, torch.zeros_like(diff), None)
-        comp = _field(diff, 0.3, eps**2, None)
-        assert fused.grad_fn is not None and type(fused.grad_fn).__name__.startswith("_HardField")
-        assert torch.equal(fused, comp)
-        assert torch.equal(torch.autograd.grad((fused * w).sum(), diff)[0], torch.autograd.grad((comp * w).sum(), diff)[0])
-        torch.autograd.gradgradcheck(lambda t: rep.pair(None, None, t, torch.zeros_like(t), None), (diff[:6].detach().requires_grad_(True),))
-    z = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)  # coincident: composite (mask)
-    assert _hard_field(z, 0.3, 0.0) is None
-    out = Repulsion(0.3, 0.5).pair(None, None, z, torch.zeros_like(z), None)
-    assert torch.equal(out, torch.zeros(3, 2, dtype=torch.float64))
-    assert torch.equal(torch.autograd.grad(out.sum(), z)[0], torch.zeros(3, 2, dtype=torch.float64))
-
-
-@pytest.mark.parametrize("engine", ["private", "public"])
-@pytest.mark.parametrize("create_graph", [False, True])
-def test_vjp_equals_autograd_grad(engine, create_graph, monkeypatch):
-    """netalt._fast.vjp (the engine called directly, or the public fallback) gives
-    torch.autograd.grad's answer, None for an unused input, and a graph under create_graph."""
-    import netalt._fast as F
-
-    if engine == "public":
-        monkeypatch.setattr(F, "_ENGINE", None)
-    elif F._ENGINE is None:
-        pytest.skip("this torch has no usable private engine entry point")
-    gen = torch.Generator().manual_seed(0)
-    a = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
-    b = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
-    unused = torch.randn(3, dtype=torch.float64, requires_grad=True)
-    out = (a * a * b).sum(-1)
-    go = torch.randn(5, generator=gen, dtype=torch.float64)
-    want = torch.autograd.grad(out, (a, b, unused), go, retain_graph=True, create_graph=create_graph, allow_unused=True)
-    got = F.vjp((out,), (go,), (a, b, unused), retain_graph=True, create_graph=create_graph)
-    assert got[2] is None and want[2] is None
-    for g, w in zip(got[:2], want[:2]):
-        assert torch.equal(g, w)
-        assert g.requires_grad == create_graph
-    if create_graph:  # second order through the returned gradient
-        (h,) = torch.autograd.grad(got[0].sum(), b)
-        assert torch.allclose(h, 2 * a.detach() * go[:, None], rtol=0, atol=1e-14)
+    assert torch.allclose(vec_mat(v, M), torch.einsum("nd,ndm->nm", v, M), rtol=1e-15, atol=1e-15)
+    M0 = M[0]
+    assert torch.allclose(vec_mat(v, None, M0), torch.einsum("nd,dm->nm", v, M0), rtol=1e-15, atol=1e-15)
+    assert vec_mat(v, None, torch.eye(3, dtype=torch.float64), eye=True) is v

@@ -47,6 +47,15 @@ class Agent(ABC):
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrix. ``x: (N, d) -> (N, d, m)``."""
 
+    def constant_g(self) -> torch.Tensor | None:
+        """``(d, m)``: the input matrix, if ``g(x)`` is this one matrix for every state; else
+        ``None`` (the default).
+
+        Optional: declaring it lets netalt skip the per-agent products with ``g`` (a
+        speed-up for large teams). :meth:`check` verifies that ``g(x)`` equals it.
+        """
+        return None
+
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """The agent's position-like output. ``x: (N, d) -> (N, p)``; default ``x[:, :p]``."""
         return x if x.shape[1] == self.output_dim else x[:, : self.output_dim]
@@ -107,6 +116,14 @@ class Agent(ABC):
                 )
             if out.dtype != dtype:
                 raise ValueError(f"Invalid dtype for {label} of {self.name}: got {out.dtype}, expected {dtype}")
+        G0 = self.constant_g()
+        if G0 is not None:
+            if not isinstance(G0, torch.Tensor) or tuple(G0.shape) != (d, m):
+                got = tuple(G0.shape) if isinstance(G0, torch.Tensor) else type(G0).__name__
+                raise ValueError(f"Invalid shape for constant_g() of {self.name}: got {got}, expected (d, m) = {(d, m)}")
+            gx0 = self.g(x)
+            if not torch.allclose(gx0, G0.to(dtype=gx0.dtype, device=gx0.device).expand(n, d, m), rtol=1e-12, atol=1e-12):
+                raise ValueError(f"g(x) of {self.name} differs from its constant_g() on random states")
         # A graph-breaking g (built with torch.tensor([...])) would silently zero the dg/dx terms.
         xr = x.clone().requires_grad_(True)
         gx = self.g(xr)

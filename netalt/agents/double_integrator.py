@@ -25,5 +25,8 @@ class DoubleIntegrator(Agent):
         return torch.cat([x[:, self.dim:], torch.zeros_like(x[:, self.dim:])], -1)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
-        eye = torch.eye(self.dim, dtype=x.dtype, device=x.device)
-        return torch.cat([torch.zeros_like(eye), eye], 0).expand(x.shape[0], -1, -1)
+        return self.constant_g().to(dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
+
+    def constant_g(self) -> torch.Tensor:
+        eye = torch.eye(self.dim, dtype=torch.float64)
+        return torch.cat([torch.zeros_like(eye), eye], 0)

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 
-from .._fast import _eye
 from .base import Agent
 
 __all__ = ["SingleIntegrator"]
@@ -21,5 +20,7 @@ class SingleIntegrator(Agent):
         return torch.zeros_like(x)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
-        # A cached identity (netalt._fast), broadcast: no allocation per call.
-        return _eye(self.state_dim, x.dtype, x.device).expand(x.shape[0], -1, -1)
+        return self.constant_g().to(dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
+
+    def constant_g(self) -> torch.Tensor:
+        return torch.eye(self.state_dim, dtype=torch.float64)

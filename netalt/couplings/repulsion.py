@@ -6,8 +6,8 @@ from typing import Literal
 
 import torch
 
-from .._fast import _dot_impl, _scale_impl, dot, scale_rows
 from ..edges import EdgeIndex
+from ..ops import dot
 from .base import Coupling
 
 __all__ = ["Repulsion"]
@@ -30,11 +30,17 @@ class Repulsion(Coupling):
     eps : float
         Softening of the inverse square, ``|y_i - y_j|^2 + eps^2``, default 0 (as printed).
         Coincident agents with ``eps = 0`` get a zero field rather than a NaN.
+    closed_form : bool
+        Differentiate the field by its closed-form derivatives (:meth:`pair_vjp`, one autograd
+        node per evaluation; about 1.3x faster terms at 10^4 agents) rather than by autograd of
+        :meth:`pair`. Default True; ignored (autograd is used) when ``gamma`` is a tensor.
+        ``tests/test_couplings_vjp.py`` checks both give the same values and derivatives.
     """
 
     kind = "induced"
 
-    def __init__(self, gamma: float = 0.1, delta: float = 0.5, *, cutoff: Literal["hard", "smooth"] = "hard", eps: float = 0.0):
+    def __init__(self, gamma: float = 0.1, delta: float = 0.5, *, cutoff: Literal["hard", "smooth"] = "hard", eps: float = 0.0,
+                 closed_form: bool = True):
         # gamma may be a 0-d tensor (e.g. with requires_grad, for netalt.diff): kept as is.
         g_val = gamma.item() if isinstance(gamma, torch.Tensor) and gamma.ndim == 0 and gamma.is_floating_point() else gamma
         for name, val in (("gamma", g_val), ("delta", delta)):
@@ -46,6 +52,9 @@ class Repulsion(Coupling):
             raise ValueError(f"Repulsion: eps must be a finite number >= 0, got {eps!r}")
         self.gamma = gamma if isinstance(gamma, torch.Tensor) else float(gamma)
         self.delta, self.cutoff, self.eps = float(delta), cutoff, float(eps)
+        # The closed form covers a float gamma; a tensor gamma (a parameter of netalt.diff)
+        # needs its own derivative, which autograd of pair gives.
+        self.use_pair_vjp = bool(closed_form) and not isinstance(self.gamma, torch.Tensor)
         # A Verlet list: the neighbour search is rebuilt only when an agent moved more than
         # half the skin (0.25 delta) since the last build; answers are bit-identical to a fresh
         # radius_edges. Set ``self.neighbors = None`` to search afresh at every call.
@@ -66,69 +75,41 @@ class Repulsion(Coupling):
         return self.neighbors(y.detach(), self.delta, strict=strict)
 
     def pair(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex) -> torch.Tensor:
-        diff = y_dst - y_src
-        if self.cutoff == "hard" and not isinstance(self.gamma, torch.Tensor) and diff.numel():
-            out = _hard_field(diff, float(self.gamma), self.eps**2)
-            if out is not None:
-                return out
-        return _field(diff, self.gamma, self.eps**2, self.delta if self.cutoff == "smooth" else None)
+        z = y_dst - y_src
+        s, _ = self._profile(dot(z, z), slope=False)
+        return z * (self.gamma * s).unsqueeze(-1)
+
+    def pair_forward(self, x_dst, x_src, y_dst, y_src, edges: EdgeIndex):
+        z = y_dst - y_src
+        s, ds = self._profile(dot(z, z), slope=True)
+        gs = self.gamma * s
+        return z * gs.unsqueeze(-1), (z, gs, (2.0 * self.gamma) * ds)
+
+    def pair_vjp(self, saved, edges: EdgeIndex, grad: torch.Tensor):
+        """Closed form: the field is ``gamma s(|z|^2) z`` with ``z = y_dst - y_src``, so its
+        Jacobian in ``z`` is ``gamma (s I + 2 s' z z^T)`` (symmetric) and the cotangent of
+        ``z`` is ``gamma s grad + 2 gamma s' (z . grad) z``; ``y_src`` gets its negative."""
+        z, gs, g2ds = saved
+        gz = z * (g2ds * dot(z, grad)).unsqueeze(-1) + grad * gs.unsqueeze(-1)
+        return None, None, gz, -gz
+
+    def _profile(self, r2: torch.Tensor, *, slope: bool):
+        """``s(r2)`` with ``field = gamma s z``, and ``ds/dr2`` if ``slope`` (else None)."""
+        denom = r2 + self.eps**2 if self.eps else r2
+        if denom.numel() and bool(denom.min() >= 1e-300):
+            inv = torch.reciprocal(denom)
+        else:
+            # Coincident agents: the printed field is singular; the mask gives 0 there (instead
+            # of NaN) and the clamp keeps the division and its gradient finite.
+            inv = (denom > 0).to(r2.dtype) / denom.clamp(min=1e-300)
+        if self.cutoff == "hard":
+            return inv, (-inv * inv if slope else None)
+        w = torch.clamp(1.0 - r2 / self.delta**2, min=0.0)
+        w2 = w * w
+        s = w2 * w * inv
+        if not slope:
+            return s, None
+        return s, -(3.0 / self.delta**2) * w2 * inv - s * inv
 
     def __repr__(self) -> str:
         return f"Repulsion(gamma={float(self.gamma)}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
-
-
-def _field(diff: torch.Tensor, gamma, eps2: float, smooth_delta: float | None) -> torch.Tensor:
-    """The field as composite torch ops (any cutoff, tensor ``gamma``; autograd derives it).
-    ``smooth_delta``: the radius of the smooth cutoff, ``None`` for the hard one."""
-    r2 = dot(diff, diff)
-    denom = r2 + eps2 if eps2 else r2
-    # Coincident agents: the printed field is singular; the mask gives 0 there (instead of
-    # NaN) and the clamp keeps the division and its gradient finite.
-    inv = (denom > 0).to(diff.dtype) / denom.clamp(min=1e-300)
-    scale = gamma * inv
-    if smooth_delta is not None:
-        w = torch.clamp(1.0 - r2 / smooth_delta**2, min=0.0)
-        scale = scale * (w * w * w)
-    return scale_rows(diff, scale)
-
-
-def _hard_field(diff: torch.Tensor, gamma: float, eps2: float) -> torch.Tensor | None:
-    """:func:`_field` for the hard cutoff and a float ``gamma``, as one autograd node;
-    ``None`` when some ``|diff|^2 + eps^2 < 1e-300`` (coincident agents: the composite's mask and
-    clamp decide).  Otherwise no mask or clamp is active, and the forward and first-order
-    backward below are the composite's operations in the composite's order: bit-identical
-    values, in fewer calls and kernels."""
-    with torch.no_grad():
-        r2 = _dot_impl(diff, diff)
-        denom = r2 + eps2 if eps2 else r2
-        if not float(denom.min()) >= 1e-300:
-            return None
-    if torch.is_grad_enabled() and diff.requires_grad:
-        return _HardField.apply(diff, denom, gamma, eps2)
-    return _scale_impl(diff, torch.reciprocal(denom) * gamma)
-
-
-class _HardField(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, diff, denom, gamma, eps2):
-        inv = torch.reciprocal(denom)  # = mask / clamp(denom) of the composite, bit for bit
-        scale = inv * gamma
-        ctx.save_for_backward(diff, denom, inv, scale)
-        ctx.gamma, ctx.eps2 = gamma, eps2
-        return _scale_impl(diff, scale)
-
-    @staticmethod
-    def backward(ctx, grad):
-        diff, denom, inv, scale = ctx.saved_tensors
-        if torch.is_grad_enabled():
-            # create_graph (netalt.diff): differentiate the composite, so that the backward is
-            # itself differentiable; the same numbers as without the fused node.
-            with torch.enable_grad():
-                out = _field(diff, ctx.gamma, ctx.eps2, None)
-                (g,) = torch.autograd.grad(out, diff, grad, create_graph=True)
-            return g, None, None, None
-        # The composite's backward: _Scale (gv, gs), gamma * inv (Mul), mask / clamp (Div: the
-        # gradient of the denominator is -grad * ((mask / c) / c)), clamp (inactive), _SqNorm.
-        # (In place on fresh temporaries: the same operations, fewer edge-sized allocations.)
-        t = _dot_impl(grad, diff).mul_(ctx.gamma).neg_().mul_(inv / denom).mul_(2.0)
-        return _scale_impl(grad, scale).add_(_scale_impl(diff, t)), None, None, None

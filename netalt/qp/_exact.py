@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from .._fast import dot
+from ..ops import dot
 from ._common import Problem
 
 __all__ = ["solve_exact_problem", "violation_minimiser", "attach_gradients", "wants_grad", "detached",
