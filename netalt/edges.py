@@ -107,5 +107,5 @@ def scatter_nodes(values: torch.Tensor, index_flat: torch.Tensor, B: int, n: int
     ``values: (E, ...)``, ``index_flat: (E,)`` into the ``B * n`` flattened node axis (an
     :class:`EdgeIndex`'s ``src_flat`` or ``dst_flat``) ``-> (B, n, ...)``.  Differentiable to any order.
     """
-    out = values.new_zeros((B * n, *values.shape[1:])).index_add(0, index_flat, values)
+    out = values.new_zeros((B * n, *values.shape[1:])).index_add_(0, index_flat, values)
     return out.reshape(B, n, *values.shape[1:])

@@ -9,6 +9,8 @@ from .agents.base import Agent
 from .certificates import Certificate
 from .couplings.base import Coupling, coupling_pair
 from .edges import EdgeIndex, scatter_nodes
+from .ops import gather_rows
+from .probes import check_certificate, check_coupling
 
 __all__ = ["Network", "AgentGroup"]
 
@@ -56,6 +58,15 @@ class AgentGroup:
     def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """``x: (N, d), v: (N, p) -> (N, m)``."""
         return _pad_to(self.agent.velocity_to_input(self._own(x), v), (self.m,))
+
+    def coupling_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The part of :meth:`velocity_to_input` linear in ``v``, ``k(x, v) - k(x, 0)``: the
+        input an induced coupling's velocity ``v`` adds. ``x: (N, d), v: (N, p) -> (N, m)``."""
+        if type(self.agent).velocity_to_input is Agent.velocity_to_input:
+            return _pad_to(v, (self.m,))
+        xo = self._own(x)
+        k = self.agent.velocity_to_input
+        return _pad_to(k(xo, v) - k(xo, torch.zeros_like(v)), (self.m,))
 
     def constant_g(self) -> torch.Tensor | None:
         """The type's :meth:`~netalt.agents.Agent.constant_g`, padded to ``(d, m)``, or ``None``."""
@@ -153,8 +164,14 @@ class Network:
                 f"certificate goals have shape {tuple(goals.shape)}, expected (n, p) = ({self.n}, {self.p}) "
                 "or (B, n, p)"
             )
-        if goals is not None and goals.ndim == 2:
-            self.V(torch.zeros(1, self.n, self.d, dtype=self.dtype, device=self.device))
+        # Random states (seeded): V >= 0, V_i depends on agent i only, no graph breaks; and the
+        # same for each coupling's pair on a few random edges.
+        B = goals.shape[0] if goals is not None and goals.ndim == 3 else 1
+        gen = torch.Generator().manual_seed(0)
+        x = torch.randn(B, self.n, self.d, generator=gen, dtype=self.dtype).to(self.device)
+        check_certificate(self, x)
+        for c in self.couplings:
+            check_coupling(self, c, x[:1])
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -209,23 +226,6 @@ class Network:
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """Agent outputs. ``x: (B, n, d) -> (B, n, p)``."""
         return self.nodes(AgentGroup.output, x)
-
-    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
-        """Every agent's :meth:`Agent.wrap_state` (angles in their principal range). ``x: (B, n, d) -> (B, n, d)``."""
-        B = x.shape[0]
-        out = x
-        for grp in self.groups:
-            t, idx = grp.agent, grp.index
-            if type(t).wrap_state is Agent.wrap_state:
-                continue
-            # Only this type's rows and state slots: padding coordinates are left as they are.
-            k = t.state_dim
-            rows = x[:, idx, :k].reshape(B * len(idx), k)
-            new = t.wrap_state(rows).reshape(B, len(idx), k)
-            if out is x:
-                out = x.clone()
-            out[:, idx, :k] = new
-        return out
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Uncoupled drift. ``x: (B, n, d) -> (B, n, d)``."""
@@ -301,14 +301,15 @@ class Network:
             else:
                 fbar = fbar + agg
         if induced is not None:
-            fbar = fbar + self.g_times(x, self.velocity_to_input(x, induced))
+            fbar = fbar + self.g_times(x, self.nodes(AgentGroup.coupling_input, x, induced))
         return fbar
 
     def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
         """The input command ``u_N(x)`` the induced couplings add (``eq:induced_net_dyn``).
 
-        An agent's robot receives ``u + u_N``: the filtered input plus its coupling's
-        velocity mapped through :meth:`Agent.velocity_to_input`.
+        An agent's robot receives ``u + u_N``: the filtered input plus its couplings'
+        velocity mapped through the part of :meth:`Agent.velocity_to_input` linear in it
+        (:meth:`AgentGroup.coupling_input`, the same input :meth:`drift` adds).
 
         Parameters
         ----------
@@ -328,7 +329,7 @@ class Network:
             induced = agg if induced is None else induced + agg
         if induced is None:
             return None
-        return self.velocity_to_input(x, induced)
+        return self.nodes(AgentGroup.coupling_input, x, induced)
 
     def _coupling_sum(self, c: Coupling, e: EdgeIndex, x: torch.Tensor, x_src: torch.Tensor | None) -> torch.Tensor:
         """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``."""
@@ -336,8 +337,8 @@ class Network:
         # Gathers along one flattened axis: their backward is an index_add, much cheaper
         # than the accumulating index_put of two-tensor advanced indexing.
         xf = x.reshape(B * n, d)
-        x_dst = xf.index_select(0, e.dst_flat)
-        x_src = xf.index_select(0, e.src_flat) if x_src is None else x_src
+        x_dst = gather_rows(xf, e.dst_flat)
+        x_src = gather_rows(xf, e.src_flat) if x_src is None else x_src
         y_dst = self.rows(AgentGroup.output, x_dst, e.dst)
         y_src = self.rows(AgentGroup.output, x_src, e.src)
         val = coupling_pair(c, x_dst, x_src, y_dst, y_src, e)

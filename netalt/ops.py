@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["dot", "vec_mat"]
+__all__ = ["dot", "vec_mat", "gather_rows"]
 
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -30,3 +30,17 @@ def vec_mat(v: torch.Tensor, M: torch.Tensor | None, M0: torch.Tensor | None = N
     if M0 is not None:
         return v @ M0.to(v.dtype)
     return (v.unsqueeze(-2) @ M).squeeze(-2)
+
+
+def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows ``idx`` of ``x``: ``x: (N, k), idx: (E,) int64 -> (E, k)``, i.e. ``x.index_select(0, idx)``.
+
+    A gather with no gradient to ``x`` uses ``torch.nn.functional.embedding`` (the same row
+    lookup; its kernel is 2-3x faster than ``index_select`` on ``(5e5, 2)`` float64 rows on
+    the benchmark machine); one that ``x``'s gradient flows through uses ``index_select``, whose
+    backward (an ``index_add``) is several times faster than the embedding's.  Both copy the
+    rows exactly.
+    """
+    if x.dim() == 2 and not (x.requires_grad and torch.is_grad_enabled()):
+        return torch.nn.functional.embedding(idx, x)
+    return x.index_select(0, idx)

@@ -20,7 +20,7 @@ import torch
 
 from .edges import EdgeIndex
 from .network import Network
-from .ops import dot, vec_mat
+from .ops import dot, gather_rows, vec_mat
 
 __all__ = ["LieTerms", "lie_terms"]
 
@@ -123,7 +123,7 @@ def lie_terms(
         xf = x.reshape(B * n, d) if keep else X.detach().reshape(B * n, d)
         src_states: list = [None] * len(edges)
         for k in live:
-            leaf = xf.index_select(0, edges[k].src_flat)
+            leaf = gather_rows(xf, edges[k].src_flat)
             src_states[k] = leaf if keep else leaf.requires_grad_(True)
         fbar = net.drift(X, edges, src_states=src_states)
         LfV = dot(gradV, fbar)
@@ -179,7 +179,7 @@ def _cross_terms(edges, live, grads, src_states, fb, Gd, G0, eye):
     for k, grad in zip(live, grads):
         dF_dxj = _zero_if_none(grad, src_states[k])
         src = edges[k].src_flat
-        cross_f.append(dot(dF_dxj, fb_flat.index_select(0, src)))
+        cross_f.append(dot(dF_dxj, gather_rows(fb_flat, src)))
         cross_g.append(vec_mat(dF_dxj, None if G_flat is None else G_flat.index_select(0, src), G0, eye=eye))
     if not cross_f:
         return fb.new_zeros(0), fb.new_zeros(0, m)

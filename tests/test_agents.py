@@ -231,3 +231,27 @@ def test_formation_rejects_bad_gain():
 
     with pytest.raises(ValueError, match="Formation: gain"):
         Formation(nx.path_graph(3), torch.zeros(3, 2), gain=0.0)
+
+
+class LyingConstantG(Agent):
+    state_dim = input_dim = output_dim = 2
+
+    def f(self, x):
+        return torch.zeros_like(x)
+
+    def g(self, x):
+        return 2.0 * torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)
+
+    def constant_g(self):
+        return torch.eye(2, dtype=torch.float64)
+
+
+def test_constant_g_must_match_g():
+    with pytest.raises(ValueError, match=r"g\(x\) of LyingConstantG differs from its constant_g\(\)"):
+        Network(LyingConstantG(), n=2, certificate=_goals(2))
+    # the built-in declarations are right, and netalt uses them
+    for agent in (SingleIntegrator(3), DoubleIntegrator(2)):
+        x = torch.randn(4, agent.state_dim, dtype=DT)
+        assert torch.equal(agent.g(x), agent.constant_g().expand(4, -1, -1))
+        assert Network(agent, n=4, certificate=_goals(4, agent.output_dim)).constant_g() is not None
+    assert Network(Unicycle(0.1), n=2, certificate=_goals(2)).constant_g() is None

@@ -100,3 +100,20 @@ def test_ops_match_torch():
     M0 = M[0]
     assert torch.allclose(vec_mat(v, None, M0), torch.einsum("nd,dm->nm", v, M0), rtol=1e-15, atol=1e-15)
     assert vec_mat(v, None, torch.eye(3, dtype=torch.float64), eye=True) is v
+
+
+def test_gather_rows_is_index_select():
+    """Both branches of netalt.ops.gather_rows copy the rows of index_select exactly, and the
+    gradient branch differentiates like it (twice)."""
+    from netalt.ops import gather_rows
+
+    gen = torch.Generator().manual_seed(0)
+    for k in (1, 2, 3):
+        x = torch.randn(20, k, generator=gen, dtype=torch.float64)
+        idx = torch.randint(0, 20, (90,), generator=gen)
+        assert torch.equal(gather_rows(x, idx), x.index_select(0, idx))
+        xg = x.clone().requires_grad_(True)
+        w = torch.randn(90, k, generator=gen, dtype=torch.float64)
+        got = torch.autograd.grad((gather_rows(xg, idx) * w).sum(), xg)[0]
+        assert torch.equal(got, torch.zeros(20, k, dtype=torch.float64).index_add(0, idx, w))
+        torch.autograd.gradgradcheck(lambda t: gather_rows(t, idx) ** 3, (xg,))

@@ -119,10 +119,11 @@ def test_float32_V_rejected_when_network_is_built():
     (GoalFreeV32(), r"Invalid dtype for V\(x, y\) of GoalFreeV32: got torch.float32"),
     (GoalFreeScalarV(), r"Invalid shape for V\(x, y\) of GoalFreeScalarV: got \(\), expected \(B, n\) = \(1, 2\)"),
 ])
-def test_bad_goal_free_V_rejected_at_first_step(cert, match):
-    # With the min-norm CLF nominal, HamiltonFilter's L_g V probe meets the bad V at construction.
+def test_bad_goal_free_V_rejected_when_network_is_built(cert, match):
+    # (These used to pass construction and fail at the first step; the certificate probe
+    # now calls V when the Network is built, with or without goals.)
     with pytest.raises(ValueError, match=match):
-        HamiltonFilter(Network(SingleIntegrator(), n=2, certificate=cert), weights=[1.0, 1.0], dt=0.01)
+        Network(SingleIntegrator(), n=2, certificate=cert)
 
 
 # ----------------------------------------------------------------------------- non-finite data

@@ -5,6 +5,8 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from ..probes import check_graph
+
 __all__ = ["Agent"]
 
 
@@ -64,7 +66,10 @@ class Agent(ABC):
         """The input that moves :meth:`output` with velocity ``v`` (induced couplings use it).
 
         ``x: (N, d), v: (N, p) -> (N, m)``.  The default is ``v`` itself, right when the input
-        *is* the output velocity (single integrators); override it otherwise.
+        *is* the output velocity (single integrators); override it otherwise.  It must be
+        affine in ``v``: induced couplings add only its part linear in ``v``,
+        ``k(x, v) - k(x, 0)``, so that the velocity commands of the couplings and of a
+        nominal controller add up (a double integrator tracks their sum).
         """
         if self.input_dim != self.output_dim:
             raise NotImplementedError(
@@ -88,7 +93,9 @@ class Agent(ABC):
 
         Raises ``ValueError`` with the offending function, the shape or dtype it returned and
         the one expected, e.g. ``Invalid shape for g(x) of Unicycle: got (5, 3), expected
-        (N, d, m) = (5, 3, 2)``.
+        (N, d, m) = (5, 3, 2)``; or when a function changes with its input in a way autograd
+        does not see (:func:`netalt.probes.check_graph`), or ``g(x)`` differs from a declared
+        :meth:`constant_g`.
         """
         for attr in ("state_dim", "input_dim", "output_dim"):
             val = getattr(self, attr, None)
@@ -124,18 +131,13 @@ class Agent(ABC):
             gx0 = self.g(x)
             if not torch.allclose(gx0, G0.to(dtype=gx0.dtype, device=gx0.device).expand(n, d, m), rtol=1e-12, atol=1e-12):
                 raise ValueError(f"g(x) of {self.name} differs from its constant_g() on random states")
-        # A graph-breaking g (built with torch.tensor([...])) would silently zero the dg/dx terms.
-        xr = x.clone().requires_grad_(True)
-        gx = self.g(xr)
-        if not gx.requires_grad and not _is_constant(self, x):
-            raise ValueError(
-                f"g(x) of {self.name} does not depend on x through autograd but changes with x: "
-                "build it with torch.stack/torch.cat, not torch.tensor([...])"
-            )
+        # A function cut from the autograd graph (torch.tensor([...]) of computed values) returns
+        # the right values but zero derivatives: every second-order term would be wrong.
+        check_graph(self.f, [x], f"f(x) of {self.name}")
+        check_graph(self.g, [x], f"g(x) of {self.name}")
+        check_graph(self.output, [x], f"output(x) of {self.name}")
+        if m == p or type(self).velocity_to_input is not Agent.velocity_to_input:
+            check_graph(self.velocity_to_input, [x, v], f"velocity_to_input(x, v) of {self.name}")
 
     def __repr__(self) -> str:
         return f"{self.name}(d={self.state_dim}, m={self.input_dim}, p={self.output_dim})"
-
-
-def _is_constant(agent: Agent, x: torch.Tensor) -> bool:
-    return bool(torch.allclose(agent.g(x), agent.g(x + 0.37)))

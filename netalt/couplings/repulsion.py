@@ -112,4 +112,5 @@ class Repulsion(Coupling):
         return s, -(3.0 / self.delta**2) * w2 * inv - s * inv
 
     def __repr__(self) -> str:
-        return f"Repulsion(gamma={float(self.gamma)}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
+        gamma = float(self.gamma.detach()) if isinstance(self.gamma, torch.Tensor) else self.gamma
+        return f"Repulsion(gamma={gamma}, delta={self.delta}, cutoff={self.cutoff!r}, eps={self.eps})"
