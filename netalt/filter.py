@@ -5,7 +5,6 @@ One call is the pipeline ``states -> edges -> fbar, g -> Lie terms -> rule rows 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from dataclasses import dataclass
 
 import torch
@@ -16,10 +15,11 @@ from .importance import Importance
 from .network import Network
 from .nominal import MinNormCLF, NominalController
 from .qp import SOLVERS, InputBounds, QPResult, solve
-from .qp._common import _as_tensor, _check_finite
+from .qp._common import as_float64, check_finite
 from .rule import RuleOptions, RuleRows, input_rate, rule_rows
 from .team import TeamResult, team_inputs
 from .terms import LieTerms, lie_terms
+from .suggest import suggest
 
 __all__ = ["HamiltonFilter", "FilterOutput", "BOUNDS_ON"]
 
@@ -289,9 +289,7 @@ def _check_solver(solver) -> None:
     """``solver`` must name a registered QP solver (checked at construction, not at step 0)."""
     if not isinstance(solver, str) or solver not in SOLVERS:
         names = list(SOLVERS)
-        close = difflib.get_close_matches(str(solver), names, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of {tuple(names)}{hint}")
+        raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of {tuple(names)}{suggest(solver, names)}")
 
 
 def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
@@ -305,8 +303,8 @@ def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
     if bounds.kind == "none":
         return
     if bounds.kind == "norm":
-        r = _as_tensor("bounds.radius", bounds.radius).reshape(-1)
-        _check_finite("bounds.radius", r)
+        r = as_float64("bounds.radius", bounds.radius).reshape(-1)
+        check_finite("bounds.radius", r)
         bad = r <= 0
         if bool(bad.any()):
             i = int(bad.nonzero()[0])
@@ -315,10 +313,10 @@ def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
                 "excludes u = 0, which the rule needs to be admissible)"
             )
         return
-    lo = _as_tensor("bounds.lower", bounds.lower)
-    hi = _as_tensor("bounds.upper", bounds.upper)
-    _check_finite("bounds.lower", lo)
-    _check_finite("bounds.upper", hi)
+    lo = as_float64("bounds.lower", bounds.lower)
+    hi = as_float64("bounds.upper", bounds.upper)
+    check_finite("bounds.lower", lo)
+    check_finite("bounds.upper", hi)
     if (lo > 0).any() or (hi < 0).any():
         raise ValueError(
             f"bounds exclude u = 0 (lower={lo.tolist()}, upper={hi.tolist()}); the rule needs 0 to be an "

@@ -1,7 +1,7 @@
 """Task importance ``w_i(t) > 0``: constant, scheduled, or any callable of time."""
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable
 
 import torch
 

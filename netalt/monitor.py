@@ -115,15 +115,10 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
 
 def undirected(edges) -> torch.Tensor:
     """(B,) bool: every edge (j, i) of scenario b has its reverse (i, j)."""
-    B, n = edges.num_batch, edges.num_agents
+    B = edges.num_batch
     if edges.num_edges == 0:
         return torch.ones(B, dtype=torch.bool)
-    fwd = (edges.batch * n + edges.src) * n + edges.dst
-    rev = (edges.batch * n + edges.dst) * n + edges.src
-    fs = torch.sort(fwd).values
-    pos = torch.searchsorted(fs, rev).clamp(max=fs.numel() - 1)
-    has_rev = fs[pos] == rev
-    bad = torch.zeros(B, dtype=torch.bool).index_put((edges.batch[~has_rev],), torch.tensor(True))
+    bad = torch.zeros(B, dtype=torch.bool).index_put((edges.batch[~edges.has_reverse()],), torch.tensor(True))
     return ~bad
 
 

@@ -12,13 +12,13 @@ Both compute the squared distance with the same float64 operations
 """
 from __future__ import annotations
 
-import difflib
 import itertools
 import math
 
 import torch
 
 from .edges import EdgeIndex
+from .suggest import suggest
 
 __all__ = ["radius_edges", "NeighborCache", "fixed_edges_from_digraph"]
 
@@ -113,9 +113,7 @@ def radius_edges(
 def _prepare(y, method: str) -> torch.Tensor:
     """Validate ``method`` and ``y``; return ``y`` detached, float64, (B, n, p)."""
     if method not in _METHODS:
-        close = difflib.get_close_matches(str(method), _METHODS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown method={method!r}, expected one of {_METHODS}{hint}")
+        raise ValueError(f"unknown method={method!r}, expected one of {_METHODS}{suggest(method, _METHODS)}")
     if not torch.is_tensor(y):
         y = torch.as_tensor(y)
     if y.dim() != 3:

@@ -9,7 +9,6 @@ so the ``n`` rules are independent given the state and are solved in one batched
 """
 from __future__ import annotations
 
-import difflib
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -18,6 +17,7 @@ import torch
 from .ops import dot
 from .cclf import q_c, scatter_nodes
 from .terms import LieTerms
+from .suggest import suggest
 
 __all__ = ["RuleOptions", "RuleRows", "rule_rows", "input_rate", "rule_lhs"]
 
@@ -79,9 +79,7 @@ class RuleOptions:
         for key, allowed in _CHOICES.items():
             val = getattr(self, key)
             if val not in allowed:
-                close = difflib.get_close_matches(str(val), allowed, n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ValueError(f"rule.{key} must be one of {allowed}, got {val!r}{hint}")
+                raise ValueError(f"rule.{key} must be one of {allowed}, got {val!r}{suggest(val, allowed)}")
         for key in ("enabled", "quadratic"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"rule.{key} must be true or false, got {getattr(self, key)!r}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-import networkx as nx
 import torch
 
 from ..edges import EdgeIndex

@@ -15,8 +15,7 @@ by the exact answer) and ``'auto'`` (= exact, which applies to every agent). See
 """
 from __future__ import annotations
 
-import difflib
-
+from ..suggest import suggest
 from ._common import validate
 from ._exact import attach_gradients, violation_minimiser  # noqa: F401  (kept public names)
 from .solvers import SOLVERS, AutoSolver, ExactSolver, QPSolver, QpthSolver
@@ -94,10 +93,8 @@ def solve(H, p, s, u_nom, *, bounds=InputBounds("none"), A=None, b=None, solver=
     QPResult
     """
     if not isinstance(solver, str) or solver not in SOLVERS:
-        close = difflib.get_close_matches(str(solver), list(SOLVERS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
         raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of "
-                         f"{sorted(SOLVERS)}{hint}")
+                         f"{sorted(SOLVERS)}{suggest(solver, SOLVERS)}")
     P = validate(H, p, s, u_nom, bounds, A, b, tol, max_iter)
     return SOLVERS[solver].solve(P, tol=tol, max_iter=max_iter)
 

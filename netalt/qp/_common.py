@@ -16,7 +16,8 @@ def _shape(t) -> tuple:
     return tuple(t.shape)
 
 
-def _as_tensor(name: str, x, device=None) -> torch.Tensor:
+def as_float64(name: str, x, device=None) -> torch.Tensor:
+    """``x`` as a float64 tensor (``TypeError`` naming ``name`` if it cannot be one)."""
     try:
         # Python numbers and lists go through NumPy, which keeps Python floats as float64
         # (torch.as_tensor would make them float32 and round e.g. a radius before the cast).
@@ -31,7 +32,7 @@ def _as_tensor(name: str, x, device=None) -> torch.Tensor:
     return t
 
 
-def _check_finite(name: str, t: torch.Tensor) -> None:
+def check_finite(name: str, t: torch.Tensor) -> None:
     if not bool(torch.isfinite(t).all()):
         bad = (~torch.isfinite(t)).nonzero()
         idx = tuple(int(i) for i in bad[0])
@@ -181,21 +182,21 @@ def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
     """Convert to float64 tensors and validate; raise errors naming the field."""
     if not isinstance(bounds, InputBounds):
         raise TypeError(f"Invalid type for bounds: got {type(bounds).__name__}, expected InputBounds")
-    u_nom = _as_tensor("u_nom", u_nom)
+    u_nom = as_float64("u_nom", u_nom)
     dev = u_nom.device
     if u_nom.dim() != 2:
         raise ValueError(f"Invalid shape for u_nom: got {_shape(u_nom)}, expected (N, m)")
     N, m = u_nom.shape
     if m < 1:
         raise ValueError(f"Invalid shape for u_nom: got {_shape(u_nom)}, expected m >= 1")
-    H = _as_tensor("H", H, dev)
-    p = _as_tensor("p", p, dev)
-    s = _as_tensor("s", s, dev)
+    H = as_float64("H", H, dev)
+    p = as_float64("p", p, dev)
+    s = as_float64("s", s, dev)
     _check_shape("H", H, (N, m, m), "(N, m, m)")
     _check_shape("p", p, (N, m), "(N, m)")
     _check_shape("s", s, (N,), "(N,)")
     for name, t in (("H", H), ("p", p), ("s", s), ("u_nom", u_nom)):
-        _check_finite(name, t)
+        check_finite(name, t)
     asym = (H - H.transpose(-1, -2)).abs().flatten(1).amax(-1) if N else torch.zeros(0)
     hs = H.abs().flatten(1).amax(-1) if N else torch.zeros(0)
     bad = asym > 1e-10 * (1.0 + hs)
@@ -208,10 +209,10 @@ def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
 
     lo = hi = r = None
     if bounds.kind == "box":
-        lo = _broadcast("bounds.lower", _as_tensor("bounds.lower", bounds.lower, dev), (N, m), "(N, m)")
-        hi = _broadcast("bounds.upper", _as_tensor("bounds.upper", bounds.upper, dev), (N, m), "(N, m)")
-        _check_finite("bounds.lower", lo)
-        _check_finite("bounds.upper", hi)
+        lo = _broadcast("bounds.lower", as_float64("bounds.lower", bounds.lower, dev), (N, m), "(N, m)")
+        hi = _broadcast("bounds.upper", as_float64("bounds.upper", bounds.upper, dev), (N, m), "(N, m)")
+        check_finite("bounds.lower", lo)
+        check_finite("bounds.upper", hi)
         badb = lo > hi
         if bool(badb.any()):
             i, j = (int(x) for x in badb.nonzero()[0])
@@ -220,8 +221,8 @@ def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
                 f"> upper[{i}, {j}] = {hi[i, j].item()}"
             )
     elif bounds.kind == "norm":
-        r = _broadcast("bounds.radius", _as_tensor("bounds.radius", bounds.radius, dev), (N,), "(N,)")
-        _check_finite("bounds.radius", r)
+        r = _broadcast("bounds.radius", as_float64("bounds.radius", bounds.radius, dev), (N,), "(N,)")
+        check_finite("bounds.radius", r)
         badr = r <= 0
         if bool(badr.any()):
             i = int(badr.nonzero()[0])
@@ -230,15 +231,15 @@ def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
     if (A is None) != (b is None):
         raise ValueError("A and b must be given together (got only " + ("A" if b is None else "b") + ")")
     if A is not None:
-        A = _as_tensor("A", A, dev)
-        b = _as_tensor("b", b, dev)
+        A = as_float64("A", A, dev)
+        b = as_float64("b", b, dev)
         if A.dim() != 3:
             raise ValueError(f"Invalid shape for A: got {_shape(A)}, expected (N, k, m)")
         k = A.shape[1]
         _check_shape("A", A, (N, k, m), "(N, k, m)")
         _check_shape("b", b, (N, k), "(N, k)")
-        _check_finite("A", A)
-        _check_finite("b", b)
+        check_finite("A", A)
+        check_finite("b", b)
         if k == 0:
             A = b = None
         else:

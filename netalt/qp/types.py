@@ -1,12 +1,13 @@
 """Data types of the per-agent QP filter: input bounds, result, status codes."""
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any, Optional
 
 import torch
+
+from ..suggest import suggest
 
 __all__ = [
     "Solver",
@@ -80,10 +81,8 @@ class InputBounds:
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
-            close = difflib.get_close_matches(str(self.kind), _KINDS, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ValueError(
-                f"Invalid value for bounds.kind: got {self.kind!r}, expected one of {_KINDS}{hint}"
+                f"Invalid value for bounds.kind: got {self.kind!r}, expected one of {_KINDS}{suggest(self.kind, _KINDS)}"
             )
         if self.kind == "box":
             if self.lower is None or self.upper is None:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import math
 
+from ..suggest import suggest
+
 __all__ = ["BUILTIN", "get_builtin"]
 
 _REPULSION = {"type": "repulsion", "gamma": 0.1, "delta": 0.5, "cutoff": "hard"}
@@ -109,10 +111,6 @@ BUILTIN.update({
 
 def get_builtin(name: str) -> dict:
     import copy
-    import difflib
-
     if name not in BUILTIN:
-        close = difflib.get_close_matches(name, BUILTIN, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown scenario {name!r}{hint} (built in: {sorted(BUILTIN)})")
+        raise KeyError(f"unknown scenario {name!r}{suggest(name, BUILTIN)} (built in: {sorted(BUILTIN)})")
     return copy.deepcopy(BUILTIN[name])
