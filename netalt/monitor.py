@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import torch
 
-from .cclf import q_c, scatter_nodes
+from .cclf import q_c
+from .edges import scatter_nodes
 from .qp.types import FALLBACK_NONE
 from .team import capability
 

@@ -14,10 +14,11 @@ from typing import Literal
 
 import torch
 
+from .cclf import q_c
+from .edges import scatter_nodes
 from .ops import dot
-from .cclf import q_c, scatter_nodes
-from .terms import LieTerms
 from .suggest import suggest
+from .terms import LieTerms
 
 __all__ = ["RuleOptions", "RuleRows", "rule_rows", "input_rate", "rule_lhs"]
 

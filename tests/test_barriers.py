@@ -33,7 +33,7 @@ def _h_along(net, bar, idx, z):
 def _fd_psi(net, bar, x, u, edges, idx, eps=1e-4):
     """h' + a1 h and h'' + (a1 + a2) h' + a1 a2 h by central differences along x' = fbar + g u."""
     def flow(z):
-        return net.drift(z, edges) + net._g_times(z, u)
+        return net.drift(z, edges) + net.g_times(z, u)
 
     def rk(z, dt):
         k1 = flow(z); k2 = flow(z + dt / 2 * k1); k3 = flow(z + dt / 2 * k2); k4 = flow(z + dt * k3)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from ..edges import EdgeIndex
-from ..network import Network
+from ..network import AgentGroup, Network
 from .base import Barrier, BarrierIndex
 
 __all__ = ["BarrierTerms", "barrier_terms"]
@@ -106,8 +106,8 @@ def barrier_terms(net: Network, barrier: Barrier, x: torch.Tensor, *, edges: lis
     with torch.enable_grad():
         xa = Xf[fa].clone().requires_grad_(True)
         xb = (Xf[fb] * pair).requires_grad_(True)
-        ya = net._rows("output", xa, idx.a, lambda t: (net.p,))
-        yb = net._rows("output", xb, idx.b.clamp(min=0), lambda t: (net.p,)) * pair
+        ya = net.rows(AgentGroup.output, xa, idx.a)
+        yb = net.rows(AgentGroup.output, xb, idx.b.clamp(min=0)) * pair
         h = barrier.h(xa, ya, xb, yb, idx)
         if not isinstance(h, torch.Tensor) or tuple(h.shape) != (K,):
             got = tuple(h.shape) if isinstance(h, torch.Tensor) else type(h).__name__
