@@ -227,6 +227,23 @@ class Network:
         """Agent outputs. ``x: (B, n, d) -> (B, n, p)``."""
         return self.nodes(AgentGroup.output, x)
 
+    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
+        """Every agent's :meth:`Agent.wrap_state` (angles in their principal range). ``x: (B, n, d) -> (B, n, d)``."""
+        B = x.shape[0]
+        out = x
+        for grp in self.groups:
+            t, idx = grp.agent, grp.index
+            if type(t).wrap_state is Agent.wrap_state:
+                continue
+            # Only this type's rows and state slots: padding coordinates are left as they are.
+            k = t.state_dim
+            rows = x[:, idx, :k].reshape(B * len(idx), k)
+            new = t.wrap_state(rows).reshape(B, len(idx), k)
+            if out is x:
+                out = x.clone()
+            out[:, idx, :k] = new
+        return out
+
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Uncoupled drift. ``x: (B, n, d) -> (B, n, d)``."""
         return self.nodes(AgentGroup.f, x)

@@ -138,7 +138,10 @@ def test_against_slsqp_in_command_mode():
             continue
         H, p, s = rows.H[0, i].numpy(), rows.p[0, i].numpy(), float(rows.s[0, i])
         un, c = out.u_nom[0, i].numpy(), u_n[i].numpy()
-        cons = [{"type": "ineq", "fun": lambda u: -(u @ H @ u + p @ u + s)},
+        # The rule in units of its own size (|s| reaches 3e5 here): feasibility to 1e-9 relative,
+        # as the solver certifies it, not absolute (which is below the rounding of the terms).
+        scale = 1.0 + abs(s) + float(np.abs(p).sum()) + float(np.abs(H).sum())
+        cons = [{"type": "ineq", "fun": lambda u: -(u @ H @ u + p @ u + s) / scale},
                 {"type": "ineq", "fun": lambda u: r * r - (u + c) @ (u + c)}]
         best = None
         for start in (np.zeros(2), -c, un, out.u[0, i].numpy() + 0.1):
