@@ -26,7 +26,7 @@ def _cmd_run(args) -> int:
 
     try:
         spec = apply_overrides(load_scenario(args.scenario), args.set)
-        validate_spec(spec)
+        full = validate_spec(spec)
         if args.check:  # everything a run checks before its first step, and nothing else
             from .scenarios import build
 
@@ -35,7 +35,8 @@ def _cmd_run(args) -> int:
             return 0
         if args.out is None:
             raise ScenarioError("--out DIR is required (except with --check)")
-    except ScenarioError as exc:
+        _threads(args, len(full["agents"]["initial"]))
+    except (ScenarioError, ValueError) as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
     try:
@@ -81,10 +82,11 @@ def _cmd_sweep(args) -> int:
         cfg = load_sweep(args.file)
         chunk = cfg["chunk"] if args.chunk is None else args.chunk
         plan(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=chunk)  # every point checked before any run
+        _threads(args, chunk * len((cfg["base"].get("agents") or {}).get("initial") or [0]))
         check_out_dir(args.out)
         _check_sweep_resume(args, cfg)
         done = read_done(table) if args.resume else set()
-    except ScenarioError as exc:
+    except (ScenarioError, ValueError) as exc:
         print(f"netalt: error: {exc}", file=sys.stderr)
         return 2
     try:
@@ -126,6 +128,17 @@ def _check_sweep_resume(args, cfg) -> None:
                             "use another --out or drop --resume")
 
 
+def _threads(args, rows: int) -> None:
+    """torch's thread count for this run: --threads, else $NETALT_THREADS, else by size (netalt.threads)."""
+    from .threads import use_threads
+
+    use_threads(rows, requested=args.threads)
+
+
+_THREADS_HELP = ("torch threads (default: $NETALT_THREADS, else 1 below 16384 agent rows per step and the "
+                 "idle cores above; docs/performance.md, Threads)")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="netalt", description="Hamilton's rule for altruism in multi-agent systems")
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -145,6 +158,7 @@ def main(argv=None) -> int:
     p_run.add_argument("--rerun-spawn", action="store_true", help="open the Rerun desktop viewer")
     p_run.add_argument("--rerun-web", action="store_true", help="serve the Rerun web viewer on localhost")
     p_run.add_argument("--animate", action="store_true", help="also write OUT/animation.gif")
+    p_run.add_argument("--threads", type=int, default=None, help=_THREADS_HELP)
     p_run.set_defaults(fn=_cmd_run)
     p_sw = sub.add_parser("sweep", help="run a grid of scenarios as batches, write OUT/results.csv")
     p_sw.add_argument("file", help="sweep TOML file (see docs/sweeps.md)")
@@ -154,6 +168,7 @@ def main(argv=None) -> int:
     p_sw.add_argument("--trajectories", action="store_true", help="also write every scenario's trajectory")
     p_sw.add_argument("--resume", action="store_true", help="skip scenarios already in OUT/results.csv")
     p_sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_sw.add_argument("--threads", type=int, default=None, help=_THREADS_HELP)
     p_sw.set_defaults(fn=_cmd_sweep)
     add_view_commands(sub)
     args = parser.parse_args(argv)

@@ -26,6 +26,7 @@ MODULES = [
                          "BarrierOutput", "BarrierTerms", "BarrierRows", "shares", "barrier_terms", "barrier_rows"]),
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
+    ("netalt.threads", ["pick_threads", "use_threads", "available_cores", "idle_cores"]),
     ("netalt.neighbors", ["radius_edges", "fixed_edges_from_digraph"]),
     ("netalt.runview", ["as_view", "RunView", "agent_colors"]),
     ("netalt.plots", ["plot_trajectories", "plot_graph", "plot_phi2", "plot_road", "plot_comparison", "write_figures",
