@@ -10,7 +10,9 @@ from dataclasses import dataclass
 import torch
 
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
+from .barriers.rows import support_fn
 from .edges import EdgeIndex
+from .lookahead import horizon_cross_g, with_horizon
 from .importance import Importance
 from .network import Network
 from .nominal import MinNormCLF, NominalController
@@ -92,6 +94,10 @@ class HamiltonFilter:
         ``u + u_N``). ``"command"`` (default): the total ``u + u_N``, an actuator limit.
         ``"input"``: the filtered ``u`` alone, the paper's ``u_i in U_i``. The same when no
         coupling is induced. See docs/rule.md, "Actuator limits".
+    horizon : float, optional
+        Look-ahead benefit terms (:mod:`netalt.lookahead`): the rule weighs a neighbour's input
+        by its effect on the neighbour's ``V`` after ``horizon`` seconds of an open-loop rollout
+        instead of its effect on ``V''`` now. Default None: the paper's one-step terms.
     """
 
     def __init__(
@@ -107,6 +113,7 @@ class HamiltonFilter:
         objective: str = "track",
         barriers=(),
         bounds_on: str = "command",
+        horizon: float | None = None,
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
@@ -128,6 +135,9 @@ class HamiltonFilter:
         self.objective = objective
         self.bounds_on = bounds_on
         self.barriers = _check_barriers(barriers, net)
+        if horizon is not None and not (isinstance(horizon, (int, float)) and 0 < horizon < float("inf")):
+            raise ValueError(f"horizon must be a finite number > 0 or None, got {horizon!r}")
+        self.horizon = None if horizon is None else float(horizon)
 
     def __call__(self, x: torch.Tensor, u_prev: torch.Tensor, t: float = 0.0, *, create_graph: bool = False) -> FilterOutput:
         """Filtered inputs at state ``x: (B, n, d)`` given the previous inputs ``u_prev: (B, n, m)``."""
@@ -142,7 +152,10 @@ class HamiltonFilter:
         s1, s2 = net.certificate.gains(B, n, dtype=x.dtype, device=x.device)
         m = net.m
         # The rows are built for the baseline too, to record what the rule would have said.
-        rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
+        rterms = terms
+        if self.horizon is not None:  # look-ahead benefit terms (the recorded phi keep the true ones)
+            rterms = with_horizon(terms, horizon_cross_g(net, x, u_prev, edges, terms, horizon=self.horizon))
+        rows = rule_rows(rterms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
         u_n = net.induced_input(x, edges)
         u_n = None if u_n is None else u_n * mask
         # In "command" mode every QP is posed in the command v = u + u_N, whose set is U itself.
@@ -182,7 +195,11 @@ class HamiltonFilter:
         if not self.barriers:
             return v, None
         bt = [barrier_terms(self.net, b, x, edges=edges, fbar=terms.fbar, g=terms.g) for b in self.barriers]
-        brows = barrier_rows(bt, self.barriers, w, self.net.input_mask(), u_nom)
+        # The shares split around the inputs chosen without the barriers (in u, not the command);
+        # the capacity of U is known for the input itself only (no induced command shift).
+        u_ref = v if c is None else v - c
+        brows = barrier_rows(bt, self.barriers, w, self.net.input_mask(), u_ref,
+                             support=support_fn(self.bounds, self.net.n) if c is None else None)
         if c is not None:
             brows = dataclasses.replace(brows, b=brows.b + torch.einsum("bnkm,bnm->bnk", brows.A, c))
         return enforce(bt, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())

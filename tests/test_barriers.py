@@ -97,7 +97,8 @@ def test_shared_rows_add_up_to_the_centralized_constraint():
     w = torch.tensor([[1.0, 10.0, 100.0, 1.0, 3.0]], dtype=torch.float64)
     bar = PairwiseDistance(0.5, alpha1=1.0)
     _, bt = _terms(net, bar, x)
-    rows = barrier_rows([bt], [bar], w, net.input_mask(), torch.zeros(1, n, 2, dtype=torch.float64))
+    u_ref = torch.randn(1, n, 2, generator=gen, dtype=torch.float64)
+    rows = barrier_rows([bt], [bar], w, net.input_mask(), u_ref)
     i = bt.index
     assert int(rows.real.sum()) == 2 * i.num  # one row per agent per pair
     for _ in range(5):
@@ -259,3 +260,82 @@ def test_projection_fallback_matches_cvxpy():
         # the same point (Clarabel is looser near the ball's boundary), and never farther from t
         assert np.allclose(u[i].numpy(), v.value, atol=1e-4)
         assert np.linalg.norm(u[i].numpy() - t[i].numpy()) <= np.linalg.norm(v.value - t[i].numpy()) + 1e-9
+
+
+def test_wheel_gap_rows_on_drafting_riders_match_finite_differences():
+    """Relative degree two through the drafting coupling (the leader's drift depends on the
+    wheel ahead), checked against h'' along the coupled flow."""
+    from netalt import CruiseGoal, Drafting, Rider
+    from netalt.barriers import WheelGap
+
+    n = 4
+    net = Network(Rider(), n=n, couplings=[Drafting(0.3, 3.0, mode="all", guard_gap=0.3)],
+                  certificate=CruiseGoal([11.0] + [10.5] * 3))
+    gen = torch.Generator().manual_seed(2)
+    s = torch.tensor([0.0, 2.5, 4.4, 7.0], dtype=torch.float64) + 0.3 * torch.rand(n, generator=gen, dtype=torch.float64)
+    v = 10.0 + torch.rand(n, generator=gen, dtype=torch.float64)
+    x = torch.stack([s, v], -1).unsqueeze(0)
+    u = 4.0 * torch.rand(1, n, 1, generator=gen, dtype=torch.float64)
+    bar = WheelGap(0, 1.0, alpha1=0.7, alpha2=0.4)
+    edges, bt = _terms(net, bar, x)
+    assert bt.index.num == 1 and int(bt.index.b[0]) == 1 and int(bt.degree[0]) == 2
+    _, psi2 = _fd_psi(net, bar, x, u, edges, bt.index)
+    assert torch.allclose(bt.value(u), psi2, rtol=1e-6, atol=1e-7)
+    # the rider ahead's power opens the gap, the leader's closes it
+    assert float(bt.c_a[0, 0]) > 0 > float(bt.c_b[0, 0])
+
+
+def test_one_input_rows_folded_into_the_box_equal_the_solver_with_rows():
+    """For m = 1 the barrier rows are folded into the box and solved exactly; the same answer
+    as netalt.qp.solve with the rows passed as A u <= b."""
+    from netalt.barriers.enforce import _fold_rows_1d
+    from netalt.qp import solve
+
+    gen = torch.Generator().manual_seed(7)
+    N, k = 40, 3
+    A = torch.randn(N, k, 1, generator=gen, dtype=torch.float64)
+    b = torch.rand(N, k, generator=gen, dtype=torch.float64) + 0.05  # u = 0 feasible
+    real = torch.rand(N, k, generator=gen) < 0.8
+    A = torch.where(real.unsqueeze(-1), A, torch.ones_like(A))
+    b = torch.where(real, b, torch.full_like(b, 1e3))
+    H = torch.rand(N, 1, 1, generator=gen, dtype=torch.float64)
+    p = torch.randn(N, 1, generator=gen, dtype=torch.float64)
+    s = -torch.rand(N, generator=gen, dtype=torch.float64)
+    t = 3 * torch.randn(N, 1, generator=gen, dtype=torch.float64)
+    box = InputBounds("box", lower=-2.0, upper=2.0)
+    folded = solve(H, p, s, t, bounds=_fold_rows_1d(A, b, real, box, t))
+    direct = solve(H, p, s, t, bounds=box, A=A, b=b)
+    assert torch.allclose(folded.u, direct.u, atol=1e-8)
+    assert torch.equal(folded.feasible, direct.feasible)
+
+
+def test_horizon_benefit_terms_tend_to_the_one_step_terms():
+    """(2/T^2) dV_i(t+T)/du_j -> L_gj L_fi V_i as T -> 0 (drafting riders, a directed graph)."""
+    from netalt import CruiseGoal, Drafting, Rider
+    from netalt.lookahead import horizon_cross_g
+
+    n = 3
+    net = Network(Rider(), n=n, couplings=[Drafting(0.3, 3.0, mode="all")], certificate=CruiseGoal([11.5, 10.5, 10.5]))
+    x = torch.tensor([[[0.0, 10.4], [2.4, 10.6], [4.9, 10.5]]], dtype=torch.float64)
+    u = torch.tensor([[[2.5], [3.0], [3.5]]], dtype=torch.float64)
+    edges = net.edges(x)
+    T = lie_terms(net, x, edges=edges)
+    assert T.edges.num_edges == 3 and float(T.cross_g.abs().min()) > 0
+    errs = [float((horizon_cross_g(net, x, u, edges, T, horizon=h) - T.cross_g).abs().max()) for h in (0.04, 0.02)]
+    assert errs[1] < 0.6 * errs[0] and errs[1] < 0.05 * float(T.cross_g.abs().max())
+
+
+@given(d=st.floats(-10, 10), rho=st.floats(0, 1), ca=st.floats(0, 10), cb=st.floats(0, 10))
+def test_a_share_beyond_an_agents_capacity_passes_to_the_other(d, rho, ca, cb):
+    from netalt.barriers.rows import _within_capacity
+
+    t = lambda v: torch.tensor([v], dtype=torch.float64)
+    ra = float(_within_capacity(t(rho), t(d), t(ca), t(cb)))
+    assert 0 <= ra <= 1
+    burden = max(-d, 0.0)
+    if burden == 0:
+        assert ra == rho  # slack: untouched
+    elif ca + cb >= burden:  # deliverable: each within its capacity
+        assert ra * burden <= ca + 1e-9 and (1 - ra) * burden <= cb + 1e-9
+        if rho * burden <= ca and (1 - rho) * burden <= cb:
+            assert abs(ra - rho) <= 1e-12  # nothing to move

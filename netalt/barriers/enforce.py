@@ -86,18 +86,49 @@ def enforce(terms: list[BarrierTerms], rows: BarrierRows, u: torch.Tensor, targe
         H = rule[0].reshape(B * n, m, m)[idx]
         p = rule[1].reshape(B * n, m)[idx]
         s = rule[2].reshape(B * n)[idx]
-    res = solve(H, p, s, target.reshape(B * n, m)[idx], bounds=_subset_bounds(bounds, idx, n),
-                A=rows.A.reshape(B * n, rows.k, m)[idx], b=rows.b.reshape(B * n, rows.k)[idx],
-                solver="auto" if solver == "exact" else solver)
+    A = rows.A.reshape(B * n, rows.k, m)[idx]
+    b = rows.b.reshape(B * n, rows.k)[idx]
+    sub = _subset_bounds(bounds, idx, n)
+    tgt = target.reshape(B * n, m)[idx]
+    if m == 1:
+        # One input: the rows are bounds on u. Folded into the box, the exact solver applies.
+        sub = _fold_rows_1d(A, b, rows.real.reshape(B * n, rows.k)[idx], sub, tgt)
+        res = solve(H, p, s, tgt, bounds=sub, solver=solver)
+    else:
+        res = solve(H, p, s, tgt, bounds=sub, A=A, b=b, solver="auto" if solver == "exact" else solver)
     u_new = u.reshape(B * n, m).clone()
     u_new[idx] = res.u.to(u.dtype) * mask.repeat(B, 1)[idx].to(u.dtype)
     u_new = u_new.reshape(B, n, m)
     relaxed = none.clone().reshape(-1)
     relaxed[idx] = ~res.feasible
     violated = _normalised_residual(rows, u_new) > ROW_TOL
-    if bool(violated.any()):
+    if bool(violated.any()) and m > 1:  # (one input: the fold is exact, rows and U do not meet)
         u_new, relaxed, violated = _rescue(rows, u_new, target, relaxed, violated, bounds, mask)
     return u_new, BarrierOutput(terms, rows, h_min, bad, relaxed.reshape(B, n), violated, res)
+
+
+def _fold_rows_1d(A, b, real, bounds, target):
+    """``U ∩ {A u <= b}`` for one input (``A: (N, k, 1)``) as a box ``(N, 1)``.
+
+    Where the rows and ``U`` do not meet, the box of ``U`` is kept (the rows then fail at the
+    answer and are reported as violated, or rescued).
+    """
+    from ..qp import InputBounds
+
+    N = A.shape[0]
+    a, c = A[..., 0], b
+    big = 1e6 * (1.0 + target.abs().reshape(N) + torch.where(real, (c / a.abs().clamp(min=1e-300)).abs(), 0 * c).amax(-1))
+    kind, lo, hi, r = _bounds_arrays(bounds, torch.arange(N), N, 1, target)
+    if kind == "norm":
+        lo, hi = -r.reshape(N, 1), r.reshape(N, 1)
+    elif kind == "none":
+        lo, hi = (target - big.unsqueeze(-1)), (target + big.unsqueeze(-1))
+    up = torch.where(real & (a > 0), c / torch.where(a > 0, a, torch.ones_like(a)), torch.full_like(c, torch.inf)).amin(-1)
+    dn = torch.where(real & (a < 0), c / torch.where(a < 0, a, -torch.ones_like(a)), torch.full_like(c, -torch.inf)).amax(-1)
+    lo2, hi2 = torch.maximum(lo[:, 0], dn), torch.minimum(hi[:, 0], up)
+    meet = lo2 <= hi2
+    lo2, hi2 = torch.where(meet, lo2, lo[:, 0]), torch.where(meet, hi2, hi[:, 0])
+    return InputBounds("box", lower=lo2.unsqueeze(-1), upper=hi2.unsqueeze(-1))
 
 
 def _rescue(rows: BarrierRows, u, target, relaxed, violated, bounds, mask):

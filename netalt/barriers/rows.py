@@ -2,19 +2,22 @@
 
 A pairwise constraint ``c_a u_a + c_b u_b + d >= 0`` (centralized: it couples two agents'
 inputs) is split into one row per agent, as in the decentralized barrier certificates of
-Wang, Ames and Egerstedt (2017)::
+Wang, Ames and Egerstedt (2017).  With ``u_ref`` the inputs the agents would apply without the
+barrier and ``d_ref = c_a u_ref_a + c_b u_ref_b + d`` the constraint's value there::
 
-    -c_a u_a <= rho_a d,      -c_b u_b <= rho_b d,      rho_a + rho_b = 1
+    c_a (u_a - u_ref_a) >= -rho_a d_ref,    c_b (u_b - u_ref_b) >= -rho_b d_ref,    rho_a + rho_b = 1
 
-so that the two rows together imply the centralized constraint (add them).  ``split="equal"``
-takes ``rho = 1/2``.  ``split="importance"`` gives the more important agent the smaller part
-of a burden and the larger part of a slack::
+so the two rows together imply the centralized constraint (add them), and a constraint that
+already holds at ``u_ref`` leaves both agents' inputs where they were.  ``split="equal"`` takes
+``rho = 1/2`` (at ``u_ref = 0`` this is Wang et al.'s split of ``d``).  ``split="importance"``
+gives the more important agent the smaller part of a burden and the larger part of a slack::
 
-    d < 0 (the inputs must act):   rho_a = w_b / (w_a + w_b)
-    d >= 0 (room to spare):        rho_a = w_a / (w_a + w_b)
+    d_ref < 0 (someone must yield):   rho_a = w_b / (w_a + w_b)
+    d_ref >= 0 (room to spare):       rho_a = w_a / (w_a + w_b)
 
-(continuous at ``d = 0``, where both rows are ``-c u <= 0``).  An agent without authority over
-the constraint (``c = 0``, e.g. masked inputs) hands its whole share to the other.
+(continuous at ``d_ref = 0``).  A part of a burden that an agent cannot deliver within its input
+set passes to the other.  An agent without authority over the constraint (``c = 0``, e.g.
+masked inputs) hands its whole share to the other.
 """
 from __future__ import annotations
 
@@ -73,36 +76,64 @@ def shares(d: torch.Tensor, w_a: torch.Tensor, w_b: torch.Tensor, *, split: str 
 
 
 def barrier_rows(terms: list[BarrierTerms], barriers: list[Barrier], weights: torch.Tensor,
-                 input_mask: torch.Tensor, u_nom: torch.Tensor) -> BarrierRows:
+                 input_mask: torch.Tensor, u_ref: torch.Tensor, *, support=None) -> BarrierRows:
     """Stack every barrier's shared rows per agent.
 
-    ``weights: (B, n)``, ``input_mask: (n, m)`` bool, ``u_nom: (B, n, m)`` (sets the padding).
+    ``weights: (B, n)``, ``input_mask: (n, m)`` bool, ``u_ref: (B, n, m)`` the inputs the
+    agents would apply without the barriers (the shares split what the constraint lacks, or has
+    to spare, at ``u_ref``).  ``support(c, agent_flat) -> (K,)``, optional: ``max c.u`` over the
+    agent's input set; with it a share larger than an agent can deliver passes to the other.
     """
-    B, n, m = u_nom.shape
+    B, n, m = u_ref.shape
     agent, rows_A, rows_b = [], [], []
     uncontrollable = 0
-    mask = input_mask.to(u_nom.dtype)
+    mask = input_mask.to(u_ref.dtype)
+    uf = u_ref.reshape(B * n, m)
     for t, bar in zip(terms, barriers):
         i = t.index
         if i.num == 0:
             continue
         pair = i.pairwise
         bb = i.b.clamp(min=0)
+        fa, fb = i.batch * n + i.a, i.batch * n + bb
         ca = t.c_a * mask[i.a]
         cb = t.c_b * mask[bb] * pair.unsqueeze(-1).to(ca.dtype)
         tiny = AUTHORITY_TOL * (1.0 + t.d.abs())
         act_a = torch.linalg.vector_norm(ca, dim=-1) > tiny
         act_b = pair & (torch.linalg.vector_norm(cb, dim=-1) > tiny)
-        rho_a, rho_b = shares(t.d, weights[i.batch, i.a], weights[i.batch, bb], split=bar.split)
+        ua, ub = (ca * uf[fa]).sum(-1), (cb * uf[fb]).sum(-1)
+        d_ref = t.d + ua + ub  # the constraint's value at u_ref
+        rho_a, rho_b = shares(d_ref, weights[i.batch, i.a], weights[i.batch, bb], split=bar.split)
+        if support is not None:
+            rho_a = _within_capacity(rho_a, d_ref, support(ca, fa) - ua, support(cb, fb) - ub)
+            rho_b = 1.0 - rho_a
         rho_a = torch.where(act_a & act_b, rho_a, act_a.to(rho_a.dtype))
         rho_b = torch.where(act_a & act_b, rho_b, act_b.to(rho_b.dtype))
         uncontrollable += int((~act_a & ~act_b).sum())
-        for who, c, rho, act in ((i.a, ca, rho_a, act_a), (bb, cb, rho_b, act_b)):
+        for who, c, rho, act, cu in ((i.a, ca, rho_a, act_a, ua), (bb, cb, rho_b, act_b, ub)):
             sel = act.nonzero().squeeze(-1)
             agent.append(i.batch[sel] * n + who[sel])
             rows_A.append(-c[sel])
-            rows_b.append(rho[sel] * t.d[sel])
-    return _pack(agent, rows_A, rows_b, B, n, m, u_nom, uncontrollable)
+            rows_b.append(rho[sel] * d_ref[sel] - cu[sel])
+    return _pack(agent, rows_A, rows_b, B, n, m, u_ref, uncontrollable)
+
+
+def _within_capacity(rho_a, d_ref, cap_a, cap_b):
+    """Move the part of a burden (``d_ref < 0``) that one agent cannot deliver (its capacity
+    ``cap = max c.u - c.u_ref`` over its input set) to the other; where the two together
+    cannot, each delivers in proportion to its capacity."""
+    burden = torch.clamp(-d_ref, min=0.0)
+    pos = burden > 0
+    safe = torch.where(pos, burden, torch.ones_like(burden))
+    cap_a, cap_b = cap_a.clamp(min=0), cap_b.clamp(min=0)
+    short = cap_a + cap_b < burden
+    over_b = rho_a < 1 - cap_b / safe  # b's share (1 - rho_a) exceeds its capacity
+    over_a = rho_a > cap_a / safe
+    out = torch.where(over_b, 1 - cap_b / safe, rho_a)
+    out = torch.where(over_a, cap_a / safe, out)
+    tot = cap_a + cap_b
+    out = torch.where(short, torch.where(tot > 0, cap_a / torch.where(tot > 0, tot, torch.ones_like(tot)), 0.5), out)
+    return torch.where(pos, out, rho_a)
 
 
 def _pack(agent, rows_A, rows_b, B, n, m, u_nom, uncontrollable) -> BarrierRows:
@@ -127,3 +158,31 @@ def _pack(agent, rows_A, rows_b, B, n, m, u_nom, uncontrollable) -> BarrierRows:
     b_all[ag, slot] = b
     real[ag, slot] = True
     return BarrierRows(A_all.reshape(B, n, k, m), b_all.reshape(B, n, k), real.reshape(B, n, k), uncontrollable)
+
+
+class _Support:
+    """``max c.u`` over an agent's input set (box, ball or none): ``(c: (K, m), agent_flat: (K,)) -> (K,)``."""
+
+    def __init__(self, bounds, n: int):
+        self.bounds, self.n = bounds, n
+
+    def __call__(self, c: torch.Tensor, agent_flat: torch.Tensor) -> torch.Tensor:
+        b = self.bounds
+        if b.kind == "none":
+            return torch.where(c.abs().sum(-1) > 0, torch.inf, 0.0).to(c.dtype)
+        if b.kind == "norm":
+            r = torch.as_tensor(b.radius, dtype=c.dtype).reshape(-1)
+            r = r.expand(agent_flat.shape) if r.numel() == 1 else r[agent_flat % self.n if r.numel() == self.n else agent_flat]
+            return r * torch.linalg.vector_norm(c, dim=-1)
+        lo, hi = (self._rows(torch.as_tensor(v, dtype=c.dtype), agent_flat, c.shape[-1]) for v in (b.lower, b.upper))
+        return torch.maximum(c * lo, c * hi).sum(-1)
+
+    def _rows(self, t, agent_flat, m):
+        if t.ndim == 2 and t.shape[0] > 1:
+            t = t[agent_flat % self.n] if t.shape[0] == self.n else t[agent_flat]
+        return torch.broadcast_to(t, (agent_flat.shape[0], m))
+
+
+def support_fn(bounds, n: int) -> _Support:
+    """The support function of the input set ``bounds`` for a team of ``n`` (see :func:`barrier_rows`)."""
+    return _Support(bounds, n)
