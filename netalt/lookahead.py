@@ -24,7 +24,7 @@ __all__ = ["horizon_cross_g", "with_horizon"]
 
 
 def horizon_cross_g(net: Network, x: torch.Tensor, u_hold: torch.Tensor, edges, terms: LieTerms, *,
-                    horizon: float, substeps: int = 10) -> torch.Tensor:
+                    horizon: float, substeps: int = 4) -> torch.Tensor:
     """``(2 / T^2) dV_dst(t + T) / du_src`` for every edge of ``terms.edges``: ``(E, m)``.
 
     ``x: (B, n, d)``, ``u_hold: (B, n, m)``; RK4 with ``substeps`` steps over ``horizon`` seconds.
@@ -44,14 +44,16 @@ def horizon_cross_g(net: Network, x: torch.Tensor, u_hold: torch.Tensor, edges, 
             k4 = net.xdot(z + h * k3, U, edges)
             z = z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
         VT = net.V(z)  # (B, n)
-        out = terms.cross_g.new_zeros(E, m)
         dsts = torch.unique(e.dst)
-        for i in dsts.tolist():
-            (gU,) = torch.autograd.grad(VT[:, i].sum(), U, retain_graph=True, allow_unused=True)
-            if gU is None:
-                continue
-            sel = (e.dst == i).nonzero().squeeze(-1)
-            out[sel] = gU[e.batch[sel], e.src[sel]]
+        # One batched backward pass for all destinations (grad_outputs selects V_i, i in dsts).
+        sel_out = torch.zeros(dsts.numel(), *VT.shape, dtype=VT.dtype, device=VT.device)
+        sel_out[torch.arange(dsts.numel()), :, dsts] = 1.0
+        (gU,) = torch.autograd.grad(VT, U, sel_out, is_grads_batched=True, allow_unused=True)
+    out = terms.cross_g.new_zeros(E, m)
+    if gU is None:
+        return out
+    pos = torch.searchsorted(dsts, e.dst)
+    out = gU[pos, e.batch, e.src]
     return out * (2.0 / horizon**2)
 
 

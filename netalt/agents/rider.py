@@ -65,10 +65,18 @@ class Rider(Agent):
 
     def solo_speed(self, power: float) -> float:
         """Steady speed [m/s] of a solo rider at ``power`` [W/kg] (bisection on the drift)."""
+        return self.draft_speed(power, 0.0)
+
+    def draft_speed(self, power: float, reduction: float) -> float:
+        """Steady speed [m/s] at ``power`` [W/kg] with the drag reduced by ``reduction`` in [0, 1)
+        (e.g. :meth:`~netalt.couplings.Drafting.reduction` of the wheel followed, at equal speeds)."""
+        if not (0.0 <= reduction < 1.0):
+            raise ValueError(f"Rider.draft_speed: reduction must be in [0, 1), got {reduction!r}")
         lo, hi = 0.0, 60.0
         for _ in range(100):
             v = 0.5 * (lo + hi)
-            acc = -self.k * v * v - self.crr * G_EARTH * math.tanh(v / 0.1) + power / math.sqrt(v * v + self.v0**2)
+            acc = (-self.k * (1.0 - reduction) * v * v - self.crr * G_EARTH * math.tanh(v / 0.1)
+                   + power / math.sqrt(v * v + self.v0**2))
             lo, hi = (v, hi) if acc > 0 else (lo, v)
         return 0.5 * (lo + hi)
 

@@ -250,7 +250,8 @@ def build(spec, *, batched: bool = False) -> Built:
     try:
         filt = HamiltonFilter(net, weights=_weights(fulls, n, batched), dt=f0["dt"], rule=RuleOptions(**f0["rule"]),
                               nominal=nominal, bounds=bounds, solver=f0["solver"], objective=f0["objective"],
-                              barriers=[_barrier(c, i) for i, c in enumerate(f0["barriers"])], bounds_on=f0["bounds"]["on"])
+                              barriers=[_barrier(c, i) for i, c in enumerate(f0["barriers"])], bounds_on=f0["bounds"]["on"],
+                              horizon=f0["horizon"])
     except (ValueError, TypeError) as exc:
         raise ScenarioError(str(exc)) from None
     return Built(f0, net, filt, torch.as_tensor(x0), f0["steps"], f0["integrator"], fulls)

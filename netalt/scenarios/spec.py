@@ -5,6 +5,7 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
     name, description, dt (> 0), steps (>= 1), integrator (a name in netalt.integrators.INTEGRATORS:
     "rk4" | "euler"), arrive_tol (> 0), seed (>= 0), colors = [...]  # one matplotlib colour per agent
     solver (a name in netalt.qp.SOLVERS: "auto" | "exact" | "qpth");  objective = "track" | "min_norm"
+    horizon (> 0 [s], optional: look-ahead benefit terms, netalt.lookahead)
     [agents]   type = "single_integrator" | "unicycle" | "double_integrator" | "rider"
                       | "package.module:ClassName",  params = {...} (constructor arguments),
                lookahead (passed to types that take it, e.g. unicycle),
@@ -59,6 +60,7 @@ DEFAULTS = {
     "seed": 0,
     "solver": "auto",
     "objective": "track",
+    "horizon": None,
     "agents": {"type": "single_integrator", "lookahead": 0.1, "params": {}, "groups": [], "initial": None,
                "goals": None, "weights": None, "jitter": 0.0},
     "certificate": {"type": "quadratic"},
@@ -144,6 +146,9 @@ def _check_top(full: dict) -> None:
     resolve("solver", full["solver"], "solver")
     if full["objective"] not in ("track", "min_norm"):
         raise ScenarioError(f"objective must be 'track' or 'min_norm', got {full['objective']!r}{suggest(full['objective'], ('track', 'min_norm'))}")
+    hz = full["horizon"]
+    if hz is not None and not (isinstance(hz, (int, float)) and not isinstance(hz, bool) and 0 < hz < float("inf")):
+        raise ScenarioError(f"horizon must be a finite number > 0 [s] (look-ahead benefit terms) or absent, got {hz!r}")
     C.number(full["arrive_tol"], "arrive_tol", gt=0, what="a finite number > 0")
     if not (C.is_int(full["seed"]) and full["seed"] >= 0):
         raise ScenarioError(f"seed must be an integer >= 0, got {full['seed']!r}")
