@@ -1,0 +1,168 @@
+"""Platoon with a wheel-holding barrier and a reachable, draft-aware goal for the leader.
+
+The built-in ``platoon`` scenario, recalibrated (``r_max = 0.30``: two riders 28.5 % at a 0.15 m
+wheel gap, the fourth rider of a line 37 % at 0.5 m gaps; see docs/platoon.md), with
+
+- the leader's target speed the one it can hold in the draft of one wheel at 0.5 m at its
+  3 W/kg limit (``Rider.draft_speed``, 11.16 m/s) instead of the unreachable 14 m/s;
+- a :class:`~netalt.barriers.WheelGap` barrier: the leader's wheel gap to the rider directly
+  ahead never exceeds ``max_gap`` (shared by importance: the rider ahead waits);
+- optionally the look-ahead benefit terms (``horizon`` seconds, :mod:`netalt.lookahead`).
+
+For each configuration it prints the leader's arrival time, its wheel gap at the finish, the
+helpers' arrivals and how often the barrier changed an input or relaxed the rule.
+
+    python examples/platoon_wheel.py --quick          # 300 m course, four runs
+    python examples/platoon_wheel.py                  # 1000 m, the same four runs
+    python examples/platoon_wheel.py --study --out results/platoon_wheel   # w_L/w_h sweep, figure
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from netalt import Drafting, Rider, simulate
+from netalt.scenarios import build, get_builtin
+
+R_MAX = 0.30
+BIKE, SPACING = 1.8, 2.3
+
+
+def arrival(t: np.ndarray, s: np.ndarray, finish: float) -> float:
+    """Interpolated first crossing of ``finish`` by the positions ``s: (T+1,)`` (nan if never)."""
+    k = np.nonzero(s >= finish)[0]
+    if k.size == 0:
+        return float("nan")
+    k = int(k[0])
+    return float(t[0]) if k == 0 else float(t[k - 1] + (finish - s[k - 1]) / (s[k] - s[k - 1]) * (t[k] - t[k - 1]))
+
+
+def leader_goal() -> float:
+    """The speed the leader holds at 3 W/kg in the draft of one wheel at a 0.5 m gap [m/s]."""
+    R = float(Drafting(R_MAX, 3.0, range=10.0).reduction(torch.tensor([SPACING])))
+    return Rider().draft_speed(3.0, R)
+
+
+def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int) -> dict:
+    spec = get_builtin("platoon")
+    n = len(spec["agents"]["initial"])
+    spec["agents"]["goals"] = [[finish]] * n
+    spec["steps"] = steps
+    spec["couplings"][0]["r_max"] = R_MAX
+    spec["certificate"]["speeds"] = [leader_goal()] + [10.5] * (n - 1)
+    spec["agents"]["weights"] = [float(ratio)] + [1.0] * (n - 1)
+    spec["rule"] = {"enabled": rule}
+    if max_gap:
+        spec["barriers"] = [{"type": "wheel_gap", "agents": 0, "max_gap": max_gap, "alpha1": 0.5, "alpha2": 0.5}]
+    if horizon:
+        spec["horizon"] = horizon
+    return spec
+
+
+def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100) -> dict:
+    b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps))
+    tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator)
+    t, x = tr.t, tr.x[:, 0]
+    k = np.nonzero(x[:, 0, 0] >= finish)[0]
+    k = int(k[0]) if k.size else len(t) - 1
+    ahead = x[k, 1:, 0] - x[k, 0, 0]
+    st = tr.steps
+    return {
+        "ratio": ratio, "rule": rule, "max_gap": max_gap, "horizon": horizon,
+        "leader_arrival_s": arrival(t, x[:, 0, 0], finish),
+        "gap_at_finish_m": float(ahead[ahead > 0].min() - BIKE) if (ahead > 0).any() else float("nan"),
+        "helper_arrival_s": [arrival(t, x[:, i, 0], finish) for i in range(1, x.shape[1])],
+        "resolved_frac": float(st["barrier_resolved"].mean()) if "barrier_resolved" in st else 0.0,
+        "rule_relaxed_frac": float(st["rule_relaxed"].mean()) if "rule_relaxed" in st else 0.0,
+        "barrier_violated_steps": int(st["barrier_violated"].any(-1).sum()) if "barrier_violated" in st else 0,
+        "_traj": (t, x, st["u"][:, 0, :, 0]),
+    }
+
+
+CONFIGS = [  # (ratio, rule, max_gap, horizon)
+    (1.0, False, 1.0, None), (1.0, True, 1.0, None), (1e3, True, 1.0, None), (1e3, True, None, None),
+]
+
+
+RATIOS = (1.0, 10.0, 100.0, 1e3, 1e6)
+
+
+def study(out: str, *, finish: float, steps: int) -> list[dict]:
+    """w_L/w_h in RATIOS with and without the rule (same model, nominal and barrier); a table
+    and a figure of the leader's speed, the helpers' power, the leader's gap and the time gained."""
+    import os
+
+    os.makedirs(out, exist_ok=True)
+    rows = [run_one(r, rule=rule, finish=finish, steps=steps) for r in RATIOS for rule in (False, True)]
+    lines = ["| w_L/w_h | rule | leader arrival [s] | gain vs same w without rule [%] | gap at finish [m] | re-solved | rule relaxed |",
+             "|---|---|---|---|---|---|---|"]
+    for i in range(0, len(rows), 2):
+        off, on = rows[i], rows[i + 1]
+        for r in (off, on):
+            gain = 100.0 * (off["leader_arrival_s"] - r["leader_arrival_s"]) / off["leader_arrival_s"]
+            lines.append(f"| {r['ratio']:g} | {r['rule']} | {r['leader_arrival_s']:.2f} | {gain:.2f} | "
+                         f"{r['gap_at_finish_m']:.2f} | {r['resolved_frac']:.3f} | {r['rule_relaxed_frac']:.3f} |")
+    table = "\n".join(lines)
+    print(table)
+    with open(os.path.join(out, "platoon_wheel_table.md"), "w") as fh:
+        fh.write(table + "\n")
+    _figure(rows, os.path.join(out, "platoon_wheel.png"))
+    return rows
+
+
+def _figure(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 4, figsize=(19, 4.2))
+    for r in rows:
+        t, x, u = r["_traj"]
+        lab = f"w={r['ratio']:g}, {'rule' if r['rule'] else 'no rule'}"
+        ls = "-" if r["rule"] else ":"
+        ax[0].plot(t, x[:, 0, 1], ls, label=lab)
+        ax[1].plot(t[:-1], u[:, 1:].mean(1), ls, label=lab)
+        ahead = np.where(x[:, 1:, 0] > x[:, :1, 0], x[:, 1:, 0] - x[:, :1, 0], np.inf).min(1) - BIKE
+        ax[2].plot(t, ahead, ls, label=lab)
+    on = [r for r in rows if r["rule"]]
+    off = {r["ratio"]: r for r in rows if not r["rule"]}
+    ax[3].semilogx([r["ratio"] for r in on], [off[r["ratio"]]["leader_arrival_s"] - r["leader_arrival_s"] for r in on], "o-")
+    ax[0].set(xlabel="t [s]", ylabel="leader speed [m/s]")
+    ax[1].set(xlabel="t [s]", ylabel="mean helper power [W/kg]")
+    ax[2].set(xlabel="t [s]", ylabel="leader's wheel gap [m]")
+    ax[3].set(xlabel="w_leader / w_helper", ylabel="time gained by the rule [s]")
+    ax[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="300 m course")
+    ap.add_argument("--horizon", type=float, default=None, help="also run w = 1e3 with look-ahead terms [s]")
+    ap.add_argument("--study", action="store_true", help="the w_L/w_h sweep with and without the rule")
+    ap.add_argument("--out", default="results/platoon_wheel")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
+    if args.study:
+        return study(args.out, finish=finish, steps=steps)
+    configs = CONFIGS + ([(1e3, True, 1.0, args.horizon)] if args.horizon else [])
+    print(f"leader goal {leader_goal():.2f} m/s, course {finish:g} m")
+    print("| w_L/w_h | rule | max_gap | horizon | leader arrival [s] | gap at finish [m] | helpers [s] | re-solved | rule relaxed | barrier violated steps |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for ratio, rule, gap, hz in configs:
+        t0 = time.time()
+        r = run_one(ratio, rule=rule, max_gap=gap, horizon=hz, finish=finish, steps=steps)
+        print(f"| {ratio:g} | {rule} | {gap} | {hz} | {r['leader_arrival_s']:.2f} | {r['gap_at_finish_m']:.2f} | "
+              f"{', '.join(f'{v:.1f}' for v in r['helper_arrival_s'])} | {r['resolved_frac']:.3f} | "
+              f"{r['rule_relaxed_frac']:.3f} | {r['barrier_violated_steps']} |  ({time.time() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
