@@ -11,7 +11,6 @@ import copy
 import inspect
 import json
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import networkx as nx
 import numpy as np
