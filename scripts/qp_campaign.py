@@ -160,7 +160,8 @@ def refine(Hi, pi, si, ui, b, i, Ai, bi, x0):
         return None
 
 
-def run(args) -> int:
+def collect(args) -> dict:
+    """Run the campaign; the counts (``examples``: the first failures)."""
     rng = np.random.default_rng(args.seed)
     counts = dict(problems=0, feasible=0, infeasible=0, suboptimal=0, false_infeasible=0,
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
@@ -204,6 +205,8 @@ def run(args) -> int:
         fb = r.fallback.numpy()
 
         def record(i, info):
+            if info[0] in ("false_infeasible", "not_violation_minimiser"):
+                info = info + ("safe" if fb[i] == Q.FALLBACK_SAFE else "certified",)
             examples.append(info)
             dumps.append((info, dict(H=H[i], p=p[i], s=s[i], u0=u0[i], fb=int(fb[i]),
                                      b={kk: (v[i] if kk != "kind" else v) for kk, v in b.items()},
@@ -282,6 +285,13 @@ def run(args) -> int:
 
         with open(args.dump, "wb") as fh:
             pickle.dump(dumps, fh)
+    counts["examples"] = examples
+    return counts
+
+
+def run(args) -> int:
+    counts = collect(args)
+    examples = counts.pop("examples")
     for key, v in counts.items():
         print(f"{key}: {v}")
     for ex in examples[:20]:

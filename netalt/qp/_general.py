@@ -15,7 +15,8 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._certify import primal_ok, refine, restore
+from ._certify import _terms, primal_ok, refine, restore
+from ._ipm import jacobian
 from ._ipm import Conic, certify, ipm, polish, values
 from ._scale import Scaled
 from .types import Fallback
@@ -37,16 +38,43 @@ def _certified_solve(K: Conic, tol: float):
     if bool(trivial.all()):
         return zero, torch.zeros(N, K.C, dtype=zero.dtype, device=zero.device), trivial, \
             torch.zeros(N, dtype=torch.long, device=zero.device)
-    e, z, w, done, iters = ipm(K, zero)
-    active = z > w
-    ep, zp, okp = polish(K, e, z, active)
-    cp = certify(K, ep, zp, tol=tol, primal=False)[0] & okp
-    ci = certify(K, e, z, tol=tol, primal=False)[0]
-    e_out = torch.where(cp[:, None], ep, e)
-    z_out = torch.where(cp[:, None], zp, z)
-    e_out = torch.where(trivial[:, None], zero, e_out)
-    z_out = torch.where(trivial[:, None], torch.zeros_like(z_out), z_out)
-    return e_out, z_out, cp | ci | trivial, iters
+    e_out = zero.clone()
+    z_out = torch.zeros(N, K.C, dtype=zero.dtype, device=zero.device)
+    iters = torch.zeros(N, dtype=torch.long, device=zero.device)
+    ok = trivial.clone()
+    idx = (~trivial).nonzero().squeeze(-1)
+    Ki = K.subset(idx)
+    e, z, w, done, it = ipm(Ki, zero[idx])
+    ep, zp, okp = polish(Ki, e, z, z > w)
+    cp = certify(Ki, ep, zp, tol=tol, primal=False)[0] & okp
+    ci = certify(Ki, e, z, tol=tol, primal=False)[0]
+    e_out[idx] = torch.where(cp[:, None], ep, e)
+    z_out[idx] = torch.where(cp[:, None], zp, z)
+    ok[idx] = cp | ci
+    iters[idx] = it
+    return e_out, z_out, ok, iters
+
+
+def _refine_centred(K: Conic, tol: float):
+    """Newton polish from ``e = 0`` of a problem centred on a candidate (active set and
+    least-squares multipliers read there), and its certificate: ``(e, ok)``."""
+    N, m = K.phi.shape
+    e = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
+    act = values(K, e) >= -1e-9 * _terms(K, e)
+    J = jacobian(K, e) * act.unsqueeze(-1).to(e.dtype)
+    z = torch.linalg.lstsq(J.transpose(-1, -2), -K.phi.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
+    z = z * act.to(e.dtype)
+    e1, z1, okp = polish(K, e, z, act, iters=3)
+    ok1 = certify(K, e1, z1, tol=tol)[0] & okp
+    ok0 = certify(K, e, z, tol=tol)[0]
+    return torch.where(ok1[:, None], e1, e), ok1 | ok0
+
+
+def _violation_of(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    """The convexified rule at ``u`` (N,), in untranslated scaled units (comparable between
+    candidates of one agent)."""
+    S = Scaled(P, translate=False)
+    return values(S.conic, S.to_e(u))[:, 0]
 
 
 def _drop_rule(K: Conic) -> Conic:
@@ -117,6 +145,13 @@ def solve_general(P: Problem, tol: float):
         V = _violation_problem(Ki)
         ev, zv, okv, itv = _certified_solve(V, CERT_TOL)
         n_it = max(n_it, int(itv.max()))
+        # polish and certify the violation minimiser centred on it (as for the main problem)
+        uv = Si.to_u(ev)
+        Sc = Scaled(Pi, trust=Si.trust, centre=uv)
+        ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
+        uv = torch.where(okc[:, None], Sc.to_u(ec), uv)
+        okv = okv | okc
+        ev = torch.where(okc[:, None], Si.to_e(uv), ev)
         Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
         fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
         fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)
@@ -124,7 +159,6 @@ def solve_general(P: Problem, tol: float):
         # infeasible: the least violation exceeds tol in the rule's units (the caller's
         # absolute tolerance) and the rounding level of its terms
         # (both judged in untranslated coordinates, free of the translation's cancellation)
-        uv = Si.to_u(ev)
         f_abs = Pi.rule(uv, convex=True)
         infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
         level = torch.where(infeas, fstar, torch.zeros_like(fstar)) + _SLACK * fterms
@@ -141,6 +175,11 @@ def solve_general(P: Problem, tol: float):
         # unique violation minimiser leaves it a tiny ball) the certified minimiser of stage 1
         u2s = restore(Pi, u2, skip_rule=True)
         s2 = ok2 & primal_ok(Pi, u2s, CERT_TOL, skip_rule=True)
+        # stage 2 must not violate the rule more than the certified minimiser does
+        v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
+        sz = Scaled(Pi, translate=False)
+        t2 = _terms(sz.conic, sz.to_e(uv))[:, 0]
+        s2 = s2 & (v2 <= vv + 1e-9 * t2)
         uvs = restore(Pi, uv, skip_rule=True)
         inf_ok = okv & infeas & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
         u_inf = torch.where(s2[:, None], u2s, uvs)

@@ -23,7 +23,7 @@ __all__ = ["Conic", "ipm", "polish", "certify", "values", "jacobian", "MAX_ITERS
 MAX_ITERS = 150
 _STEP = 0.99  # fraction to the boundary
 _EPS = 1e-13  # relative residuals at which the interior point stops
-_DIVERGED = 1e14
+_DIVERGED = 1e10
 
 
 @dataclass
@@ -124,7 +124,8 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
         conv = ((rd.abs().amax(-1) <= _EPS * sd) & (rp.abs().amax(-1) <= _EPS * sp)
                 & (mu * C <= _EPS * fscale))
         done[act] = conv
-        # multipliers beyond 1e14 (rows are normalised): an infeasible problem, stop it
+        # multipliers beyond 1e10 (rows are normalised): most likely infeasible, stop it (the
+        # violation problem decides; a feasible one is solved there too)
         diverged = za.amax(-1) > _DIVERGED
         stopped[act] = diverged & ~conv
         keep = ~conv & ~diverged
