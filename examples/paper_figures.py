@@ -29,8 +29,8 @@ def _row(label, m, agents=None):
         "detour": ", ".join(f"{det[i]:.3f}" for i in show),
         "min sep": f"{m['min_separation']:.3f}",
         "infeasible steps": m["infeasible_steps"],
-        "Thm 1 checked / violations": f"{m['consistency_checked_steps']} / {m['consistency_violations']}",
-        "max sum w phi2 (checked)": "-" if m["max_sum_w_phi2_checked"] is None else f"{m['max_sum_w_phi2_checked']:.2e}",
+        "consistency check: steps / violations": f"{m['consistency_checked_steps']} / {m['consistency_violations']}",
+        "max sum w phi2 (those steps)": "-" if m["max_sum_w_phi2_checked"] is None else f"{m['max_sum_w_phi2_checked']:.2e}",
     }
 
 

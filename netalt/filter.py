@@ -167,6 +167,9 @@ class HamiltonFilter:
             udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
             return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout, _shift(u, u_n))
         target = _shift(u_nom if self.objective == "track" else torch.zeros_like(u_nom), c)
+        if self.rule.damping:
+            # |v - target|^2 + d |u - u_prev|^2 = (1 + d) |v - (target + d (u_prev + c)) / (1 + d)|^2 + const
+            target = (target + self.rule.damping * _shift(u_prev, c)) / (1 + self.rule.damping)
         qrows = rows if c is None else _in_command(rows, c)
         res = solve(
             qrows.H.reshape(B * n, m, m),

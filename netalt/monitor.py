@@ -27,7 +27,7 @@ import torch
 from .cclf import q_c
 from .edges import scatter_nodes
 from .qp.types import FALLBACK_NONE
-from .team import capability
+from .team import capability, shifted_rows
 
 __all__ = ["MONITOR_FIELDS", "Theorem1Monitor", "monitor_step", "theorem1_scale", "rule_scale", "exact_accounting",
            "undirected"]
@@ -71,7 +71,7 @@ def rule_scale(rows, u: torch.Tensor) -> torch.Tensor:
 
 
 def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected, *, bounds, exact: bool,
-                 tol: float = 1e-9) -> dict:
+                 tol: float = 1e-9, on_command: bool = False) -> dict:
     """The monitor's fields for one step (see the module docstring).
 
     Parameters
@@ -82,6 +82,7 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
     bounds : InputBounds, the input set ``U`` (for the capabilities ``m_i``)
     exact : bool, the rule has exact accounting (:func:`exact_accounting`)
     tol : float
+    on_command : bool, ``U`` bounds the command ``u + u_N`` (``out.command``), not ``u``
 
     Returns
     -------
@@ -92,6 +93,9 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
     with torch.no_grad():
         if out.team is not None:
             mcap = out.team.capability
+        elif on_command and out.command is not None:
+            c = out.command - out.u
+            mcap, _ = capability(shifted_rows(out.rows, c), out.command, bounds=bounds, tol=tol)
         else:
             mcap, _ = capability(out.rows, out.u, bounds=bounds, tol=tol)
     deficit = mcap > tol
@@ -139,16 +143,18 @@ class Theorem1Monitor:
         self.tol = tol
         self.exact = False
         self.bounds = None
+        self.on_command = False
 
     def start(self, run) -> None:
         self.exact = exact_accounting(run.filt.rule)
         self.bounds = run.filt.bounds
+        self.on_command = getattr(run.filt, "bounds_on", "input") == "command" and self.bounds.kind != "none"
         run.meta["theorem_tol"] = self.tol
 
     def step(self, k: int, s) -> dict:
         und = undirected(s.out.terms.edges)
         return monitor_step(s.out, s.parts, s.lhs, s.feasible, s.fallback, s.sigma1, s.sigma2, und,
-                            bounds=self.bounds, exact=self.exact, tol=self.tol)
+                            bounds=self.bounds, exact=self.exact, tol=self.tol, on_command=self.on_command)
 
     def finish(self) -> None:
         return None

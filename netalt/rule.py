@@ -67,6 +67,10 @@ class RuleOptions:
         rule is feasible.  ``"connected"``: one budget per connected component of the step's
         interaction graph (budget moves only along edges).  Needs ``L_g^2 V = h I`` (single and
         double integrators, riders) and ``enabled=True``.
+    damping : float >= 0
+        Beyond the paper: the filter minimises ``|u - u_nom|^2 + damping |u - u_prev|^2``
+        (default 0, the paper's objective).  Damps the period-2 input zig-zag that the ``1/dt``
+        rate term invites; equivalent to tracking ``(u_nom + damping u_prev) / (1 + damping)``.
     """
 
     enabled: bool = True
@@ -75,6 +79,7 @@ class RuleOptions:
     rate: Literal["backward", "nominal"] = "backward"
     accounting: Literal["out", "in_out", "in"] = "out"
     team: Literal["off", "global", "connected"] = "off"
+    damping: float = 0.0
 
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
@@ -84,6 +89,9 @@ class RuleOptions:
         for key in ("enabled", "quadratic"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"rule.{key} must be true or false, got {getattr(self, key)!r}")
+        d = self.damping
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < float("inf")):
+            raise ValueError(f"rule.damping must be a finite number >= 0, got {d!r}")
         if self.team != "off" and not self.enabled:
             raise ValueError(f"rule.team={self.team!r} needs rule.enabled=true (the baseline has no rule to share)")
 

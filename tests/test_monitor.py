@@ -96,3 +96,24 @@ def test_team_rule_on_swap8_weighted_meets_the_bound_on_every_step():
     dev = np.linalg.norm(team.x[:, 0, 0, :2] - paper.x[:, 0, 0, :2], axis=-1).max()
     length = np.linalg.norm(np.diff(paper.x[:, 0, 0, :2], axis=0), axis=-1).sum()
     assert dev <= 0.01 * length, (dev, length)
+
+
+def test_monitor_capability_in_command_mode_matches_the_team_rule():
+    """With bounds on the command u + u_N (bounds_on="command"), the monitor's m_i (computed from
+    the rule rows shifted by u_N) equals the team rule's, which works in the command."""
+    from netalt.monitor import monitor_step, undirected
+    from netalt.step import take_step
+    from netalt.integrators import INTEGRATORS
+
+    net, x0 = _scene(n=6, seed=5)
+    kw = dict(weights=[1e3, 1.0, 1.0, 30.0, 1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=0.4),
+              bounds_on="command")
+    paper, team = HamiltonFilter(net, **kw), HamiltonFilter(net, rule=RuleOptions(team="global"), **kw)
+    x, u_prev = x0, torch.zeros(1, 6, 2, dtype=torch.float64)
+    for k in range(30):
+        s = take_step(paper, x, u_prev, k, k * 0.01, integrate=INTEGRATORS["rk4"])
+        mon = monitor_step(s.out, s.parts, s.lhs, s.feasible, s.fallback, s.sigma1, s.sigma2,
+                           undirected(s.out.terms.edges), bounds=kw["bounds"], exact=True, on_command=True)
+        t = team(x, u_prev, k * 0.01)
+        torch.testing.assert_close(mon["team_bound"], t.team.bound, rtol=1e-10, atol=1e-10)
+        x, u_prev = s.x_new, s.out.u

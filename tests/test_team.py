@@ -217,3 +217,76 @@ def test_team_option_validation():
         RuleOptions(team="globl")
     with pytest.raises(ValueError, match="needs rule.enabled=true"):
         RuleOptions(team="global", enabled=False)
+
+
+def test_damping_minimises_the_damped_objective():
+    """RuleOptions(damping=d): each agent's input minimises |u - u_nom|^2 + d |u - u_prev|^2 under
+    its rule and |u| <= r (checked with cvxpy + Clarabel); d = 0 is the paper's filter bit for bit."""
+    net, x, w, u_prev = _scene(11)
+    bounds = InputBounds("norm", radius=1.0)
+    kw = dict(weights=w, dt=0.01, bounds=bounds, bounds_on="input")  # |u| <= 1, as posed to cvxpy
+    base = HamiltonFilter(net, rule=RuleOptions(), **kw)(x, u_prev)
+    zero = HamiltonFilter(net, rule=RuleOptions(damping=0.0), **kw)(x, u_prev)
+    assert torch.equal(base.u, zero.u)
+    d = 3.0
+    out = HamiltonFilter(net, rule=RuleOptions(damping=d), **kw)(x, u_prev)
+    assert not torch.equal(out.u, base.u)
+    rows = out.rows
+    checked = 0
+    for b in range(w.shape[0]):
+        for i in range(w.shape[1]):
+            if not bool(out.qp.feasible.reshape(w.shape)[b, i]):
+                continue
+            u = cp.Variable(2)
+            H = rows.H[b, i].numpy()
+            cons = [cp.quad_form(u, H) + rows.p[b, i].numpy() @ u + float(rows.s[b, i]) <= 0, cp.norm(u) <= 1.0]
+            obj = cp.sum_squares(u - out.u_nom[b, i].numpy()) + d * cp.sum_squares(u - u_prev[b, i].numpy())
+            prob = cp.Problem(cp.Minimize(obj), cons)
+            prob.solve(solver=cp.CLARABEL)
+            if prob.status != cp.OPTIMAL:
+                continue
+            ui = out.u[b, i].numpy()
+            ours = float(((ui - out.u_nom[b, i].numpy()) ** 2).sum() + d * ((ui - u_prev[b, i].numpy()) ** 2).sum())
+            assert abs(ours - prob.value) <= 1e-6 * (1 + prob.value), (ours, prob.value)
+            np.testing.assert_allclose(ui, u.value, atol=1e-4)
+            checked += 1
+    assert checked >= 6
+    with pytest.raises(ValueError, match="rule.damping must be a finite number >= 0"):
+        RuleOptions(damping=-1.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 100_000), m=st.sampled_from([2, 3]), kind=st.sampled_from(["norm", "box", "none"]))
+def test_capability_general_H_against_clarabel(seed, m, kind):
+    """m_i = min_U l_i for non-scalar PSD H (unicycles): eigenbasis trust region, box faces, or
+    the unconstrained minimum, against cvxpy + Clarabel."""
+    g = torch.Generator().manual_seed(seed)
+    N = 6
+    R = torch.randn(N, m, m, generator=g, dtype=torch.float64)
+    H = R @ R.transpose(-1, -2) * torch.rand(N, 1, 1, generator=g, dtype=torch.float64)
+    H[0, :, 0] = 0.0
+    H[0, 0, :] = 0.0  # a flat direction
+    p = torch.randn(N, m, generator=g, dtype=torch.float64) * 2
+    if kind == "none":
+        p[0, 0] = 0.0  # bounded along the flat direction
+    s = torch.randn(N, generator=g, dtype=torch.float64)
+    rows = RuleRows(H=H[None], p=p[None], s=s[None], r=torch.zeros(0))
+    bounds = {"norm": InputBounds("norm", radius=0.7), "box": InputBounds("box", lower=-0.5, upper=0.8),
+              "none": InputBounds()}[kind]
+    f, u = capability(rows, torch.zeros(1, N, m, dtype=torch.float64), bounds=bounds)
+    for i in range(N):
+        x = cp.Variable(m)
+        cons = {"norm": [cp.norm(x) <= 0.7], "box": [x >= -0.5, x <= 0.8], "none": []}[kind]
+        prob = cp.Problem(cp.Minimize(cp.quad_form(x, cp.psd_wrap(H[i].numpy())) + p[i].numpy() @ x + float(s[i])), cons)
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            continue
+        if prob.status == cp.UNBOUNDED:
+            assert float(f[0, i]) == -math.inf
+            continue
+        if prob.status != cp.OPTIMAL:
+            continue
+        assert abs(float(f[0, i]) - prob.value) <= 1e-6 * (1 + abs(prob.value)), (i, float(f[0, i]), prob.value)
+        # the minimiser is admissible and attains the value
+        assert float(rows.value(u)[0, i]) == pytest.approx(float(f[0, i]), rel=1e-9, abs=1e-9)
