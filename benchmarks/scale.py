@@ -62,7 +62,10 @@ def _setup(n: int, seed: int = 0):
     goals = torch.rand(n, 2, generator=gen, dtype=torch.float64) * L
     w = 1.0 + 9.0 * torch.rand(n, generator=gen, dtype=torch.float64)
     net = Network(SingleIntegrator(2), n=n, couplings=[Repulsion(GAMMA, DELTA)], certificate=QuadraticGoal(goals))
-    filt = HamiltonFilter(net, weights=w, dt=DT, bounds=InputBounds("norm", radius=1.0), solver="exact")
+    # bounds_on="input": the bound on the filtered input, the problem the hand-derived reference
+    # solves (the default "command" bounds u + u_N, a different QP with its own coupling sum).
+    filt = HamiltonFilter(net, weights=w, dt=DT, bounds=InputBounds("norm", radius=1.0), solver="exact",
+                          bounds_on="input")
     return net, filt, x0, goals, w
 
 
