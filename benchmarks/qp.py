@@ -14,9 +14,12 @@ import torch
 import netalt.qp as Q
 
 
-def problem(N, seed=0):
+def problem(N, seed=0, general=False):
     rng = np.random.default_rng(seed)
     H = torch.eye(2, dtype=torch.float64).expand(N, 2, 2).contiguous()
+    if general:  # unicycle-like: symmetric, indefinite, rank-one PSD part
+        M = torch.tensor(rng.normal(size=(N, 2, 2)))
+        H = 0.5 * (M + M.transpose(-1, -2))
     p = torch.tensor(rng.normal(size=(N, 2)) * 2.5)
     s = torch.tensor(rng.normal(size=N) * 1.5)
     u0 = torch.tensor(rng.normal(size=(N, 2)) * 2.0)
@@ -51,14 +54,20 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sizes", type=int, nargs="*", default=[8, 64, 512, 4096])
     ap.add_argument("--cvxpy-max", type=int, default=512)
+    ap.add_argument("--qpth-max", type=int, default=4096)
+    ap.add_argument("--general", action="store_true", help="indefinite general H instead of H = I")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    print(f"torch threads = {a.threads}, m = 2, H = I, box [-1, 1]^2; median of {a.repeat} runs")
+    what = "general indefinite H" if a.general else "H = I"
+    print(f"torch threads = {a.threads}, m = 2, {what}, box [-1, 1]^2; median of {a.repeat} runs")
     print("| N | exact [s] | qpth [s] | qpth calls | qpth own / fallback 2 / infeasible | max |u_qpth - u_exact| | cvxpy loop [s] |")
     print("|---|---|---|---|---|---|---|")
     for N in a.sizes:
-        H, p, s, u0, b = problem(N)
+        H, p, s, u0, b = problem(N, general=a.general)
         te, re = timeit(lambda: Q.solve(H, p, s, u0, bounds=b, solver="exact"), a.repeat)
+        if N > a.qpth_max:
+            print(f"| {N} | {te:.3g} | - | - | - | - | - |")
+            continue
         tq, rq = timeit(lambda: Q.solve(H, p, s, u0, bounds=b, solver="qpth"), a.repeat)
         c = rq.counts()
         diff = float((rq.u - re.u).norm(dim=-1).max())
