@@ -18,6 +18,26 @@ def _nan_to_none(v):
     return v
 
 
+def _health(traj: Trajectory, scenario: int) -> dict:
+    """The run-health flag of one scenario from the ``health`` field (first flagged step)."""
+    from .health import HEALTH_FLAGS
+
+    h = traj.steps.get("health")
+    flagged = np.nonzero(h[:, scenario])[0] if h is not None and len(h) else []
+    if len(flagged) == 0:
+        return {"ok": True, "flag": None, "step": None, "t": None, "reason": ""}
+    k = int(flagged[0])
+    cuts = traj.meta.get("scenario_cuts", {})
+    reason = cuts.get(str(traj.meta.get("scenario_index", scenario)), "") or traj.cut_reason
+    return {"ok": False, "flag": HEALTH_FLAGS[int(h[k, scenario])], "step": k, "t": float(traj.t[k]), "reason": reason}
+
+
+def _upto(traj: Trajectory, k: int) -> Trajectory:
+    """Steps ``0 .. k-1`` and states ``0 .. k`` of a trajectory."""
+    return Trajectory(t=traj.t[: k + 1], x=traj.x[: k + 1], steps={n: v[:k] for n, v in traj.steps.items()},
+                      goals=traj.goals, meta=traj.meta, edges=traj.edges[:k], cut=True, cut_reason=traj.cut_reason)
+
+
 def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 0.05, outputs: np.ndarray | None = None) -> dict:
     """Metrics of scenario ``scenario`` of a trajectory, as a JSON-ready dict.
 
@@ -43,7 +63,16 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     the Theorem 1 monitor's counts (:mod:`netalt.monitor`): ``positive_sum_steps``,
     ``bound_holds_steps``, ``residual_alarm_steps``, ``deficit_steps``, ``budget_infeasible_steps``,
     ``max_team_bound``.
+
+    ``health`` (:mod:`netalt.health`): ``{"ok", "flag", "step", "t", "reason"}``. A scenario the
+    run-health monitor flagged at step ``k`` is reported ``cut`` with that reason, its metrics
+    are those of steps ``0 .. k-1`` (the states up to ``x_k``), and ``all_arrived`` is False:
+    a run that left its scales is not a success, whatever it reached before.
     """
+    health = _health(traj, scenario)
+    if health["step"] is not None:  # metrics of the part before the run left its scales
+        traj = _upto(traj, health["step"])
+        outputs = None if outputs is None else outputs[: health["step"] + 1]
     v = as_view(traj, scenario=scenario, outputs=outputs, with_edges=False)
     goals, y, t = v.goals, v.y, v.t
     dist = np.linalg.norm(y - goals[None], axis=-1)  # (T+1, n)
@@ -58,11 +87,12 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     out = {
         "steps": T,
         "duration": float(t[-1] - t[0]),
-        "cut": bool(v.cut),
-        "cut_reason": v.cut_reason,
+        "cut": bool(v.cut) or health["step"] is not None,
+        "cut_reason": health["reason"] or v.cut_reason,
+        "health": health,
         "arrive_tol": arrive_tol,
         "arrival_time": arrival,
-        "all_arrived": bool(all(a is not None for a in arrival)),
+        "all_arrived": bool(all(a is not None for a in arrival)) and health["step"] is None,
         "path_length": path.tolist(),
         "straight_distance": straight.tolist(),
         "goal_distance_start": np.linalg.norm(y[0] - goals, axis=-1).tolist(),

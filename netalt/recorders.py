@@ -73,14 +73,33 @@ class Run:
         self.first = 0 if resume is None else resume.T
         self.x, self.u_prev = x, u_prev
         self.cut_reason = ""
+        self.halted = torch.zeros(self.B, dtype=torch.bool)
+        self._hold = x.detach().clone()
+        self._current = None
         self._xs = [x.clone()] if resume is None else [torch.as_tensor(v) for v in resume.x]
         self._store: dict[str, list] = {}
         self._recorders: list = []
 
-    def cut(self, reason: str) -> None:
-        """End the run after the current step, ``cut=True`` with ``reason`` (the first reason wins)."""
-        if not self.cut_reason:
-            self.cut_reason = reason
+    def cut(self, reason: str, *, scenario: int | None = None) -> None:
+        """End the run after the current step, ``cut=True`` with ``reason`` (the first reason wins).
+
+        With ``scenario=b`` only scenario ``b`` of a batch ends: from the next step on it is held
+        at the state the current step started from, with zero previous input (so that it cannot
+        spoil the rest of the batch), and the run ends when every scenario has ended. Its reason
+        is kept in ``meta["scenario_cuts"]``.
+        """
+        if scenario is None:
+            if not self.cut_reason:
+                self.cut_reason = reason
+            return
+        b = int(scenario)
+        if bool(self.halted[b]):
+            return
+        self.halted[b] = True
+        self._hold[b] = self._current.x[b].detach()
+        self.meta.setdefault("scenario_cuts", {})[str(b)] = reason
+        if bool(self.halted.all()):
+            self.cut(reason if self.B == 1 else f"every scenario ended early; first: {reason}")
 
     @property
     def is_cut(self) -> bool:
@@ -110,7 +129,11 @@ class Run:
         """Keep step ``s``: its new state, then each recorder's values, in order; all or nothing
         (a recorder that raises leaves the run as it was before the step)."""
         T = len(self._xs) - 1
-        self._xs.append(s.x_new.detach().clone())
+        self._current = s
+        x_new = s.x_new.detach().clone()
+        if bool(self.halted.any()):
+            x_new[self.halted] = self._hold[self.halted]
+        self._xs.append(x_new)
         try:
             for rec in self._recorders:
                 self._keep(rec, rec.step(s.k, s))
@@ -119,7 +142,11 @@ class Run:
             for v in self._store.values():
                 del v[T:]
             raise
-        self.x, self.u_prev = s.x_new.detach(), s.out.u.detach()
+        self.x, self.u_prev = x_new, s.out.u.detach()
+        if bool(self.halted.any()):
+            held = self.halted.view(-1, 1, 1)
+            self.x = torch.where(held, self._hold, x_new)
+            self.u_prev = torch.where(held, torch.zeros_like(self.u_prev), self.u_prev)
 
     def _keep(self, rec, vals) -> None:
         for name, v in (vals or {}).items():
@@ -239,9 +266,21 @@ class Progress(Recorder):
             self.bar.close()
 
 
-def default_recorders(*, theorem_tol: float = 1e-9, record_edges: bool = True) -> list:
-    """The recorders :func:`netalt.simulate` always uses (in order), before the user's own."""
+def default_recorders(*, theorem_tol: float = 1e-9, record_edges: bool = True, health=True) -> list:
+    """The recorders :func:`netalt.simulate` uses (in order), before the user's own.
+
+    ``health``: True for :class:`netalt.health.RunHealth` with its defaults, a ``RunHealth``
+    of your own, or False to switch the run-health checks off.
+    """
+    from .health import RunHealth  # health.py builds on this module
+
     recs = [StepFields(), Theorem1Monitor(theorem_tol), EventCounts()]
+    if health is True:
+        recs.append(RunHealth())
+    elif health:
+        if not isinstance(health, RunHealth):
+            raise TypeError(f"health must be True, False or a RunHealth, got {type(health).__name__}")
+        recs.append(health)
     return recs + [EdgeLog()] if record_edges else recs
 
 

@@ -44,6 +44,7 @@ def simulate(
     checkpoint_every: int = 0,
     stop: Callable[[int, torch.Tensor], bool] | None = None,
     recorders: Sequence = (),
+    health=True,
 ) -> Trajectory:
     """Run the filtered team for ``steps`` fixed steps of ``filt.dt``.
 
@@ -80,6 +81,10 @@ def simulate(
     recorders : sequence of recorders, optional
         Your own recorders (see :mod:`netalt.recorders` and ``docs/recorders.md``), called after
         the built-in ones with every step; the fields they declare are saved in the trajectory.
+    health : bool or RunHealth
+        Run-health checks (:class:`netalt.health.RunHealth`, on by default): a scenario whose
+        states or inputs leave its own scales by a factor of 1e3, or that jumps further than its
+        extent in one step, is ended with a reason (a single run is cut).
 
     Returns
     -------
@@ -91,8 +96,9 @@ def simulate(
     if resume is not None and resume.T >= steps:
         return resume
     run = _new_run(filt, x0, steps=steps, integrator=integrator, u_init=u_init, t0=t0, resume=resume, meta=meta)
-    run.start(default_recorders(theorem_tol=theorem_tol, record_edges=record_edges) + _barrier_recorders(filt)
-              + list(recorders) + _service_recorders(steps, progress, checkpoint, checkpoint_every))
+    run.start(default_recorders(theorem_tol=theorem_tol, record_edges=record_edges, health=health)
+              + _barrier_recorders(filt) + list(recorders)
+              + _service_recorders(steps, progress, checkpoint, checkpoint_every))
     try:
         for k in range(run.first, steps):
             s = take_step(filt, run.x, run.u_prev, k, run.t0 + k * run.dt, integrate=integrate)

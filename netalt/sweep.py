@@ -73,9 +73,10 @@ def build_batch(specs: Sequence[dict]):
 def _scalar_metrics(m: dict, n: int) -> dict:
     row = {}
     for k in ("all_arrived", "min_separation", "infeasible_steps", "infeasible_agent_steps", "consistency_violations",
-              "consistency_checked_steps", "max_sum_w_phi2", "cut"):
+              "consistency_checked_steps", "max_sum_w_phi2", "cut", "cut_reason"):
         if k in m:
             row[k] = m[k]
+    row["health"] = m["health"]["flag"] or "ok"
     arr = [a if a is not None else math.nan for a in m["arrival_time"]]
     row["deadlock"] = bool(any(m.get("deadlocked", [])))
     row["arrival_max"] = float(np.nanmax(arr)) if not all(math.isnan(a) for a in arr) else math.nan

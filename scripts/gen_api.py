@@ -24,6 +24,7 @@ MODULES = [
     ("netalt.step", ["Step", "take_step"]),
     ("netalt.barriers", ["Barrier", "BarrierIndex", "PairwiseDistance", "CircularObstacles", "ArenaWalls",
                          "BarrierOutput", "BarrierTerms", "BarrierRows", "shares", "barrier_terms", "barrier_rows"]),
+    ("netalt.health", ["RunHealth"]),
     ("netalt.diff", ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]),
     ("netalt.metrics", ["compute_metrics"]),
     ("netalt.threads", ["pick_threads", "use_threads", "available_cores", "idle_cores"]),
