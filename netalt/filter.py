@@ -184,13 +184,17 @@ class HamiltonFilter:
         if self.rule.team != "off":
             team = team_inputs(qrows, w, target, v, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)
             v = team.u
-        v = _shift(_shift(v, c, -1.0) * mask, c)
+        # Agents without an input keep u = 0, i.e. v = c; selecting instead of (v - c) * mask + c
+        # avoids the round-off of a large induced command (|c| ~ 1e12 moved v by 1e-5 out of U).
+        v = v * mask if c is None else torch.where(mask.bool(), v, c)
         v, bout = self._barriers(x, edges, terms, w, v, u_nom, target, (qrows.H, qrows.p, qrows.s), mask, c)
         if bout is not None and bout.qp is not None:
             res = _merge(res, bout.qp, bout.resolved.reshape(-1))
         u = _shift(v, c, -1.0)
         udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout, _shift(u, u_n))
+        # In command mode v is the command itself; u + u_N would add back the round-off of v - c.
+        command = _shift(u, u_n) if c is None else v
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout, command)
 
     def _barriers(self, x, edges, terms, w, v, u_nom, target, rule, mask, c):
         """The barrier rows at ``x`` applied to the inputs chosen without them; ``v``, ``target``

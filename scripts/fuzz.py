@@ -336,8 +336,8 @@ def check_traj(case, filt: RecordingFilter, traj, *, bounds_rtol: float = BOUNDS
                         f"solver={s['solver'][k, b, i]}, fallback={fb[k, b, i]}")
         if (s["solver"] < 0).any():
             errs.append("rule enabled but solver code -1 recorded")
-    # bounds
-    u = s["u"]
+    # bounds: on what the filter bounds, the total command u + u_N by default (bounds_on)
+    u = s["command"] if filt.bounds_on == "command" else s["u"]
     bd = case["bounds"]
     if bd["kind"] == "box":
         lo, hi = np.array(bd["lower"]), np.array(bd["upper"])

@@ -170,7 +170,8 @@ def test_qpth_fault_injection_in_simulation(monkeypatch, kind, team):
     assert not (fb == FALLBACK_NONE).any()
     assert (fb == expected).sum() > 0
     assert np.isin(fb, [1, expected]).all()
-    assert (np.linalg.norm(tr.steps["u"], axis=-1) <= 1.0 + 1e-6).all()
+    # the ball bounds what the robot receives (bounds_on="command", the default)
+    assert (np.linalg.norm(tr.steps["command"], axis=-1) <= 1.0 + 1e-6).all()
     m = compute_metrics(tr)
     name = "qpth_failed_exact"
     assert m["fallback"][name] == int((fb[:, 0] == expected).sum()) > 0

@@ -96,12 +96,14 @@ class Repulsion(Coupling):
     def _profile(self, r2: torch.Tensor, *, slope: bool):
         """``s(r2)`` with ``field = gamma s z``, and ``ds/dr2`` if ``slope`` (else None)."""
         denom = r2 + self.eps**2 if self.eps else r2
-        if denom.numel() and bool(denom.min() >= 1e-300):
+        # Below this the slope 1/denom^2 overflows float64 (and 0 * inf gives NaN in the terms).
+        tiny = 1e-150
+        if denom.numel() and bool(denom.min() >= tiny):
             inv = torch.reciprocal(denom)
         else:
-            # Coincident agents: the printed field is singular; the mask gives 0 there (instead
-            # of NaN) and the clamp keeps the division and its gradient finite.
-            inv = (denom > 0).to(r2.dtype) / denom.clamp(min=1e-300)
+            # Coincident agents (or closer than 1e-75): the printed field is singular; the mask
+            # gives 0 there (instead of NaN) and the clamp keeps the division and its gradient finite.
+            inv = (denom >= tiny).to(r2.dtype) / denom.clamp(min=tiny)
         if self.cutoff == "hard":
             return inv, (-inv * inv if slope else None)
         w = torch.clamp(1.0 - r2 / self.delta**2, min=0.0)
