@@ -33,8 +33,10 @@ class RunHealth(Recorder):
     - ``state_growth`` if ``max |x_new| > growth * (L_x + (L_x + L_u) tau (1 + tau))``
       (room for motion at any reasonable speed or acceleration, none for a blow-up);
     - ``input_growth`` if ``max |u| > growth * L_u``;
-    - ``jump`` if an agent moved further in one step than ``jump * L_x``, the extent of the
-      whole scenario.
+    - ``jump`` if an agent's output (:meth:`~netalt.agents.Agent.output`: its position or
+      look-ahead point) moved further in one step than ``jump * L_x``, the extent of the whole
+      scenario. Outputs, not states: a wrapped angle (a unicycle's heading going from pi to -pi)
+      is the same state, not a jump.
 
     A flagged scenario ends at that step (``Run.cut(reason, scenario=b)``: a single run is
     cut, ``netalt run`` exits 1; in a batch the others go on); the step that broke the check is
@@ -94,7 +96,8 @@ class RunHealth(Recorder):
         checks = (
             (1, x_new.abs().flatten(2).amax(-1), self.growth * (lx + (lx + lu) * tau * (1 + tau)), "|x|"),
             (2, u.abs().flatten(2).amax(-1), self.growth * lu, "|u|"),
-            (3, (x_new - s.x.detach()).abs().flatten(2).amax(-1), self.jump * lx, "one-step |dx|"),
+            (3, (self.run.net.output(x_new) - s.y.detach()).abs().flatten(2).amax(-1), self.jump * lx,
+             "one-step |dy|"),
         )
         for code, per_agent, limit, what in checks:
             worst, agent = per_agent.max(-1)
