@@ -135,25 +135,10 @@ def lie_terms(
         Lf2V = dot(dF_dxi, fb)
         LgLfV = vec_mat(dF_dxi, Gd, G0, eye=eye)
         cross_f, cross_g = _cross_terms(edges, live, grads[1:], src_states, fb, Gd, G0, eye)
-
-        # d(L_gk V)/dx for each input column k: a backward pass of L_g V with the k-th unit
-        # vector as its output gradient.  For a constant g, L_g V = gradV G0 and the same pass
-        # starts at gradV with the column G0[:, k] (the chain rule through the product).
-        m = G.shape[-1]
-        LfLgV, Lg2V_rows = [], []
-        for col in range(m):
-            if G0 is not None:
-                (dGk,) = _vjp(gradV, G0[:, col].to(X.dtype).expand(gradV.shape), [X], create_graph=create_graph)
-            else:
-                unit = torch.zeros(m, dtype=X.dtype, device=X.device)
-                unit[col] = 1.0
-                (dGk,) = _vjp(LgV, unit.expand(LgV.shape), [X], create_graph=create_graph)
-            dGk = _zero_if_none(dGk, X)
-            LfLgV.append(dot(dGk, fb))
-            Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye=eye))
+        LfLgV, Lg2V = _input_terms(gradV, LgV, X, fb, Gd, G0, eye, create_graph=create_graph)
 
     terms = dict(
-        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=torch.stack(LfLgV, -1), Lg2V=torch.stack(Lg2V_rows, -2),
+        V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV, Lg2V=Lg2V,
         cross_f=cross_f, cross_g=cross_g, fbar=fb, g=Gd,
     )
     if not create_graph:
@@ -167,6 +152,26 @@ def _vjp(output: torch.Tensor, grad_output: torch.Tensor, inputs: list, *, creat
     ``None`` for an input ``output`` does not depend on."""
     return torch.autograd.grad(output, inputs, grad_output, retain_graph=True, create_graph=create_graph,
                                allow_unused=True)
+
+
+def _input_terms(gradV, LgV, X, fb, Gd, G0, eye, *, create_graph: bool):
+    """``L_fi L_gi V_i: (B, n, m)`` and ``L_gi^2 V_i: (B, n, m, m)``, one backward pass per input column."""
+    # d(L_gk V)/dx for each input column k: a backward pass of L_g V with the k-th unit
+    # vector as its output gradient.  For a constant g, L_g V = gradV G0 and the same pass
+    # starts at gradV with the column G0[:, k] (the chain rule through the product).
+    m = Gd.shape[-1]
+    LfLgV, Lg2V_rows = [], []
+    for col in range(m):
+        if G0 is not None:
+            (dGk,) = _vjp(gradV, G0[:, col].to(X.dtype).expand(gradV.shape), [X], create_graph=create_graph)
+        else:
+            unit = torch.zeros(m, dtype=X.dtype, device=X.device)
+            unit[col] = 1.0
+            (dGk,) = _vjp(LgV, unit.expand(LgV.shape), [X], create_graph=create_graph)
+        dGk = _zero_if_none(dGk, X)
+        LfLgV.append(dot(dGk, fb))
+        Lg2V_rows.append(vec_mat(dGk, Gd, G0, eye=eye))
+    return torch.stack(LfLgV, -1), torch.stack(Lg2V_rows, -2)
 
 
 def _cross_terms(edges, live, grads, src_states, fb, Gd, G0, eye):
