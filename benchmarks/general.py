@@ -1,7 +1,7 @@
 """Any dynamics at the single integrators' speed? One step for four agent types at three team sizes.
 
 Run:  .venv/bin/python benchmarks/general.py [--sizes 8 512 4096] [--threads 1] [--steps 5]
-      [--readme]
+      [--readme] [--stages] [--reps 5]
 
 Teams of ``n`` agents spread uniformly at about three neighbours each (``Repulsion(0.1, 0.5)``),
 random goals, the paper's rule (default ``RuleOptions``), the default solver ``auto``, no
@@ -11,13 +11,24 @@ point), double integrators (``LookaheadGoal``) and the README's state-dependent 
 (median over ``--steps`` steps of one run, after one warm-up step; every recorder on), the solver that answered (agent-step
 counts), batched qpth calls and most interior-point iterations per step, and the ratio to the
 single-integrator step at the same ``n`` (all with ``--threads`` torch threads, in one process).
+The same median in process CPU time (``time.process_time``) and its ratio are printed beside
+the wall clock: on a machine shared with other jobs they are the steadier of the two.
 ``--readme`` also times the README's "Your own dynamics" block as written (default threads, a
-fresh interpreter).
+fresh interpreter). A run that the health monitor cut is marked "(run cut)" and its reason is
+printed under the table. The header names the commit and the 1-minute load average (printed
+again at the end).
+
+``--stages`` adds a second table: where one step's time goes, per stage, on the state after
+the first step (process CPU time, median of ``--reps`` calls of each stage on its own, the
+stage's inputs computed once beforehand): ``lie_terms``, the nominal controller, ``rule_rows``,
+``qp.solve`` on the step's rows, the induced command, one RK4 step (four drift evaluations, each
+with its own neighbour search) and the whole filter call (edges, terms, nominal, rows, QP).
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import statistics
 import subprocess
@@ -29,8 +40,13 @@ import torch
 
 from netalt import (Agent, DoubleIntegrator, HamiltonFilter, LookaheadGoal, Network, QuadraticGoal, Repulsion,
                     SingleIntegrator, Unicycle, simulate)
+from netalt.integrators import rk4
+from netalt.qp import solve
 from netalt.qp.types import SOLVER_NAMES
 from netalt.recorders import Recorder
+from netalt.rule import rule_rows
+from netalt.step import take_step
+from netalt.terms import lie_terms
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -71,13 +87,15 @@ class StepClock(Recorder):
     """Wall time of every step (between consecutive recorder calls) and the QP statistics."""
 
     def __init__(self):
-        self.t, self.calls, self.iters = [], [], []
+        self.t, self.cpu, self.calls, self.iters = [], [], [], []
 
     def start(self, run):
         self.t.append(time.perf_counter())
+        self.cpu.append(time.process_time())
 
     def step(self, k, s):
         self.t.append(time.perf_counter())
+        self.cpu.append(time.process_time())
         self.calls.append(s.out.qp.qpth_calls)
         self.iters.append(s.out.qp.iterations)
 
@@ -87,9 +105,69 @@ def measure(kind: str, n: int, steps: int) -> dict:
     clock = StepClock()
     traj = simulate(filt, x0, steps=steps + 1, record_edges=False, progress=False, recorders=[clock])
     dts = [b - a for a, b in zip(clock.t[:-1], clock.t[1:])][1:]  # the first step warms caches up
+    cpus = [b - a for a, b in zip(clock.cpu[:-1], clock.cpu[1:])][1:]
     solver = {name: int((traj.steps["solver"][1:] == code).sum()) for code, name in SOLVER_NAMES.items()}
-    return {"ms": 1e3 * statistics.median(dts), "solver": solver, "qpth_calls": max(clock.calls[1:]),
-            "iters": max(clock.iters[1:]), "cut": bool(traj.cut)}
+    return {"ms": 1e3 * statistics.median(dts), "cpu": 1e3 * statistics.median(cpus), "solver": solver, "qpth_calls": max(clock.calls[1:]),
+            "iters": max(clock.iters[1:]), "cut": bool(traj.cut), "reason": traj.cut_reason}
+
+
+STAGES = ("lie_terms", "nominal", "rule_rows", "qp.solve", "induced", "rk4", "filter")
+
+
+def _cpu_ms(fn, reps: int) -> float:
+    """Median process CPU time of ``reps`` calls of ``fn`` after one warm-up call, in ms."""
+    fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.process_time()
+        fn()
+        ts.append(time.process_time() - t0)
+    return 1e3 * statistics.median(ts)
+
+
+def stages(kind: str, n: int, reps: int) -> dict:
+    """CPU ms of each of :data:`STAGES` on the state after one step of the benchmark's team."""
+    filt, x0 = team(kind, n)
+    net, dt, m = filt.net, filt.dt, filt.net.m
+    x, u0 = x0.unsqueeze(0), torch.zeros(1, n, m, dtype=x0.dtype)
+    first = take_step(filt, x, u0, 0, 0.0, integrate=rk4)
+    x, up, t = first.x_new, first.out.u, dt
+    edges = net.edges(x)
+    terms = lie_terms(net, x, edges=edges)
+    u_nom = filt.nominal(net, x, terms, t)
+    w = filt.weights(t, 1, n, dtype=x.dtype, device=x.device)
+    s1, s2 = net.certificate.gains(1, n, dtype=x.dtype, device=x.device)
+    rows = rule_rows(terms, w, s1, s2, u_prev=up, u_nom=u_nom, dt=dt, options=filt.rule)
+    calls = {
+        "lie_terms": lambda: lie_terms(net, x, edges=edges),
+        "nominal": lambda: filt.nominal(net, x, terms, t),
+        "rule_rows": lambda: rule_rows(terms, w, s1, s2, u_prev=up, u_nom=u_nom, dt=dt, options=filt.rule),
+        "qp.solve": lambda: solve(rows.H.reshape(n, m, m), rows.p.reshape(n, m), rows.s.reshape(n),
+                                  u_nom.reshape(n, m), bounds=filt.bounds, solver=filt.solver),
+        "induced": lambda: net.induced_input(x, edges),
+        "rk4": lambda: rk4(net, x, up, dt),
+        "filter": lambda: filt(x, up, t),
+    }
+    return {name: _cpu_ms(calls[name], reps) for name in STAGES}
+
+
+def load_average() -> str:
+    try:
+        return "%.2f %.2f %.2f" % os.getloadavg()
+    except (AttributeError, OSError):
+        return "unknown"
+
+
+def commit() -> str:
+    """The checkout's short commit, with ``+changes`` when the tracked files differ from it."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=ROOT, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
 
 
 def readme_block_seconds() -> float:
@@ -105,29 +183,58 @@ def readme_block_seconds() -> float:
 KINDS = ("single_integrator", "unicycle", "double_integrator", "slow_in_the_mud")
 
 
+def step_table(sizes, steps: int) -> list[str]:
+    """Print the ms-per-step table; return the cut reasons of the runs that were cut."""
+    print("| agents | n | ms / step | CPU ms / step | solver (agent-steps) | qpth calls / step | IP iterations (max) "
+          "| ratio to single integrators (wall) | ratio (CPU) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    cuts = []
+    for n in sizes:
+        base = None
+        for kind in KINDS:
+            r = measure(kind, n, steps)
+            base = (r["ms"], r["cpu"]) if kind == "single_integrator" else base
+            used = ", ".join(f"{k} {v}" for k, v in r["solver"].items() if v)
+            print(f"| {kind} | {n} | {r['ms']:.1f} | {r['cpu']:.1f} | {used} | {r['qpth_calls']} | {r['iters']} "
+                  f"| {r['ms'] / base[0]:.2f} | {r['cpu'] / base[1]:.2f} |"
+                  + (" (run cut)" if r["cut"] else ""), flush=True)
+            if r["cut"]:
+                cuts.append(f"{kind} n={n}: {r['reason']}")
+    return cuts
+
+
+def stage_table(sizes, reps: int) -> None:
+    print(f"\nCPU ms per stage on the state after the first step (median of {reps} calls each):")
+    print("| agents | n | " + " | ".join(STAGES) + " |")
+    print("|---|---|" + "---|" * len(STAGES))
+    for n in sizes:
+        for kind in KINDS:
+            r = stages(kind, n, reps)
+            print(f"| {kind} | {n} | " + " | ".join(f"{r[k]:.2f}" for k in STAGES) + " |", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="*", default=[8, 512, 4096])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--readme", action="store_true", help="also time the README's custom-dynamics block")
+    ap.add_argument("--stages", action="store_true", help="also print the per-stage CPU time table")
+    ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages")
     a = ap.parse_args(argv)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
-    print(f"torch {torch.__version__}, {a.threads} thread(s); median ms per simulate step over {a.steps} steps (RK4, dt 0.01)")
-    print("| agents | n | ms / step | solver (agent-steps) | qpth calls / step | IP iterations (max) | ratio to single integrators |")
-    print("|---|---|---|---|---|---|---|")
-    for n in a.sizes:
-        base = None
-        for kind in KINDS:
-            r = measure(kind, n, a.steps)
-            base = r["ms"] if kind == "single_integrator" else base
-            used = ", ".join(f"{k} {v}" for k, v in r["solver"].items() if v)
-            print(f"| {kind} | {n} | {r['ms']:.1f} | {used} | {r['qpth_calls']} | {r['iters']} | {r['ms'] / base:.2f} |"
-                  + (" (run cut)" if r["cut"] else ""), flush=True)
+    print(f"netalt {commit()}, torch {torch.__version__}, {a.threads} thread(s), load average {load_average()}; "
+          f"median ms per simulate step over {a.steps} steps (RK4, dt 0.01)")
+    cuts = step_table(a.sizes, a.steps)
+    for c in cuts:
+        print(f"cut: {c}")
+    if a.stages:
+        stage_table(a.sizes, a.reps)
     torch.set_num_threads(default_threads)
     if a.readme:
         print(f"README custom block: {readme_block_seconds():.2f} s (fresh interpreter, torch's default threads)")
+    print(f"load average at the end: {load_average()}")
 
 
 if __name__ == "__main__":
