@@ -70,10 +70,24 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     a run that left its scales is not a success, whatever it reached before.
     """
     health = _health(traj, scenario)
-    if health["step"] is not None:  # metrics of the part before the run left its scales
+    flagged = health["step"] is not None
+    if flagged:  # metrics of the part before the run left its scales
         traj = _upto(traj, health["step"])
         outputs = None if outputs is None else outputs[: health["step"] + 1]
     v = as_view(traj, scenario=scenario, outputs=outputs, with_edges=False)
+    path, motion = _path_metrics(v, arrive_tol=arrive_tol)
+    out = {"steps": v.T, "duration": float(v.t[-1] - v.t[0]), "cut": bool(v.cut) or flagged,
+           "cut_reason": health["reason"] or v.cut_reason, "health": health, "arrive_tol": arrive_tol, **path}
+    out["all_arrived"] = out["all_arrived"] and not flagged
+    if v.T > 0:
+        out.update(_step_metrics(v.fields))
+        out["deadlocked"] = _deadlocked(v, *motion)
+    return out
+
+
+def _path_metrics(v, *, arrive_tol: float) -> tuple[dict, tuple]:
+    """Arrival, path length, detour and distances of one scenario's outputs ``y: (T+1, n, p)``;
+    also ``(arrival, seg)`` (per-agent arrival times, ``(T, n)`` segment lengths) for the deadlock test."""
     goals, y, t = v.goals, v.y, v.t
     dist = np.linalg.norm(y - goals[None], axis=-1)  # (T+1, n)
     arrived = dist <= arrive_tol
@@ -83,30 +97,31 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     path = seg.sum(0)
     # Detour: path length beyond the straight line from start to where the agent ended.
     straight = np.linalg.norm(y[0] - y[-1], axis=-1)
-    T = v.T
     out = {
-        "steps": T,
-        "duration": float(t[-1] - t[0]),
-        "cut": bool(v.cut) or health["step"] is not None,
-        "cut_reason": health["reason"] or v.cut_reason,
-        "health": health,
-        "arrive_tol": arrive_tol,
         "arrival_time": arrival,
-        "all_arrived": bool(all(a is not None for a in arrival)) and health["step"] is None,
+        "all_arrived": bool(all(a is not None for a in arrival)),
         "path_length": path.tolist(),
         "straight_distance": straight.tolist(),
         "goal_distance_start": np.linalg.norm(y[0] - goals, axis=-1).tolist(),
         "detour": (path - straight).tolist(),
         "final_distance": dist[-1].tolist(),
     }
-    if T == 0:
-        return out
-    s = v.fields
-    feas = s["feasible"].astype(bool)
-    # Deadlock: not arrived at the end and (nearly) still over the last 10% of the run.
+    return out, (arrival, seg)
+
+
+def _deadlocked(v, arrival: list, seg: np.ndarray) -> list:
+    """Per agent: not arrived at the end and (nearly) still over the last 10% of the run."""
+    T, t = v.T, v.t
     tail = max(1, T // 10)
-    speed_tail = seg[-tail:].mean(0) / (t[1] - t[0]) if T > 1 else np.zeros_like(path)
-    out.update({
+    speed_tail = seg[-tail:].mean(0) / (t[1] - t[0]) if T > 1 else np.zeros(seg.shape[1])
+    return [bool(a is None and sp < 1e-3) for a, sp in zip(arrival, speed_tail)]
+
+
+def _step_metrics(s: dict) -> dict:
+    """Totals of the per-step fields ``(T, n)`` / ``(T,)``: feasibility, solver and fallback
+    counts, Theorem 1 consistency, the monitor's counts and the event counts."""
+    feas = s["feasible"].astype(bool)
+    return {
         "min_separation": _nan_to_none(float(s["min_separation"].min())),
         "infeasible_agent_steps": int((~feas).sum()),
         "infeasible_steps": int((~feas).any(-1).sum()),
@@ -127,9 +142,7 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
             "at_goal_agent_steps": int(s["at_goal"].sum()) if "at_goal" in s else 0,
             "weight_ratio_max": float((s["weights"].max(-1) / s["weights"].min(-1)).max()),
         },
-        "deadlocked": [bool(a is None and sp < 1e-3) for a, sp in zip(arrival, speed_tail)],
-    })
-    return out
+    }
 
 
 def _monitor_metrics(s: dict) -> dict:
