@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["EdgeIndex", "scatter_nodes"]
+__all__ = ["EdgeIndex", "scatter_nodes", "fixed_edges_from_digraph"]
 
 
 @dataclass(frozen=True)
@@ -109,3 +109,55 @@ def scatter_nodes(values: torch.Tensor, index_flat: torch.Tensor, B: int, n: int
     """
     out = values.new_zeros((B * n, *values.shape[1:])).index_add_(0, index_flat, values)
     return out.reshape(B, n, *values.shape[1:])
+
+
+def fixed_edges_from_digraph(graph, nodelist: list, num_batch: int) -> EdgeIndex:
+    """Convert a networkx ``DiGraph`` into an :class:`EdgeIndex` replicated over a batch.
+
+    Parameters
+    ----------
+    graph : networkx.DiGraph
+        Edge ``(u, v)`` means ``u`` affects ``v``.  Parallel edges of a multigraph are merged.
+    nodelist : list
+        Agent order: node ``nodelist[k]`` is agent ``k`` (graph insertion order is ignored).
+        Nodes of ``nodelist`` absent from the graph are isolated agents.
+    num_batch : int
+        Number of scenarios ``B`` to replicate the edges over.
+
+    Returns
+    -------
+    EdgeIndex
+        ``B * E0`` edges over ``n = len(nodelist)`` agents, sorted by (batch, dst, src).
+
+    Raises
+    ------
+    TypeError
+        ``graph`` is undirected.
+    ValueError
+        Duplicated ``nodelist`` entries, graph nodes missing from ``nodelist``, self-loops,
+        or a negative ``num_batch``.
+    """
+    if not graph.is_directed():
+        raise TypeError("graph must be a networkx.DiGraph (use graph.to_directed() for both directions)")
+    if isinstance(num_batch, bool) or int(num_batch) != num_batch or num_batch < 0:
+        raise ValueError(f"num_batch must be a non-negative integer, got num_batch={num_batch!r}")
+    nodelist = list(nodelist)
+    index: dict = {}
+    dups = []
+    for k, node in enumerate(nodelist):
+        if node in index:
+            dups.append(node)
+        index.setdefault(node, k)
+    if dups:
+        raise ValueError(f"nodelist has duplicated entries: {dups!r}")
+    missing = [v for v in graph.nodes if v not in index]
+    if missing:
+        raise ValueError(f"graph nodes not in nodelist: {missing!r}")
+    loops = sorted({u for u, v in graph.edges() if u == v}, key=index.__getitem__)
+    if loops:
+        raise ValueError(f"graph has self-loops at nodes: {loops!r}")
+    n = len(nodelist)
+    pairs = sorted({(index[u], index[v]) for u, v in graph.edges()})
+    src = torch.tensor([s for s, _ in pairs], dtype=torch.int64)
+    dst = torch.tensor([d for _, d in pairs], dtype=torch.int64)
+    return EdgeIndex.from_pairs(src, dst, int(num_batch), n).sorted()

@@ -20,7 +20,7 @@ import torch
 from .edges import EdgeIndex
 from .suggest import suggest
 
-__all__ = ["radius_edges", "NeighborCache", "fixed_edges_from_digraph"]
+__all__ = ["radius_edges", "NeighborCache"]
 
 _METHODS = ("auto", "dense", "grid")
 _DENSE_MAX_N = 256  # "auto" uses dense up to this many agents per scenario
@@ -259,49 +259,57 @@ def _compress(c: torch.Tensor) -> torch.Tensor:
     return rank[inv]
 
 
+class _Cells:
+    """Agents sorted by grid cell (cell side ``>= radius / 2``), with a look-up of neighbour cells.
+
+    ``order: (N,)`` flat agent of each sorted position; ``key: (N,)`` cell id of each sorted
+    position; ``count, start: (K,)`` agents per occupied cell and the cell's first sorted
+    position; ``batch: (N,)`` scenario of each flat agent.
+    """
+
+    def __init__(self, y: torch.Tensor, r: float):
+        B, n, p = y.shape
+        N, dev = B * n, y.device
+        # Cell coordinates relative to the per-scenario minimum.  Halving first keeps every
+        # difference finite even for positions near +-1.8e308 (exact except for subnormals).
+        lo, hi = y.amin(dim=1, keepdim=True), y.amax(dim=1, keepdim=True)
+        t = y * 0.5 - lo * 0.5  # (B, n, p), >= 0
+        half_span = hi * 0.5 - lo * 0.5  # (B, 1, p)
+        h = 0.5 * r * (1.0 + 1e-9) + 16.0 * _EPS * half_span  # (B, 1, p); cells per dim <= 2**48
+        cells = torch.floor(t / h).to(torch.int64).reshape(N, p)
+        comp = torch.stack([_compress(cells[:, d]) for d in range(p)], dim=1) + 1 if p else cells
+        self.batch = torch.arange(B, device=dev).repeat_interleave(n)
+        # Level-by-level dense ids: key_d = id of (key_{d-1}, comp_d); key_0 = batch.
+        self.levels, key = [], self.batch
+        for d in range(p):
+            m = int(comp[:, d].max()) + 2
+            uniq, key = torch.unique(key * m + comp[:, d], sorted=True, return_inverse=True)
+            self.levels.append((m, uniq))
+        num_cells = int(key.max()) + 1
+        self.order = torch.argsort(key, stable=True)  # agents sorted by cell; work in sorted positions
+        self.key = key.index_select(0, self.order)
+        self.count = torch.bincount(key, minlength=num_cells)
+        self.start = self.count.cumsum(0) - self.count
+        rep = self.order.index_select(0, self.start)  # one agent per cell
+        self.comp = comp.index_select(0, rep)
+        self._found = {(): (self.batch.index_select(0, rep), torch.ones(num_cells, dtype=torch.bool, device=dev))}
+
+    def neighbour(self, offset: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(K,)`` id of cell ``c + offset`` for every occupied cell ``c``, and whether it exists."""
+        if offset not in self._found:
+            q, valid = self.neighbour(offset[:-1])
+            d = len(offset) - 1
+            m, uniq = self.levels[d]
+            code = q * m + (self.comp[:, d] + offset[d])
+            pos = torch.searchsorted(uniq, code).clamp_(max=uniq.numel() - 1)
+            self._found[offset] = (pos, valid & (uniq.index_select(0, pos) == code))
+        return self._found[offset]
+
+
 def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
     B, n, p = y.shape
-    N = B * n
-    dev = y.device
-    r = math.sqrt(r2)
-    # Cell coordinates relative to the per-scenario minimum.  Halving first keeps every
-    # difference finite even for positions near +-1.8e308 (exact except for subnormals).
-    lo, hi = y.amin(dim=1, keepdim=True), y.amax(dim=1, keepdim=True)
-    t = y * 0.5 - lo * 0.5  # (B, n, p), >= 0
-    half_span = hi * 0.5 - lo * 0.5  # (B, 1, p)
-    h = 0.5 * r * (1.0 + 1e-9) + 16.0 * _EPS * half_span  # (B, 1, p); cells per dim <= 2**48
-    cells = torch.floor(t / h).to(torch.int64).reshape(N, p)
-    comp = torch.stack([_compress(cells[:, d]) for d in range(p)], dim=1) + 1 if p else cells
-    batch = torch.arange(B, device=dev).repeat_interleave(n)
-    # Level-by-level dense ids: key_d = id of (key_{d-1}, comp_d); key_0 = batch.
-    levels, key = [], batch
-    for d in range(p):
-        m = int(comp[:, d].max()) + 2
-        uniq, key = torch.unique(key * m + comp[:, d], sorted=True, return_inverse=True)
-        levels.append((m, uniq))
-    num_cells = int(key.max()) + 1
-    order = torch.argsort(key, stable=True)  # agents sorted by cell; work in sorted positions
-    skey = key.index_select(0, order)
-    cell_count = torch.bincount(key, minlength=num_cells)
-    cell_start = cell_count.cumsum(0) - cell_count
-    rep = order.index_select(0, cell_start)  # one agent per cell
-    ccomp, cbatch = comp.index_select(0, rep), batch.index_select(0, rep)
-    ys = y.reshape(N, p).index_select(0, order)
-    positions = torch.arange(N, device=dev)
-
-    cache = {(): (cbatch, torch.ones(num_cells, dtype=torch.bool, device=dev))}
-
-    def neighbour_cell(offset):
-        """(K,) id of cell ``c + offset`` for every occupied cell ``c``, and whether it exists."""
-        if offset not in cache:
-            q, valid = neighbour_cell(offset[:-1])
-            d = len(offset) - 1
-            m, uniq = levels[d]
-            code = q * m + (ccomp[:, d] + offset[d])
-            pos = torch.searchsorted(uniq, code).clamp_(max=uniq.numel() - 1)
-            cache[offset] = (pos, valid & (uniq.index_select(0, pos) == code))
-        return cache[offset]
-
+    cells = _Cells(y, math.sqrt(r2))
+    ys = y.reshape(B * n, p).index_select(0, cells.order)
     out = []
     # Half of the offsets (zero, and those whose first non-zero entry is +1): the pairs
     # found through offset -o are the mirror images of those found through o.
@@ -309,88 +317,43 @@ def _grid(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
         if next((o for o in offset if o), 1) < 0:
             continue
         mirror = any(offset)
-        q, valid = neighbour_cell(offset)
-        cnt = torch.where(valid, cell_count.index_select(0, q), 0).index_select(0, skey)  # (N,) candidates per agent
-        start = cell_start.index_select(0, q).index_select(0, skey)
-        csum = cnt.cumsum(0)
-        total = int(csum[-1])
-        if total == 0:
-            continue
-        # Split the query agents into chunks of about _CHUNK candidate pairs.
-        cuts = torch.searchsorted(csum, torch.arange(1, -(-total // _CHUNK), device=dev) * _CHUNK)
-        bounds = [0, *sorted(set(int(c) + 1 for c in cuts)), N]
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            if a >= b:
-                continue
-            c = cnt[a:b]
-            dst = positions[a:b].repeat_interleave(c)
-            first = torch.cumsum(c, 0) - c
-            src = (start[a:b] - first).repeat_interleave(c) + torch.arange(dst.numel(), device=dev)
-            ok = _keep(_sq_dist(ys.index_select(0, dst), ys.index_select(0, src)), r2, strict)
-            if not (include_self or mirror):
-                ok &= src != dst
-            keep = ok.nonzero().squeeze(-1)
-            dst, src = order.index_select(0, dst.index_select(0, keep)), order.index_select(0, src.index_select(0, keep))
+        for dst, src in _offset_pairs(cells, offset, ys, r2, strict, self_pairs=include_self or mirror):
+            dst, src = cells.order.index_select(0, dst), cells.order.index_select(0, src)
             out.append((dst, src))
             if mirror:
                 out.append((src, dst))
     if not out:
-        z = torch.zeros(0, dtype=torch.int64, device=dev)
+        z = torch.zeros(0, dtype=torch.int64, device=y.device)
         return z, z.clone(), z.clone()
     dst, src = (torch.cat(t) for t in zip(*out))
     if B == 1:  # flat index == agent index (and int64 division is slow)
         return torch.zeros_like(dst), dst, src
-    agent = torch.arange(n, device=dev).repeat(B)  # flat -> (batch, agent) by table look-up
-    return batch.index_select(0, dst), agent.index_select(0, dst), agent.index_select(0, src)
+    agent = torch.arange(n, device=y.device).repeat(B)  # flat -> (batch, agent) by table look-up
+    return cells.batch.index_select(0, dst), agent.index_select(0, dst), agent.index_select(0, src)
 
 
-def fixed_edges_from_digraph(graph, nodelist: list, num_batch: int) -> EdgeIndex:
-    """Convert a networkx ``DiGraph`` into an :class:`EdgeIndex` replicated over a batch.
-
-    Parameters
-    ----------
-    graph : networkx.DiGraph
-        Edge ``(u, v)`` means ``u`` affects ``v``.  Parallel edges of a multigraph are merged.
-    nodelist : list
-        Agent order: node ``nodelist[k]`` is agent ``k`` (graph insertion order is ignored).
-        Nodes of ``nodelist`` absent from the graph are isolated agents.
-    num_batch : int
-        Number of scenarios ``B`` to replicate the edges over.
-
-    Returns
-    -------
-    EdgeIndex
-        ``B * E0`` edges over ``n = len(nodelist)`` agents, sorted by (batch, dst, src).
-
-    Raises
-    ------
-    TypeError
-        ``graph`` is undirected.
-    ValueError
-        Duplicated ``nodelist`` entries, graph nodes missing from ``nodelist``, self-loops,
-        or a negative ``num_batch``.
-    """
-    if not graph.is_directed():
-        raise TypeError("graph must be a networkx.DiGraph (use graph.to_directed() for both directions)")
-    if isinstance(num_batch, bool) or int(num_batch) != num_batch or num_batch < 0:
-        raise ValueError(f"num_batch must be a non-negative integer, got num_batch={num_batch!r}")
-    nodelist = list(nodelist)
-    index: dict = {}
-    dups = []
-    for k, node in enumerate(nodelist):
-        if node in index:
-            dups.append(node)
-        index.setdefault(node, k)
-    if dups:
-        raise ValueError(f"nodelist has duplicated entries: {dups!r}")
-    missing = [v for v in graph.nodes if v not in index]
-    if missing:
-        raise ValueError(f"graph nodes not in nodelist: {missing!r}")
-    loops = sorted({u for u, v in graph.edges() if u == v}, key=index.__getitem__)
-    if loops:
-        raise ValueError(f"graph has self-loops at nodes: {loops!r}")
-    n = len(nodelist)
-    pairs = sorted({(index[u], index[v]) for u, v in graph.edges()})
-    src = torch.tensor([s for s, _ in pairs], dtype=torch.int64)
-    dst = torch.tensor([d for _, d in pairs], dtype=torch.int64)
-    return EdgeIndex.from_pairs(src, dst, int(num_batch), n).sorted()
+def _offset_pairs(cells: _Cells, offset: tuple, ys: torch.Tensor, r2: float, strict: bool, *, self_pairs: bool):
+    """The pairs ``(dst, src)`` of sorted positions within the radius, ``src`` in the cell at
+    ``offset`` from ``dst``'s, in chunks of about ``_CHUNK`` candidate pairs."""
+    q, valid = cells.neighbour(offset)
+    cnt = torch.where(valid, cells.count.index_select(0, q), 0).index_select(0, cells.key)  # (N,) candidates per agent
+    start = cells.start.index_select(0, q).index_select(0, cells.key)
+    csum = cnt.cumsum(0)
+    total = int(csum[-1])
+    if total == 0:
+        return
+    N, dev = ys.shape[0], ys.device
+    cuts = torch.searchsorted(csum, torch.arange(1, -(-total // _CHUNK), device=dev) * _CHUNK)
+    bounds = [0, *sorted(set(int(c) + 1 for c in cuts)), N]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if a >= b:
+            continue
+        c = cnt[a:b]
+        dst = torch.arange(a, b, device=dev).repeat_interleave(c)
+        first = torch.cumsum(c, 0) - c
+        src = (start[a:b] - first).repeat_interleave(c) + torch.arange(dst.numel(), device=dev)
+        ok = _keep(_sq_dist(ys.index_select(0, dst), ys.index_select(0, src)), r2, strict)
+        if not self_pairs:
+            ok &= src != dst
+        keep = ok.nonzero().squeeze(-1)
+        yield dst.index_select(0, keep), src.index_select(0, keep)

@@ -7,7 +7,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from netalt.neighbors import fixed_edges_from_digraph, radius_edges
+from netalt.edges import fixed_edges_from_digraph
+from netalt.neighbors import radius_edges
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

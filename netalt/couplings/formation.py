@@ -49,7 +49,7 @@ class Formation(Coupling):
             raise ValueError(f"Formation: nodelist has {len(nodelist)} nodes but offsets has {n} rows")
         self.symmetric = not graph.is_directed()
         dg = graph.to_directed() if self.symmetric else graph
-        from ..neighbors import fixed_edges_from_digraph
+        from ..edges import fixed_edges_from_digraph
 
         one = fixed_edges_from_digraph(dg, nodelist, 1)
         self._src, self._dst = one.src, one.dst
