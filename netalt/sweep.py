@@ -220,28 +220,15 @@ def sweep(base: dict, grid: dict | None = None, *, seeds: Iterable[int] = (0,), 
 def load_sweep(path: str) -> dict:
     """Read a sweep TOML file: ``base`` (built-in name or scenario path) or an inline
     ``[scenario]`` table, optional ``[set]`` overrides, ``[grid]``, ``seeds``, ``chunk``."""
-    import tomllib
-
     from .scenarios import load_scenario
-    from .scenarios.errors import suggest as _suggest
+    from .scenarios.errors import suggest
+    from .scenarios.files import read_toml
 
-    try:
-        with open(path, "rb") as fh:
-            cfg = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ScenarioError(f"sweep file {path!r} does not exist") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"sweep file {path!r} is a folder, expected a .toml file") from None
-    except OSError as exc:
-        raise ScenarioError(f"sweep file {path!r} cannot be read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"sweep file {path!r} is not a text (UTF-8 TOML) file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"sweep file {path!r} is not valid TOML: {exc}") from None
+    cfg = read_toml(path, what="sweep file")
     allowed = {"base", "scenario", "set", "grid", "seeds", "chunk"}
     for k in cfg:
         if k not in allowed:
-            raise ScenarioError(f"unknown key {k!r} in sweep file{_suggest(k, allowed)} (allowed: {sorted(allowed)})")
+            raise ScenarioError(f"unknown key {k!r} in sweep file{suggest(k, allowed)} (allowed: {sorted(allowed)})")
     if ("base" in cfg) == ("scenario" in cfg):
         raise ScenarioError("a sweep file needs exactly one of base = NAME_OR_FILE or a [scenario] table")
     base = load_scenario(cfg["base"]) if "base" in cfg else cfg["scenario"]

@@ -6,12 +6,12 @@ user's class reachable from TOML.
 """
 from __future__ import annotations
 
-import os
-
 import importlib
+import os
 
 from .builtin import BUILTIN, get_builtin
 from .errors import ScenarioError
+from .files import read_toml
 
 # The rest needs torch: resolved on first use, so that `netalt list` starts fast.
 _WHERE = {"BATCHABLE": "builder", "Built": "builder", "build": "builder", "initial_states": "builder",
@@ -25,8 +25,6 @@ __all__ = ["BUILTIN", "get_builtin", "load_scenario", "build", "Built", "Scenari
 
 def load_scenario(name_or_file: str) -> dict:
     """A scenario spec by built-in name or from a TOML file path."""
-    import tomllib
-
     if not isinstance(name_or_file, str):
         raise ScenarioError(f"scenario must be a built-in name or a .toml path, got {name_or_file!r}")
     if not (os.path.exists(name_or_file) or name_or_file.endswith(".toml")):
@@ -34,19 +32,7 @@ def load_scenario(name_or_file: str) -> dict:
             return get_builtin(name_or_file)
         except KeyError as exc:
             raise ScenarioError(exc.args[0]) from None
-    if os.path.isdir(name_or_file):
-        raise ScenarioError(f"scenario {name_or_file!r} is a folder, expected a .toml file or a built-in name")
-    try:
-        with open(name_or_file, "rb") as fh:
-            spec = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file {name_or_file!r} does not exist") from None
-    except OSError as exc:
-        raise ScenarioError(f"scenario file {name_or_file!r} cannot be read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"scenario file {name_or_file!r} is not a text (UTF-8 TOML) file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario file {name_or_file!r} is not valid TOML: {exc}") from None
+    spec = read_toml(name_or_file, what="scenario file", expected="a .toml file or a built-in name")
     spec.setdefault("name", os.path.splitext(os.path.basename(name_or_file))[0])
     return spec
 

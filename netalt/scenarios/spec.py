@@ -106,18 +106,13 @@ def validate_spec(spec: dict) -> dict:
     _check_top(full)
     n = _check_agents(full["agents"])
     _check_typed(full["certificate"], "certificate", "certificate", n)
-    if not isinstance(full["couplings"], list):
-        raise ScenarioError(f"couplings must be a list of tables, got {full['couplings']!r}")
-    for i, c in enumerate(full["couplings"]):
-        if not isinstance(c, dict):
-            raise ScenarioError(f"couplings[{i}] must be a table, got {c!r}")
-        _check_typed(c, "coupling", f"couplings[{i}]", n)
-    if not isinstance(full["barriers"], list):
-        raise ScenarioError(f"barriers must be a list of tables, got {full['barriers']!r}")
-    for i, c in enumerate(full["barriers"]):
-        if not isinstance(c, dict):
-            raise ScenarioError(f"barriers[{i}] must be a table, got {c!r}")
-        _check_typed(c, "barrier", f"barriers[{i}]", n)
+    for key, kind in (("couplings", "coupling"), ("barriers", "barrier")):
+        if not isinstance(full[key], list):
+            raise ScenarioError(f"{key} must be a list of tables, got {full[key]!r}")
+        for i, c in enumerate(full[key]):
+            if not isinstance(c, dict):
+                raise ScenarioError(f"{key}[{i}] must be a table, got {c!r}")
+            _check_typed(c, kind, f"{key}[{i}]", n)
     _check_typed(full["nominal"], "nominal", "nominal", n)
     try:
         RuleOptions(**full["rule"])
