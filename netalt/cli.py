@@ -36,21 +36,13 @@ def _cmd_run(args) -> int:
         if args.out is None:
             raise ScenarioError("--out DIR is required (except with --check)")
         _threads(args, len(full["agents"]["initial"]))
-    except (ScenarioError, ValueError) as exc:
-        print(f"netalt: error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        return _failed(exc, out=args.out, what="the outputs")
     try:
         res = run_scenario(spec, args.out, baseline=args.baseline, figures=not args.no_figures,
                            progress=not args.quiet, resume=args.resume)
-    except ScenarioError as exc:
-        print(f"netalt: error: {exc}", file=sys.stderr)
-        return 2
-    except SimulationError as exc:
-        print(f"netalt: run failed, partial trajectory saved in {args.out}: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:  # the folder was checked; a disk that fills up mid-run ends here
-        print(f"netalt: error: cannot write the outputs in {args.out!r}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+    except (ScenarioError, SimulationError, OSError) as exc:
+        return _failed(exc, out=args.out, what="the outputs")
     traj = res["rule"]["trajectory"]
     if args.rerun or args.rerun_spawn or args.rerun_web:
         from .rerun_log import log_run
@@ -86,9 +78,8 @@ def _cmd_sweep(args) -> int:
         check_out_dir(args.out)
         _check_sweep_resume(args, cfg)
         done = read_done(table) if args.resume else set()
-    except (ScenarioError, ValueError) as exc:
-        print(f"netalt: error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        return _failed(exc, out=args.out, what="the results")
     try:
         if not args.resume and os.path.exists(table):
             os.remove(table)
@@ -96,14 +87,26 @@ def _cmd_sweep(args) -> int:
         rows = sweep(cfg["base"], cfg["grid"], seeds=cfg["seeds"], chunk=chunk,
                      scheduler=args.scheduler, traj_dir=os.path.join(args.out, "trajectories") if args.trajectories else None,
                      progress=not args.quiet, done=done, on_rows=lambda r: write_rows(r, table, append=True))
-    except ScenarioError as exc:
-        print(f"netalt: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"netalt: error: cannot write the results in {args.out!r}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+    except (ScenarioError, OSError) as exc:
+        return _failed(exc, out=args.out, what="the results")
     print(json.dumps({"scenarios_run": len(rows), "skipped": len(done), "table": table}))
     return 0
+
+
+def _failed(exc: Exception, *, out: str, what: str) -> int:
+    """Say why a command stopped; its exit code: 2 for bad input (a ValueError, e.g.
+    ScenarioError), 1 for a run that failed (SimulationError) or outputs that cannot be written."""
+    from .simulate import SimulationError
+
+    if isinstance(exc, ValueError):
+        print(f"netalt: error: {exc}", file=sys.stderr)
+        return 2
+    if isinstance(exc, SimulationError):
+        print(f"netalt: run failed, partial trajectory saved in {out}: {exc}", file=sys.stderr)
+        return 1
+    # OSError: the folder was checked before the run; a disk that fills up mid-run ends here.
+    print(f"netalt: error: cannot write {what} in {out!r}: {exc.strerror or exc}", file=sys.stderr)
+    return 1
 
 
 def _check_sweep_resume(args, cfg) -> None:
