@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .trajectory import RunRecord
+
 __all__ = ["RunView", "as_view", "agent_colors", "rgba8"]
 
 #: The default per-agent colours: matplotlib's tab10 cycle.
@@ -56,8 +58,8 @@ def rgba8(colors: np.ndarray) -> np.ndarray:
     return np.round(255 * np.clip(np.asarray(colors, dtype=np.float64), 0, 1)).astype(np.uint8)
 
 
-@dataclass
-class RunView:
+@dataclass(kw_only=True)
+class RunView(RunRecord):
     """One scenario of a run.
 
     Attributes
@@ -73,20 +75,11 @@ class RunView:
     cut : bool, the run stopped early; ``cut_reason`` says why.
     """
 
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    goals: np.ndarray | None
+    # Required here (field() without a default; the base class defaults them to None).
+    y: np.ndarray = field()
+    goals: np.ndarray | None = field()
     fields: dict = field(default_factory=dict)
-    edges: list = field(default_factory=list)
-    meta: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
-    cut: bool = False
-    cut_reason: str = ""
-
-    @property
-    def T(self) -> int:
-        return int(self.x.shape[0] - 1)
 
     @property
     def n(self) -> int:

@@ -7,29 +7,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Trajectory", "load_trajectory"]
+__all__ = ["Trajectory", "RunRecord", "load_trajectory"]
 
 #: Keys of ``trajectory.npz`` that are not per-step fields (those are whatever the run's
 #: recorders declared, see :mod:`netalt.recorders`).
 _FILE_KEYS = frozenset(("t", "x", "y", "goals", "edges_t", "edges_src", "edges_dst", "cut", "meta"))
 
 
-@dataclass
-class Trajectory:
-    """Everything recorded in a (batched) run.
-
-    Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, the agents'
-    outputs ``y (T+1, B, n, p)`` (``Agent.output``: what goals and metrics refer to), per-step
-    fields ``(T, B, n[, m])`` (the recorders' fields, see :mod:`netalt.recorders`), ``goals (B, n, p)``.  ``meta`` holds
-    every parameter needed to recompute ``phi2``.  ``cut`` is True when the run stopped early
-    (interrupt, error, or non-finite state) and ``cut_reason`` says why.
-    """
+@dataclass(kw_only=True)
+class RunRecord:
+    """What every record of a run holds: times ``t (T+1,)``, states ``x`` and outputs ``y`` (time
+    first), ``goals``, the interaction graph of each step ``edges``, ``meta``, and ``cut``
+    (the run stopped early) with ``cut_reason``. :class:`Trajectory` is a batch of scenarios,
+    :class:`netalt.runview.RunView` one of them; each gives the shapes."""
 
     t: np.ndarray
     x: np.ndarray
-    steps: dict = field(default_factory=dict)
-    goals: np.ndarray | None = None
     y: np.ndarray | None = None
+    goals: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     edges: list = field(default_factory=list)
     cut: bool = False
@@ -37,7 +32,23 @@ class Trajectory:
 
     @property
     def T(self) -> int:
+        """Number of recorded steps."""
         return int(self.x.shape[0] - 1)
+
+
+@dataclass(kw_only=True)
+class Trajectory(RunRecord):
+    """Everything recorded in a (batched) run.
+
+    Arrays are numpy, time first, then scenario: ``t (T+1,)``, ``x (T+1, B, n, d)``, the agents'
+    outputs ``y (T+1, B, n, p)`` (``Agent.output``: what goals and metrics refer to), per-step
+    fields ``steps`` ``(T, B, n[, m])`` (the recorders' fields, see :mod:`netalt.recorders`),
+    ``goals (B, n, p)``, ``edges`` (per step, ``(batch, src, dst)`` int arrays).  ``meta`` holds
+    every parameter needed to recompute ``phi2``.  ``cut`` is True when the run stopped early
+    (interrupt, error, or non-finite state) and ``cut_reason`` says why.
+    """
+
+    steps: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
         steps = self.__dict__.get("steps", {})
