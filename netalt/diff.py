@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 
 from .filter import HamiltonFilter
-from .step import Step, check_run, take_step
+from .step import Step, check_run, initial_input, take_step
 
 __all__ = ["rollout", "weighted_goal_cost", "weighted_arrival_cost", "soft_time_to_goal"]
 
@@ -62,12 +62,7 @@ def rollout(
     integrate = check_run(steps, integrator)
     net = filt.net
     x = net.check_state(x0, "x0")
-    B, n, _ = x.shape
-    m = net.m
-    if u_init is None:
-        u_prev = torch.zeros(B, n, m, dtype=x.dtype, device=x.device)
-    else:
-        u_prev = torch.as_tensor(u_init, dtype=x.dtype, device=x.device).expand(B, n, m)
+    u_prev = initial_input(net, x, u_init)
     dt = filt.dt
     rec: dict[str, list] = {k: [] for k in _FIELDS}
     xs = [x]

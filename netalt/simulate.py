@@ -13,7 +13,7 @@ import torch
 
 from .filter import HamiltonFilter
 from .recorders import Checkpoint, Progress, Run, default_recorders, theorem1_scale
-from .step import Step, check_run, take_step
+from .step import Step, check_run, initial_input, take_step
 from .trajectory import Trajectory
 
 __all__ = ["simulate", "SimulationError", "theorem1_scale"]
@@ -28,22 +28,10 @@ class SimulationError(RuntimeError):
 
 
 def simulate(
-    filt: HamiltonFilter,
-    x0,
-    *,
-    steps: int,
-    integrator: str = "rk4",
-    u_init=None,
-    t0: float = 0.0,
-    resume: Trajectory | None = None,
-    theorem_tol: float = 1e-9,
-    record_edges: bool = True,
-    progress: bool | None = None,
-    meta: dict | None = None,
-    checkpoint: Callable[[Trajectory], None] | None = None,
-    checkpoint_every: int = 0,
-    stop: Callable[[int, torch.Tensor], bool] | None = None,
-    recorders: Sequence = (),
+    filt: HamiltonFilter, x0, *, steps: int, integrator: str = "rk4", u_init=None, t0: float = 0.0,
+    resume: Trajectory | None = None, theorem_tol: float = 1e-9, record_edges: bool = True,
+    progress: bool | None = None, meta: dict | None = None, checkpoint: Callable[[Trajectory], None] | None = None,
+    checkpoint_every: int = 0, stop: Callable[[int, torch.Tensor], bool] | None = None, recorders: Sequence = (),
     health=True,
 ) -> Trajectory:
     """Run the filtered team for ``steps`` fixed steps of ``filt.dt``.
@@ -60,13 +48,12 @@ def simulate(
     t0 : float
         Time of the first step (for time-varying weights).
     resume : Trajectory, optional
-        A cut run of the same scenario (e.g. ``Trajectory.load(path)``): continue from its last
-        completed step up to ``steps`` in all; the result equals an uninterrupted run.
+        A cut run of the same scenario (e.g. ``Trajectory.load(path)``): continue it up to ``steps``
+        in all; the result equals an uninterrupted run.
     theorem_tol : float
         A Theorem 1 violation is ``sum_i w_i phi2_i > sum_i w_i max(lhs_i, 0) + theorem_tol * scale``
-        (``lhs_i`` the rule's left-hand side at the applied input, i.e. the solver's residual;
-        ``scale`` from :func:`theorem1_scale`), checked on steps where the graph is undirected
-        and every agent's rule was feasible and solved without fallback.
+        (``lhs_i`` the rule's residual at the applied input, ``scale`` from :func:`theorem1_scale`), checked
+        on steps where the graph is undirected and every rule was feasible and solved without fallback.
     record_edges : bool
         Keep every step's interaction graph (memory grows with the number of edges).
     progress : bool, optional
@@ -74,17 +61,15 @@ def simulate(
     meta : dict, optional
         Merged into the trajectory's ``meta``.
     checkpoint : callable, optional
-        Called with the partial trajectory every ``checkpoint_every`` steps and when the run
-        is cut, so that an interrupted run loses nothing.
+        Called with the partial trajectory every ``checkpoint_every`` steps and when the run is cut.
     stop : callable ``(step, x) -> bool``, optional
         End the run early (not a cut) when it returns True, e.g. once every agent arrived.
     recorders : sequence of recorders, optional
-        Your own recorders (see :mod:`netalt.recorders` and ``docs/recorders.md``), called after
-        the built-in ones with every step; the fields they declare are saved in the trajectory.
+        Your own (:mod:`netalt.recorders`, ``docs/recorders.md``), called after the built-in ones
+        with every step; the fields they declare are saved in the trajectory.
     health : bool or RunHealth
-        Run-health checks (:class:`netalt.health.RunHealth`, on by default): a scenario whose
-        states or inputs leave its own scales by a factor of 1e3, or that jumps further than its
-        extent in one step, is ended with a reason (a single run is cut).
+        Run-health checks (:class:`netalt.health.RunHealth`, on by default): a scenario that leaves
+        its own scales (states, inputs, one-step jumps) is ended with a reason.
 
     Returns
     -------
@@ -97,13 +82,11 @@ def simulate(
         return resume
     run = _new_run(filt, x0, steps=steps, integrator=integrator, u_init=u_init, t0=t0, resume=resume, meta=meta)
     run.start(default_recorders(theorem_tol=theorem_tol, record_edges=record_edges, health=health)
-              + _barrier_recorders(filt) + list(recorders)
-              + _service_recorders(steps, progress, checkpoint, checkpoint_every))
+              + _barrier_recorders(filt) + list(recorders) + _service_recorders(steps, progress, checkpoint, checkpoint_every))
     try:
         for k in range(run.first, steps):
             s = take_step(filt, run.x, run.u_prev, k, run.t0 + k * run.dt, integrate=integrate)
-            reason = _nonfinite(s)
-            if reason:  # the non-finite step is not recorded: every kept step is finite
+            if reason := _nonfinite(s):  # the non-finite step is not recorded: every kept step is finite
                 run.cut(reason)
                 break
             run.record(s)
@@ -146,11 +129,8 @@ def _new_run(filt, x0, *, steps, integrator, u_init, t0, resume, meta) -> Run:
         elif "u_init" in resume.meta:
             u_init = torch.as_tensor(resume.meta["u_init"])
     x = net.check_state(x0, "x0")
-    B, n, d = x.shape
-    m = net.m
-    u_prev = torch.zeros(B, n, m, dtype=x.dtype) if u_init is None else torch.as_tensor(u_init, dtype=x.dtype).expand(B, n, m).clone()
-    if not torch.isfinite(u_prev).all():
-        raise ValueError("u_init must be finite")
+    B, n, _ = x.shape
+    u_prev = initial_input(net, x, u_init)
     full_meta = _run_meta(filt, x, u_prev, steps=steps, integrator=integrator, t0=t0)
     full_meta.update(meta or {})
     if resume is not None:

@@ -14,7 +14,7 @@ from .cclf import Phi, phi as phi_fn
 from .filter import FilterOutput, HamiltonFilter
 from .integrators import INTEGRATORS
 
-__all__ = ["Step", "take_step", "check_run"]
+__all__ = ["Step", "take_step", "check_run", "initial_input"]
 
 
 @dataclass
@@ -105,3 +105,20 @@ def check_run(steps, integrator: str):
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
     return INTEGRATORS[integrator]
+
+
+def initial_input(net, x: torch.Tensor, u_init=None) -> torch.Tensor:
+    """The input "before the first step" ``(B, n, m)`` for states ``x: (B, n, d)`` (the backward
+    rate estimate's anchor): zeros, or ``u_init`` broadcast to ``(B, n, m)`` (a copy, on the graph
+    of ``u_init`` if it has one)."""
+    B, n, _ = x.shape
+    if u_init is None:
+        return x.new_zeros(B, n, net.m)
+    u = torch.as_tensor(u_init, dtype=x.dtype, device=x.device)
+    try:
+        u = u.expand(B, n, net.m).clone()
+    except RuntimeError:
+        raise ValueError(f"u_init must broadcast to (B, n, m) = {(B, n, net.m)}, got shape {tuple(u.shape)}") from None
+    if not bool(torch.isfinite(u).all()):
+        raise ValueError("u_init must be finite")
+    return u

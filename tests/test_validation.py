@@ -138,6 +138,16 @@ def test_nonfinite_u_init_rejected():
         simulate(_filt(), X0, steps=1, u_init=torch.full((2, 2), math.inf, dtype=DT))
 
 
+def test_u_init_checked_the_same_by_simulate_and_rollout():
+    from netalt.diff import rollout
+
+    for run in (simulate, rollout):
+        with pytest.raises(ValueError, match=r"u_init must broadcast to \(B, n, m\) = \(1, 2, 2\), got shape \(3,\)"):
+            run(_filt(), X0, steps=1, u_init=torch.zeros(3, dtype=DT))
+        with pytest.raises(ValueError, match="u_init must be finite"):
+            run(_filt(), X0, steps=1, u_init=torch.tensor([math.nan, 0.0], dtype=DT))
+
+
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_nonfinite_goals_rejected(bad):
     with pytest.raises(ValueError, match=rf"goals must be finite, got {bad} at index \[1, 0\]"):
