@@ -11,10 +11,17 @@ class BarrierFields(Recorder):
     ``barrier_violated (B, n)`` bool: re-solved with the rows, rule relaxed for the barrier, a row
     still failing at the applied input (see :class:`~netalt.barriers.BarrierOutput`).
 
-    :func:`netalt.simulate` adds it whenever the filter has barriers.
+    :func:`netalt.simulate` adds it whenever the filter has barriers; it also writes the barriers'
+    tables to ``meta["barriers"]`` (:func:`~netalt.barriers.shapes.describe_barriers`), from which
+    figures and Rerun draw obstacles, walls and distance circles.
     """
 
     fields = ("barrier_h_min", "barrier_resolved", "rule_relaxed", "barrier_violated")
+
+    def start(self, run):
+        from .shapes import describe_barriers
+
+        run.meta.setdefault("barriers", describe_barriers(run.filt.barriers))
 
     def step(self, k, s):
         b = s.out.barrier

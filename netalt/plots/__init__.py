@@ -15,13 +15,14 @@ import os
 from ..runview import agent_colors
 from ._base import _plt  # noqa: F401  (examples draw their own panels with it)
 from .animate import animate_run
+from .barriers import draw_barriers
 from .road import plot_road
 from .series import plot_phi2
 from .sweep import plot_sweep, read_results, sweep_parameters
 from .world import plot_comparison, plot_graph, plot_trajectories
 
 __all__ = ["agent_colors", "plot_trajectories", "plot_graph", "plot_phi2", "plot_road", "plot_comparison",
-           "write_figures", "animate_run", "plot_sweep", "read_results", "sweep_parameters"]
+           "write_figures", "animate_run", "plot_sweep", "read_results", "sweep_parameters", "draw_barriers"]
 
 
 def write_figures(run, out_dir: str, *, title: str = "") -> list[str]:

@@ -64,7 +64,7 @@ def _legend(ax, cols, labels, step, *, goals=True):
 
 def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None, path=None, labels=None,
                       style="-", t=None, weights=None, legend: bool | None = None, time_ticks: bool = True,
-                      arrows=(0.35, 0.7)):
+                      arrows=(0.35, 0.7), barriers: bool = True):
     """Paths in the plane: start (hollow circle, drawn over any goal), goal (star in the agent's
     colour), direction arrows, a dot every ``nice`` seconds, and a legend with each agent's
     weight (a colour bar of ``log10 w`` above :data:`~netalt.plots._base.LEGEND_MAX` agents).
@@ -79,6 +79,9 @@ def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None,
         Draw the legend (or colour bar) to the right of the axes; default only for a figure of
         its own (in a grid of panels it would cover the next one: pass ``legend=True`` for the
         rightmost).
+    barriers : bool
+        Draw the run's barriers (:func:`~netalt.plots.barriers.draw_barriers`: obstacles, walls,
+        and the barrier distance circles at the closest approach), if it has any.
 
     Returns
     -------
@@ -93,6 +96,10 @@ def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None,
         legend = own
     cols, labs, cbar = agent_style(v)
     step = _draw_paths(ax, v, cols, style=style, arrows=arrows, time_ticks=time_ticks)
+    if barriers:
+        from .barriers import closest_step, draw_barriers
+
+        draw_barriers(ax, v, positions=v.plane()[closest_step(v)], colors=cols)
     if legend and labs is not None:
         _legend(ax, cols, labs, step, goals=v.goals is not None)
     if legend and cbar is not None:

@@ -6,7 +6,7 @@ import numpy as np
 from ..runview import RunView
 
 __all__ = ["AGENT_METRICS", "TEAM_METRICS", "build_blueprint", "log_static", "agent_series", "arrow_geometry",
-           "radius_of", "star"]
+           "radius_of", "star", "log_barriers", "distance_circles"]
 
 #: Per-agent scalar series, ``name -> trajectory field`` (derived ones computed in :func:`agent_series`).
 AGENT_METRICS = ("V", "phi1", "phi2", "rule_lhs", "slack", "w", "active", "feasible", "solver", "fallback",
@@ -91,6 +91,7 @@ def log_static(rr, rec, view: RunView, colors: np.ndarray, radius: float) -> Non
     rec.log("world/graph/mutual", rr.LineStrips2D.from_fields(colors=[_MUTUAL_COLOR], radii=[0.12 * radius]),
             static=True)
     rec.log("world/graph", rr.Arrows2D.from_fields(radii=[0.1 * radius]), static=True)
+    log_barriers(rr, rec, view, colors, radius)
     for s in TEAM_METRICS:
         rec.log(f"metrics/team/{s}", rr.SeriesLines(names=[s]), static=True)
     desc = view.spec.get("description")
@@ -133,3 +134,32 @@ def r_max_of(w_k: np.ndarray, src: np.ndarray, dst: np.ndarray, n: int) -> np.nd
     if len(src):
         np.fmax.at(r, src, w_k[dst] / w_k[src])
     return r
+
+
+_BARRIER_COLOR = (90, 90, 90, 255)
+
+
+def log_barriers(rr, rec, view: RunView, colors: np.ndarray, radius: float) -> None:
+    """The static barrier shapes (:mod:`netalt.barriers.shapes`): ``world/barriers/obstacles``
+    (outlines at ``radius + margin``, where ``h = 0``), ``world/barriers/walls`` (the safe box
+    inside the margin), and the style of the per-step ``world/barriers/distance`` circles."""
+    from ..barriers.shapes import circle_outline, shapes_of
+
+    sh = shapes_of(view)
+    if sh.obstacles:
+        rec.log("world/barriers/obstacles", rr.LineStrips2D([circle_outline(c, r + m) for c, r, m in sh.obstacles],
+                                                            colors=[_BARRIER_COLOR], radii=[0.15 * radius]), static=True)
+    if sh.walls:
+        boxes = [np.array([[lo[0] + m, lo[1] + m], [hi[0] - m, lo[1] + m], [hi[0] - m, hi[1] - m],
+                           [lo[0] + m, hi[1] - m], [lo[0] + m, lo[1] + m]]) for lo, hi, m in sh.walls]
+        rec.log("world/barriers/walls", rr.LineStrips2D(boxes, colors=[_BARRIER_COLOR], radii=[0.2 * radius]), static=True)
+    if sh.distance:
+        rec.log("world/barriers/distance", rr.LineStrips2D.from_fields(colors=colors, radii=[0.08 * radius]), static=True)
+
+
+def distance_circles(pos_k: np.ndarray, distance: float, k: int = 32) -> list:
+    """One closed circle of radius ``distance / 2`` about each finite position of ``pos_k (n, 2)``:
+    two agents' circles overlap exactly when they are closer than the barrier distance."""
+    from ..barriers.shapes import circle_outline
+
+    return [circle_outline(p, distance / 2, k) for p in pos_k if np.isfinite(p).all()]

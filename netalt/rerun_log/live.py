@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..runview import RunView, agent_colors, as_view, rgba8
-from .layout import TEAM_METRICS, agent_series, arrow_geometry, build_blueprint, log_static, r_max_of, radius_of
+from .layout import (TEAM_METRICS, agent_series, arrow_geometry, build_blueprint, distance_circles, log_static, r_max_of,
+                     radius_of)
 from .sinks import block, open_stream, rerun_sdk
 
 __all__ = ["RerunLogger"]
@@ -46,6 +47,9 @@ class RerunLogger:
             rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=uri)
         self.radius = radius if radius is not None else radius_of(self._static)
         log_static(rr, self.rec, self._static, self.colors, self.radius)
+        from ..barriers.shapes import shapes_of
+
+        self._distance = shapes_of(self._static).distance  # the spec's pairwise barrier, drawn every step
         self._trail = [[] for _ in range(self.n)]
         self.steps_logged = 0
 
@@ -66,6 +70,8 @@ class RerunLogger:
             labels = [f"agent {i} (w={w[i]:.3g})" for i in range(self.n)]
         rec.log("world/agents", rr.Points2D(pos, labels=labels, colors=self.colors, radii=[self.radius]))
         self._log_trails(k, pos)
+        if self._distance:
+            rec.log("world/barriers/distance", rr.LineStrips2D(distance_circles(pos, self._distance)))
         if edges is not None:
             self._log_graph(pos, edges, w)
         one = {key: np.asarray(val, dtype=np.float64)[None] for key, val in fields.items()}

@@ -6,7 +6,8 @@ import math
 import numpy as np
 
 from ..runview import RunView, as_view, rgba8
-from .layout import TEAM_METRICS, agent_series, arrow_geometry, build_blueprint, log_static, r_max_of, radius_of
+from .layout import (TEAM_METRICS, agent_series, arrow_geometry, build_blueprint, distance_circles, log_static, r_max_of,
+                     radius_of)
 from .sinks import finish, open_stream, rerun_sdk
 
 __all__ = ["log_run"]
@@ -59,6 +60,7 @@ def log_run(traj, spec=None, *, path=None, spawn=False, web=False, recording_id=
         cols.agents()
         cols.trails(trail_every)
         cols.graph(colors, radius)
+        cols.distance()
         cols.scalars()
     finish(rr, rec, path=path, spawn=spawn, web=web, uri=uri, web_port=web_port, open_browser=open_browser,
            wait=wait, quiet=quiet)
@@ -133,6 +135,18 @@ class _Columns:
             colors=cat(acol, (0, 4), np.uint8)).partition(a_len))
         self.rec.send_columns("world/graph/mutual", indexes=self.idx(),
                               columns=rr.LineStrips2D.columns(strips=segs).partition(s_len))
+
+    def distance(self):
+        """The pairwise barrier's distance circles about every agent, every step (if it has one)."""
+        from ..barriers.shapes import shapes_of
+
+        D = shapes_of(self.v).distance
+        if not D:
+            return
+        strips = [distance_circles(self.pos[k], D) for k in range(self.T)]
+        flat = [c for s in strips for c in s]
+        self.rec.send_columns("world/barriers/distance", indexes=self.idx(),
+                              columns=self.rr.LineStrips2D.columns(strips=flat).partition([len(s) for s in strips]))
 
     def scalars(self):
         """Per-agent and team series."""
