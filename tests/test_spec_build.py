@@ -12,19 +12,21 @@ import torch
 
 from netalt.cli import main as cli_main
 from netalt.scenarios import BUILTIN, ScenarioError, build, get_builtin, register, validate_spec
-from netalt.scenarios.registry import REGISTRIES
+from netalt.scenarios.registry import REGISTRIES, resolve
 from netalt.simulate import simulate
 
 STEPS = 3
 
 
 def _variant(name: str) -> dict:
-    """A second scenario of the same structure: other weights, jittered starts."""
+    """A second scenario of the same structure: other weights, certificate gains, jittered starts."""
     spec = copy.deepcopy(BUILTIN[name])
     n = len(spec["agents"]["initial"])
     spec["agents"]["weights"] = [float(2 + k) for k in range(n)]
     spec["agents"]["jitter"] = 0.003
     spec["seed"] = 7
+    cert = spec.setdefault("certificate", {})
+    cert["sigma1"], cert["sigma2"] = 1.5 * cert.get("sigma1", 1.0), 0.8 * cert.get("sigma2", 1.0)
     return spec
 
 
@@ -33,29 +35,55 @@ def _params(obj) -> dict:
             if not k.startswith("_") and isinstance(v, (int, float, str, bool, torch.Tensor))}
 
 
+def _same_objects(one, batch):
+    """The same kinds of objects with the same parameters (per-scenario tensors excepted)."""
+    full = validate_spec(one.spec)
+    cert_cls = resolve("certificate", full["certificate"]["type"], "certificate.type")
+    # the class the spec names (the platoon's CruiseGoal), in both builds
+    assert type(one.net.certificate) is cert_cls and type(batch.net.certificate) is cert_cls
+    assert [type(c) for c in one.net.couplings] == [type(c) for c in batch.net.couplings]
+    for c1, cb in zip(one.net.couplings, batch.net.couplings):
+        assert _params(c1) == _params(cb)
+    assert [type(a) for a in one.net.agent_types] == [type(a) for a in batch.net.agent_types]
+    for a1, ab in zip(one.net.agent_types, batch.net.agent_types):
+        assert _params(a1) == _params(ab)
+    assert type(one.filter.nominal) is type(batch.filter.nominal)
+    assert _params(one.filter.nominal) == _params(batch.filter.nominal)
+    assert (one.integrator, one.steps, one.filter.dt) == (batch.integrator, batch.steps, batch.filter.dt)
+    assert one.filter.rule.to_dict() == batch.filter.rule.to_dict()
+    assert (one.filter.solver, one.filter.objective, one.filter.bounds_on) == \
+        (batch.filter.solver, batch.filter.objective, batch.filter.bounds_on)
+    assert one.filter.bounds.kind == batch.filter.bounds.kind
+    assert [type(c) for c in one.filter.barriers] == [type(c) for c in batch.filter.barriers]
+
+
 @pytest.mark.parametrize("name", sorted(BUILTIN))
 def test_batched_build_equals_single_build(name):
     specs = [get_builtin(name), _variant(name)]
     for s in specs:
         s["steps"] = STEPS
     batch = build(specs, batched=True)
-    tb = simulate(batch.filter, batch.x0, steps=STEPS, record_edges=False, progress=False)
+    tb = simulate(batch.filter, batch.x0, steps=STEPS, integrator=batch.integrator, record_edges=False, progress=False)
     assert batch.x0.shape[0] == 2
+    n = batch.net.n
+    gains_b = batch.net.certificate.gains(2, n, dtype=torch.float64)
     for b, spec in enumerate(specs):
         one = build(spec)
-        # the same kinds of objects with the same parameters ...
-        assert type(one.net.certificate) is type(batch.net.certificate)
-        assert [type(c) for c in one.net.couplings] == [type(c) for c in batch.net.couplings]
-        for c1, cb in zip(one.net.couplings, batch.net.couplings):
-            assert _params(c1) == _params(cb)
-        assert [type(a) for a in one.net.agent_types] == [type(a) for a in batch.net.agent_types]
-        assert type(one.filter.nominal) is type(batch.filter.nominal)
-        assert one.filter.bounds.kind == batch.filter.bounds.kind and one.filter.dt == batch.filter.dt
-        # ... and the same run, scenario by scenario
-        ts = simulate(one.filter, one.x0, steps=STEPS, record_edges=False, progress=False)
+        _same_objects(one, batch)
+        assert batch.specs[b] == one.spec
+        np.testing.assert_array_equal(batch.x0[b], one.x0[0])
+        for gb, g1 in zip(gains_b, one.net.certificate.gains(1, n, dtype=torch.float64)):
+            np.testing.assert_array_equal(gb[b], g1[0])
+        # ... and the same run, scenario by scenario: states, outputs and every recorded field
+        ts = simulate(one.filter, one.x0, steps=STEPS, integrator=one.integrator, record_edges=False, progress=False)
         np.testing.assert_allclose(tb.x[:, b], ts.x[:, 0], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(tb.steps["u"][:, b], ts.steps["u"][:, 0], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(tb.steps["phi2"][:, b], ts.steps["phi2"][:, 0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(tb.y[:, b], ts.y[:, 0], rtol=1e-12, atol=1e-12)
+        assert set(tb.steps) == set(ts.steps)
+        for key, v in ts.steps.items():
+            np.testing.assert_allclose(tb.steps[key][:, b], v[:, 0], rtol=1e-12, atol=1e-12, err_msg=key)
+    # the variant really differs (else the comparison above could not tell the scenarios apart)
+    assert not np.allclose(tb.steps["weights"][:, 0], tb.steps["weights"][:, 1])
+    assert not np.array_equal(gains_b[0][0], gains_b[0][1])
 
 
 def test_platoon_batch_keeps_the_cruise_certificate_and_per_agent_bounds():
@@ -181,6 +209,34 @@ def test_user_classes_get_the_same_validation(tmp_path, user_pkg, edit, match):
     spec = tomllib.loads(edit(_user_toml(user_pkg), user_pkg))
     with pytest.raises(ScenarioError, match=match):
         build(spec)
+    with pytest.raises(ScenarioError, match=match):  # the batched path checks the same
+        build([spec, copy.deepcopy(spec)], batched=True)
+
+
+def test_user_classes_batched_equal_single_and_sweep(user_pkg):
+    """A user's classes go through the one builder: a batch of them is the single builds."""
+    import tomllib
+
+    from netalt.sweep import sweep
+
+    specs = [tomllib.loads(_user_toml(user_pkg)) for _ in range(2)]
+    specs[1]["agents"]["weights"] = [1.0, 4.0]
+    specs[1]["certificate"]["sigma1"] = 0.7
+    batch = build(specs, batched=True)
+    tb = simulate(batch.filter, batch.x0, steps=STEPS, record_edges=False, progress=False)
+    for b, spec in enumerate(specs):
+        one = build(spec)
+        _same_objects(one, batch)
+        ts = simulate(one.filter, one.x0, steps=STEPS, record_edges=False, progress=False)
+        for key, v in ts.steps.items():
+            np.testing.assert_allclose(tb.steps[key][:, b], v[:, 0], rtol=1e-12, atol=1e-12, err_msg=key)
+        np.testing.assert_allclose(tb.x[:, b], ts.x[:, 0], rtol=1e-12, atol=1e-12)
+    assert type(batch.net.agent_types[0]).__name__ == "Skater" and batch.net.certificate.scale == 2.0
+    assert not np.allclose(tb.steps["u"][:, 0], tb.steps["u"][:, 1])  # the two scenarios differ
+    specs[0]["steps"] = 3
+    rows = sweep(specs[0], {"agents.params.drag": [0.0, 0.6]}, progress=False)
+    assert len(rows) == 2 and all(np.isfinite(r["detour_mean"]) for r in rows)
+    assert rows[0]["min_separation"] < rows[1]["min_separation"]  # drag slows the approach: it reached the dynamics
 
 
 def test_register_makes_a_class_reachable_by_name(user_pkg):
