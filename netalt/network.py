@@ -200,17 +200,18 @@ class Network:
         """The inputs that move the outputs with velocities ``v``. ``x: (B, n, d), v: (B, n, p) -> (B, n, m)``."""
         return self.nodes(AgentGroup.velocity_to_input, x, v)
 
-    def g_times(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)``."""
+    def g_times(self, x: torch.Tensor, u: torch.Tensor, *, g: torch.Tensor | None = None) -> torch.Tensor:
+        """``g(x) u``: ``(B, n, d), (B, n, m) -> (B, n, d)``; ``g: (B, n, d, m)`` is ``g(x)`` if
+        the caller has it."""
         if self._g_eye:
             return u
         if self._G0 is not None:
             return u @ self._G0.to(u.dtype).transpose(0, 1)
-        return (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
+        return ((self.g(x) if g is None else g) @ u.unsqueeze(-1)).squeeze(-1)
 
-    def V(self, x: torch.Tensor) -> torch.Tensor:
-        """Certificates. ``x: (B, n, d) -> (B, n)``."""
-        v = self.certificate.V(x, self.output(x))
+    def V(self, x: torch.Tensor, *, y: torch.Tensor | None = None) -> torch.Tensor:
+        """Certificates. ``x: (B, n, d) -> (B, n)``; ``y: (B, n, p)`` the outputs at ``x`` if the caller has them."""
+        v = self.certificate.V(x, self.output(x) if y is None else y)
         if not isinstance(v, torch.Tensor) or tuple(v.shape) != tuple(x.shape[:2]):
             got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
             raise ValueError(
@@ -234,6 +235,8 @@ class Network:
         edges: Sequence[EdgeIndex],
         *,
         src_states: Sequence[torch.Tensor] | None = None,
+        g: torch.Tensor | None = None,
+        y: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The coupled drift ``fbar(X)`` of ``eq:induced_coupled_dynamics``.
 
@@ -244,24 +247,36 @@ class Network:
         src_states : one (E_c, d) tensor per coupling, optional
             The source states of each edge. By default gathered from ``x``; the term
             computation passes separate leaves here to read off per-edge derivatives.
+        g : (B, n, d, m), optional
+            ``g(x)`` if the caller has it (not evaluated again for an induced coupling).
+        y : (B, n, p), optional
+            The outputs at ``x`` if the caller has them.
 
         Returns
         -------
         (B, n, d)
         """
+        fbar, induced = self._drift_parts(x, edges, src_states, y)
+        if induced is not None:
+            fbar = fbar + self.g_times(x, induced, g=g)
+        return fbar
+
+    def _drift_parts(self, x: torch.Tensor, edges: Sequence[EdgeIndex], src_states=None, y=None):
+        """``(f + natural couplings: (B, n, d), induced input command: (B, n, m) or None)``."""
         fbar = self.f(x)
         induced = None
+        yf = self._flat_outputs(x, edges, y)
         for k, (c, e) in enumerate(zip(self.couplings, edges)):
             if e.num_edges == 0:
                 continue
-            agg = self._coupling_sum(c, e, x, None if src_states is None else src_states[k])
+            agg = self._coupling_sum(c, e, x, None if src_states is None else src_states[k], yf)
             if c.kind == "induced":
                 induced = agg if induced is None else induced + agg
             else:
                 fbar = fbar + agg
         if induced is not None:
-            fbar = fbar + self.g_times(x, self.nodes(AgentGroup.coupling_input, x, induced))
-        return fbar
+            induced = self.nodes(AgentGroup.coupling_input, x, induced)
+        return fbar, induced
 
     def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
         """The input command ``u_N(x)`` the induced couplings add (``eq:induced_net_dyn``).
@@ -281,25 +296,41 @@ class Network:
         """
         B, n, _ = x.shape
         induced = None
+        yf = self._flat_outputs(x, [e for c, e in zip(self.couplings, edges) if c.kind == "induced"])
         for c, e in zip(self.couplings, edges):
             if c.kind != "induced":
                 continue
-            agg = x.new_zeros(B, n, self.p) if e.num_edges == 0 else self._coupling_sum(c, e, x, None)
+            agg = x.new_zeros(B, n, self.p) if e.num_edges == 0 else self._coupling_sum(c, e, x, None, yf)
             induced = agg if induced is None else induced + agg
         if induced is None:
             return None
         return self.nodes(AgentGroup.coupling_input, x, induced)
 
-    def _coupling_sum(self, c: Coupling, e: EdgeIndex, x: torch.Tensor, x_src: torch.Tensor | None) -> torch.Tensor:
-        """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``."""
+    def _flat_outputs(self, x: torch.Tensor, edges: Sequence[EdgeIndex], y: torch.Tensor | None = None):
+        """The outputs at ``x`` as ``(B n, p)`` rows, computed once for every edge list (None without edges)."""
+        if not any(e.num_edges for e in edges):
+            return None
+        y = self.output(x) if y is None else y
+        return y.reshape(-1, self.p)
+
+    def _coupling_sum(self, c: Coupling, e: EdgeIndex, x: torch.Tensor, x_src: torch.Tensor | None,
+                      yf: torch.Tensor) -> torch.Tensor:
+        """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``.
+
+        ``yf: (B n, p)``: the outputs at ``x``; an edge's outputs are gathered from them (the
+        same rows :meth:`output` would give), except a source whose state is its own leaf
+        ``x_src: (E, d)`` (the term computation's per-edge derivatives), whose output is
+        computed from that leaf."""
         B, n, d = x.shape
         # Gathers along one flattened axis: their backward is an index_add, much cheaper
         # than the accumulating index_put of two-tensor advanced indexing.
         xf = x.reshape(B * n, d)
         x_dst = gather_rows(xf, e.dst_flat)
-        x_src = gather_rows(xf, e.src_flat) if x_src is None else x_src
-        y_dst = self.rows(AgentGroup.output, x_dst, e.dst)
-        y_src = self.rows(AgentGroup.output, x_src, e.src)
+        y_dst = gather_rows(yf, e.dst_flat)
+        if x_src is None:
+            x_src, y_src = gather_rows(xf, e.src_flat), gather_rows(yf, e.src_flat)
+        else:
+            y_src = self.rows(AgentGroup.output, x_src, e.src)
         val = coupling_pair(c, x_dst, x_src, y_dst, y_src, e)
         width = self.p if c.kind == "induced" else d
         if tuple(val.shape) != (e.num_edges, width):
@@ -312,7 +343,9 @@ class Network:
     def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:
         """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``."""
         edges = self.edges(x) if edges is None else edges
-        return self.drift(x, edges) + self.g_times(x, u)
+        # One product with g(x) for the input and the induced command together.
+        fbar, induced = self._drift_parts(x, edges)
+        return fbar + self.g_times(x, u if induced is None else u + induced)
 
     def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
         """Validate a state tensor and return it as ``(B, n, d)`` in the network's dtype."""

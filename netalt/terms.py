@@ -114,7 +114,8 @@ def lie_terms(
         # (netalt.diff; without this, d/dx of the terms misses every neighbour's influence).
         keep = create_graph and x.requires_grad
         X = x.clone() if keep else x.detach().requires_grad_(True)
-        V = net.V(X)
+        Y = net.output(X)
+        V = net.V(X, y=Y)
         (gradV,) = _vjp(V, torch.ones_like(V), [X], create_graph=True)
         if gradV is None:
             raise RuntimeError(f"the certificate V of {type(net.certificate).__name__} does not depend on the state")
@@ -125,7 +126,7 @@ def lie_terms(
         for k in live:
             leaf = gather_rows(xf, edges[k].src_flat)
             src_states[k] = leaf if keep else leaf.requires_grad_(True)
-        fbar = net.drift(X, edges, src_states=src_states)
+        fbar = net.drift(X, edges, src_states=src_states, g=None if G0 is not None else G, y=Y)
         LfV = dot(gradV, fbar)
 
         grads = _vjp(LfV, torch.ones_like(LfV), [X] + [src_states[k] for k in live], create_graph=create_graph)

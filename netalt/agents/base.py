@@ -78,6 +78,19 @@ class Agent(ABC):
             )
         return v
 
+    def coupling_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The part of :meth:`velocity_to_input` linear in ``v``: ``k(x, v) - k(x, 0)``, the
+        input an induced coupling's velocity ``v`` adds. ``x: (N, d), v: (N, p) -> (N, m)``.
+
+        Optional override, for speed: the default evaluates :meth:`velocity_to_input` twice
+        (at ``v`` and at 0), every step and in every derivative netalt takes.  An agent whose
+        ``velocity_to_input`` is linear in ``v`` can return ``velocity_to_input(x, v)``
+        itself; :meth:`check` verifies an override against the default.
+        """
+        if type(self).velocity_to_input is Agent.velocity_to_input:
+            return self.velocity_to_input(x, v)
+        return self.velocity_to_input(x, v) - self.velocity_to_input(x, torch.zeros_like(v))
+
     def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
         """The state with periodic coordinates (angles) in their principal range.
 
@@ -123,6 +136,7 @@ class Agent(ABC):
                 )
             if out.dtype != dtype:
                 raise ValueError(f"Invalid dtype for {label} of {self.name}: got {out.dtype}, expected {dtype}")
+        self._check_coupling_input(x, v)
         G0 = self.constant_g()
         if G0 is not None:
             if not isinstance(G0, torch.Tensor) or tuple(G0.shape) != (d, m):
@@ -138,6 +152,25 @@ class Agent(ABC):
         check_graph(self.output, [x], f"output(x) of {self.name}")
         if m == p or type(self).velocity_to_input is not Agent.velocity_to_input:
             check_graph(self.velocity_to_input, [x, v], f"velocity_to_input(x, v) of {self.name}")
+
+    def _check_coupling_input(self, x: torch.Tensor, v: torch.Tensor) -> None:
+        """An overridden :meth:`coupling_input` must equal the default ``k(x, v) - k(x, 0)``."""
+        if type(self).coupling_input is Agent.coupling_input:
+            return
+        if self.input_dim != self.output_dim and type(self).velocity_to_input is Agent.velocity_to_input:
+            raise ValueError(f"{self.name} overrides coupling_input but not velocity_to_input (input_dim="
+                             f"{self.input_dim} differs from output_dim={self.output_dim}): override both")
+        got = self.coupling_input(x, v)
+        want = Agent.coupling_input(self, x, v)
+        if not isinstance(got, torch.Tensor) or got.shape != want.shape:
+            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise ValueError(f"Invalid shape for coupling_input(x, v) of {self.name}: got {shape}, "
+                             f"expected (N, m) = {tuple(want.shape)}")
+        if not torch.allclose(got, want, rtol=1e-12, atol=1e-12 * float(want.abs().max().clamp(min=1.0))):
+            raise ValueError(f"coupling_input(x, v) of {self.name} differs from velocity_to_input(x, v) - "
+                             f"velocity_to_input(x, 0) on random states (largest difference "
+                             f"{float((got - want).abs().max()):.3g})")
+        check_graph(self.coupling_input, [x, v], f"coupling_input(x, v) of {self.name}")
 
     def __repr__(self) -> str:
         return f"{self.name}(d={self.state_dim}, m={self.input_dim}, p={self.output_dim})"

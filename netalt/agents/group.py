@@ -53,13 +53,9 @@ class AgentGroup:
         return _pad_to(self.agent.velocity_to_input(self._own(x), v), (self.m,))
 
     def coupling_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """The part of :meth:`velocity_to_input` linear in ``v``, ``k(x, v) - k(x, 0)``: the
-        input an induced coupling's velocity ``v`` adds. ``x: (N, d), v: (N, p) -> (N, m)``."""
-        if type(self.agent).velocity_to_input is Agent.velocity_to_input:
-            return _pad_to(v, (self.m,))
-        xo = self._own(x)
-        k = self.agent.velocity_to_input
-        return _pad_to(k(xo, v) - k(xo, torch.zeros_like(v)), (self.m,))
+        """The agent's :meth:`~netalt.agents.Agent.coupling_input` (the part of
+        :meth:`velocity_to_input` linear in ``v``), padded. ``x: (N, d), v: (N, p) -> (N, m)``."""
+        return _pad_to(self.agent.coupling_input(self._own(x), v), (self.m,))
 
     def constant_g(self) -> torch.Tensor | None:
         """The type's :meth:`~netalt.agents.Agent.constant_g`, padded to ``(d, m)``, or ``None``."""

@@ -37,9 +37,11 @@ class Unicycle(Agent):
         return torch.zeros_like(x)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
-        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-        z, o = torch.zeros_like(c), torch.ones_like(c)
-        return torch.stack([torch.stack([c, z], -1), torch.stack([s, z], -1), torch.stack([z, o], -1)], -2)
+        th = x[:, 2]
+        z = torch.zeros_like(th)
+        # The rows (c, 0), (s, 0), (0, 1) as one stack: fewer autograd nodes to go through
+        # in each of the term computation's backward passes.
+        return torch.stack([torch.cos(th), z, torch.sin(th), z, z, torch.ones_like(th)], -1).view(-1, 3, 2)
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
         l = self.lookahead
@@ -55,5 +57,10 @@ class Unicycle(Agent):
         return torch.cat([x[:, :2], torch.where(out, th - 2 * math.pi * turns, th).unsqueeze(-1), x[:, 3:]], -1)
 
     def velocity_to_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``T(theta)^{-1} v = (c v_0 + s v_1, (c v_1 - s v_0) / l)``, linear in ``v``."""
         c, s, l = torch.cos(x[:, 2]), torch.sin(x[:, 2]), self.lookahead
-        return torch.stack([c * v[:, 0] + s * v[:, 1], (-s * v[:, 0] + c * v[:, 1]) / l], -1)
+        return torch.stack([c * v[:, 0] + s * v[:, 1], (c * v[:, 1] - s * v[:, 0]) / l], -1)
+
+    def coupling_input(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """:meth:`velocity_to_input` itself: it is linear in ``v`` (no evaluation at ``v = 0``)."""
+        return self.velocity_to_input(x, v)
