@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from netalt.plots import _plt
+from netalt.plots import pyplot
 from netalt.scenarios import apply_overrides, get_builtin
 from netalt.sweep import sweep, write_rows
 
@@ -57,7 +57,7 @@ def two_agent(out, quick, scheduler):
     took = time.perf_counter() - t
     write_rows(rows, os.path.join(out, "swap2_map.csv"))
     xk, yk = "agents.weights.1", "agents.initial.1.1,agents.goals.1.1"
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(19, 4))
     heat(axes[0], grid_mean(rows, xk, yk, ratios, offsets, "detour_0"), ratios, offsets, "blue's detour", "w_red / w_blue", "offset")
     heat(axes[1], grid_mean(rows, xk, yk, ratios, offsets, "detour_1"), ratios, offsets, "red's detour", "w_red / w_blue", "offset")
@@ -79,7 +79,7 @@ def eight_agent(out, quick, scheduler):
     rows = sweep(base, grid, seeds=[1], scheduler=scheduler, progress=False)
     took = time.perf_counter() - t
     write_rows(rows, os.path.join(out, "swap8_map.csv"))
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     heat(axes[0], grid_mean(rows, "agents.weights.0", "agents.weights.1", wb, wo, "detour_0"), wb, wo, "blue's detour", "w_blue", "w_orange", "{:.3f}")
     heat(axes[1], grid_mean(rows, "agents.weights.0", "agents.weights.1", wb, wo, "detour_1"), wb, wo, "orange's detour", "w_blue", "w_orange", "{:.3f}")

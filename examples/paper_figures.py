@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 
-from netalt.plots import _plt, plot_trajectories
+from netalt.plots import plot_trajectories, pyplot
 from netalt.runner import run_scenario
 from netalt.scenarios import apply_overrides, get_builtin
 
@@ -49,7 +49,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     sets = ["steps=400"] if args.quick else []
-    plt = _plt()
+    plt = pyplot()
     rows, res = [], {}
 
     def run(name, label, extra=(), baseline=False):

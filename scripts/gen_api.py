@@ -32,7 +32,7 @@ MODULES = [
     ("netalt.edges", ["fixed_edges_from_digraph"]),
     ("netalt.runview", ["as_view", "RunView", "agent_colors"]),
     ("netalt.plots", ["plot_trajectories", "plot_graph", "plot_phi2", "plot_road", "plot_comparison", "write_figures",
-                      "animate_run", "plot_sweep", "read_results", "sweep_parameters", "draw_barriers"]),
+                      "animate_run", "plot_sweep", "read_results", "sweep_parameters", "draw_barriers", "pyplot"]),
 ]
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 
 from ..runview import agent_colors
-from ._base import _plt  # noqa: F401  (examples draw their own panels with it)
+from ._base import pyplot
 from .animate import animate_run
 from .barriers import draw_barriers
 from .road import plot_road
@@ -22,7 +22,7 @@ from .sweep import plot_sweep, read_results, sweep_parameters
 from .world import plot_comparison, plot_graph, plot_trajectories
 
 __all__ = ["agent_colors", "plot_trajectories", "plot_graph", "plot_phi2", "plot_road", "plot_comparison",
-           "write_figures", "animate_run", "plot_sweep", "read_results", "sweep_parameters", "draw_barriers"]
+           "write_figures", "animate_run", "plot_sweep", "read_results", "sweep_parameters", "draw_barriers", "pyplot"]
 
 
 def write_figures(run, out_dir: str, *, title: str = "") -> list[str]:

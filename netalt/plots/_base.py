@@ -11,7 +11,9 @@ from ..runview import RunView, as_view
 LEGEND_MAX = 12
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot``, with the Agg backend selected unless a backend was chosen before
+    (for panels of your own beside netalt's figures)."""
     import matplotlib
 
     # Only when the caller has not chosen an interactive backend already (notebooks keep theirs).
@@ -26,7 +28,7 @@ def save(fig, path, *, dpi: int = 130) -> None:
     if path is None:
         return
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    _plt().close(fig)
+    pyplot().close(fig)
 
 
 def view_of(run, goals=None, *, t=None, colors=None, weights=None, labels=None) -> RunView:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..runview import RunView
-from ._base import _plt, agent_style, view_of
+from ._base import agent_style, pyplot, view_of
 from .world import draw_edges
 
 __all__ = ["animate_run", "frame_steps"]
@@ -53,7 +53,7 @@ def animate_run(run, path: str, *, fps: int = 15, max_frames: int = 120, dpi: in
     from matplotlib import animation
 
     v = view_of(run)
-    plt = _plt()
+    plt = pyplot()
     xy = v.plane()  # 1-D outputs: one lane per agent
     frames = frame_steps(v.T, max_frames)
     cols, labs, _ = agent_style(v)

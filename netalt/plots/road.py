@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..runview import RunView
-from ._base import _plt, agent_style, infeasible_label, save, shade_steps, view_of
+from ._base import agent_style, infeasible_label, pyplot, save, shade_steps, view_of
 
 __all__ = ["plot_road", "plot_positions", "gaps_ahead"]
 
@@ -82,7 +82,7 @@ def plot_road(run, *, path=None, title: str = ""):
     v = view_of(run)
     if v.p != 1:
         raise ValueError(f"plot_road draws 1-D outputs; this run's outputs have p = {v.p} (use plot_trajectories)")
-    plt = _plt()
+    plt = pyplot()
     rider = _is_rider(v)
     fig, axes = plt.subplots(4, 1, figsize=(8, 8.4), sharex=True)
     cols, _, _ = agent_style(v)

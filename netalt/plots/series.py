@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from ..runview import RunView
-from ._base import _plt, agent_style, infeasible_label, save, shade_steps, view_of
+from ._base import agent_style, infeasible_label, pyplot, save, shade_steps, view_of
 
 __all__ = ["plot_phi2", "signed_log_axis"]
 
@@ -78,7 +78,7 @@ def plot_phi2(run, phi2=None, sum_w_phi2=None, *, colors=None, path=None, title:
     The Figure.
     """
     v = _phi2_view(run, phi2, sum_w_phi2, colors=colors, feasible=feasible, team_bound=team_bound, weights=weights)
-    plt = _plt()
+    plt = pyplot()
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(7.6, 5.6), sharex=True)
     T = v.T
     t = v.t

@@ -9,7 +9,7 @@ import re
 
 import numpy as np
 
-from ._base import _plt, save
+from ._base import pyplot, save
 
 __all__ = ["read_results", "sweep_parameters", "sweep_table", "plot_sweep"]
 
@@ -145,7 +145,7 @@ def plot_sweep(source, *, x: str, metric: str, y: str | None = None, kind: str =
     if kind == "heatmap" and y is None:
         raise ValueError("a heat map needs two parameters: give y (or kind='lines')")
     xs, ys, mean, std, count = sweep_table(rows, x=x, y=y, metric=metric)
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
     if kind == "heatmap":
         im = ax.imshow(mean, origin="lower", aspect="auto", cmap="viridis")

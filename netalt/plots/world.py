@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..runview import RunView
-from ._base import _plt, agent_style, save, tick_indices, view_of
+from ._base import agent_style, pyplot, save, tick_indices, view_of
 
 __all__ = ["plot_trajectories", "plot_graph", "plot_comparison", "draw_edges", "graph_instants"]
 
@@ -88,7 +88,7 @@ def plot_trajectories(run, goals=None, *, colors=None, title: str = "", ax=None,
     The Axes.
     """
     v = view_of(run, goals, t=t, colors=colors, weights=weights, labels=labels)
-    plt = _plt()
+    plt = pyplot()
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(6.4, 5))
@@ -162,7 +162,7 @@ def plot_graph(run, *, instants=None, path=None, title: str = "", count: int = 4
     The Figure.
     """
     v = view_of(run)
-    plt = _plt()
+    plt = pyplot()
     ks = list(instants) if instants is not None else graph_instants(v, count)
     fig, axes = plt.subplots(1, len(ks), figsize=(3.6 * len(ks) + 1.6, 3.9), squeeze=False)
     cols, labs, _ = agent_style(v)
@@ -195,7 +195,7 @@ def plot_comparison(runs: dict, goals=None, *, colors=None, path=None):
     1-D outputs are drawn as output over time."""
     from .road import plot_positions
 
-    plt = _plt()
+    plt = pyplot()
     views = {lab: view_of(r, goals, colors=colors) for lab, r in runs.items()}
     fig, axes = plt.subplots(1, len(views), figsize=(4.8 * len(views) + 1.8, 4.6), squeeze=False)
     for j, (ax, (label, v)) in enumerate(zip(axes[0], views.items())):
