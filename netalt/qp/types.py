@@ -123,7 +123,8 @@ class QPResult:
     max_primal_residual : float
         ``primal_residual.max()`` (0 for ``N = 0``).
     cutting_plane_iterations : int
-        Number of batched qpth calls in the cutting-plane loop (0 if qpth was not used).
+        Most SQP iterations any agent of the qpth layer ran (0 if qpth was not used; the name is
+        kept from the former cutting-plane layer).
     qpth_calls : int
         Total number of batched qpth calls of this solve (one solve per filter step, so this
         is the qpth calls per step).
