@@ -45,6 +45,9 @@ from netalt import (Formation, GoToGoal, HamiltonFilter, InputBounds, MinNormCLF
                     Repulsion, RuleOptions, SingleIntegrator, Unicycle, simulate)
 from netalt.scenarios import ScenarioError, build as build_spec
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import fuzz_invariants  # noqa: E402  (the second campaign's invariants, scripts/fuzz_invariants.py)
+
 DT = torch.float64
 #: relative tolerance of the rule at the applied input (solver tol is 1e-9 absolute)
 RULE_RTOL = 1e-9
@@ -286,12 +289,20 @@ class RecordingFilter(HamiltonFilter):
     def __init__(self, inner: HamiltonFilter):
         self.__dict__.update(inner.__dict__)
         self.scales = []
+        self.last = None
 
     def __call__(self, x, u_prev, t=0.0, *, create_graph=False):
         out = super().__call__(x, u_prev, t, create_graph=create_graph)
         r, u = out.rows, out.u
         quad = torch.einsum("bnk,bnkl,bnl->bn", u, r.H, u).abs()
         self.scales.append((1.0 + quad + (r.p * u).sum(-1).abs() + r.s.abs()).detach().numpy().copy())
+        if out.qp is not None:  # the last call's QP, for the cross-check against Clarabel
+            B, n, m = u.shape
+            target = out.u_nom if self.objective == "track" else torch.zeros_like(out.u_nom)
+            self.last = {k: v.detach().reshape(B * n, *v.shape[2:]).numpy().copy() for k, v in dict(
+                H=r.H, p=r.p, s=r.s, target=target, u=u).items()}
+            self.last.update(feasible=out.qp.feasible.reshape(-1).numpy().copy(),
+                             fallback=out.qp.fallback.reshape(-1).numpy().copy())
         return out
 
 
@@ -370,8 +381,14 @@ def run_case(case, *, determinism: bool = False, bounds_rtol: float = BOUNDS_RTO
     except Exception as exc:  # noqa: BLE001 - anything here is a finding
         return dict(status="fail", errors=[f"simulate raised {type(exc).__name__}: {exc}"],
                     traceback=traceback.format_exc())
-    errs = check_traj(case, filt, traj, bounds_rtol=bounds_rtol)
-    info = dict(seconds=time.perf_counter() - t0, cut=bool(traj.cut), cut_reason=traj.cut_reason,
+    errs = check_traj(case, filt, traj, bounds_rtol=bounds_rtol) + fuzz_invariants.check_divergence(case, traj)
+    qp_checked = 0
+    if filt.last is not None and traj.T == case["steps"] and not traj.cut:
+        qp_errs, qp_checked = fuzz_invariants.check_qp(case, filt.last, seed=case.get("seed", 0))
+        errs += qp_errs
+    for extra in fuzz_invariants.EXTRA_CHECKS:
+        errs += extra(case, filt, traj)
+    info = dict(seconds=time.perf_counter() - t0, cut=bool(traj.cut), cut_reason=traj.cut_reason, qp_checked=qp_checked,
                 fallback={int(k): int(v) for k, v in zip(*np.unique(traj.steps["fallback"], return_counts=True))}
                 if traj.T else {},
                 consistency_checked=int(traj.steps["consistency_checked"].sum()) if traj.T else 0,
@@ -458,7 +475,7 @@ def main(argv=None) -> int:
 
     counts = {"pass": 0, "fail": 0, "rejected": 0}
     failures, rejected = [], []
-    stats = dict(cut=0, fallback={}, consistency_checked=0, events={}, seconds=0.0, teams={}, solvers={})
+    stats = dict(cut=0, qp_checked=0, fallback={}, consistency_checked=0, events={}, seconds=0.0, teams={}, solvers={})
     t_start = time.time()
     if args.workers > 1:
         import multiprocessing as mp
@@ -484,6 +501,7 @@ def main(argv=None) -> int:
                 stats["cut"] += res["cut"]
                 stats["seconds"] += res["seconds"]
                 stats["consistency_checked"] += res["consistency_checked"]
+                stats["qp_checked"] += res.get("qp_checked", 0)
                 for k, v in res["fallback"].items():
                     stats["fallback"][k] = stats["fallback"].get(k, 0) + v
                 for k, v in res["events"].items():
@@ -504,6 +522,7 @@ def main(argv=None) -> int:
     print(f"  teams {stats['teams']}, solvers {stats['solvers']}")
     print(f"  cut runs {stats['cut']}, fallback agent-steps {dict(sorted(stats['fallback'].items()))}, "
           f"Theorem-1-checked steps {stats['consistency_checked']}, events {stats['events']}")
+    print(f"  QP answers checked against Clarabel: {stats['qp_checked']} agents")
     by_msg: dict = {}
     for f in failures:  # every violated invariant of every failing case, by kind
         for key in sorted({_kind(e) for e in f["errors"]}):

@@ -295,3 +295,45 @@ def test_non_finite_rule_rows_raise_simulation_error():
     net = Network(Huge(), n=2, couplings=[], certificate=QuadraticGoal(torch.zeros(2, 2, dtype=DT)))
     with pytest.raises(netalt_SimulationError(), match=r"error at step 0: ValueError: Invalid value for s: non-finite"):
         simulate(HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01), x0, steps=3)
+
+
+# ----------------------------------------------------------------------------- second campaign (issue 12)
+def _invariants():
+    import fuzz_invariants
+
+    return fuzz_invariants
+
+
+def test_divergence_invariant_can_fail_and_passes_with_the_monitor():
+    """The campaign's 'no finite divergence reported as success' flags an unmonitored blow-up
+    and accepts the same run with the run-health monitor on (which cuts it)."""
+    from test_health import UNSTABLE, _run
+
+    inv = _invariants()
+    assert any("finite divergence" in e for e in inv.check_divergence({}, _run({**UNSTABLE, "steps": 100}, health=False)))
+    assert inv.check_divergence({}, _run({**UNSTABLE, "steps": 100})) == []
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_qp_answers_agree_with_clarabel(seed):
+    """The last step's QP of a few campaign seeds, against cvxpy + Clarabel (sampled agents)."""
+    case = fuzz.draw_case(fuzz.RngPick(seed), max_steps=3)
+    inner, x0 = fuzz.build_case(case)
+    filt = fuzz.RecordingFilter(inner)
+    traj = simulate(filt, x0, steps=case["steps"], integrator=case["integrator"], progress=False)
+    if filt.last is None:
+        pytest.skip("rule disabled in this case")
+    errs, checked = _invariants().check_qp(case, filt.last, samples=6, seed=seed)
+    assert checked > 0 and errs == [], errs
+
+
+@pytest.mark.xfail(strict=True, reason="finding of the second campaign (seed 0): the qpth path's safe "
+                   "fallback (code 3) reports feasible=False for a rule that u = 0 meets (s = 0) and "
+                   "Clarabel solves with margin 3e-5; owner: qp")
+def test_fuzz_finding_seed0_feasible_rule_reported_infeasible():
+    case = fuzz.draw_case(fuzz.RngPick(0), max_steps=6)
+    inner, x0 = fuzz.build_case(case)
+    filt = fuzz.RecordingFilter(inner)
+    simulate(filt, x0, steps=case["steps"], integrator=case["integrator"], progress=False)
+    errs, _ = _invariants().check_qp(case, filt.last, seed=0)
+    assert errs == [], errs

@@ -1,0 +1,89 @@
+"""Integrators: the guarded rk4 near a singular field (issue 12: two agents 1e-9 apart jumped to
++-1.7e5 in one step of the 1/r repelling field) against the exact solution; dopri5 against it."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, simulate
+from netalt import integrators
+from netalt.integrators import dopri5, euler, rk4
+from netalt.scenarios import apply_overrides, build, get_builtin
+
+f64 = torch.float64
+GAMMA = 0.1
+
+
+def _pair(r0):
+    """Two single integrators ``r0`` apart along a diagonal, the repelling field only (u = 0).
+    Exact: ``r(t)^2 = r0^2 + 4 gamma t`` (each moves at ``gamma / r`` away from the other) while
+    ``r < Delta``, with the midpoint and the direction fixed."""
+    net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.zeros(2, 2, dtype=f64)))
+    e = torch.tensor([0.6, 0.8], dtype=f64)
+    c = torch.tensor([0.3, -0.2], dtype=f64)
+    x = torch.stack([c + 0.5 * r0 * e, c - 0.5 * r0 * e])[None]
+    return net, x, torch.zeros(1, 2, 2, dtype=f64), e, c
+
+
+@pytest.mark.parametrize("r0", [1e-9, 1e-6, 1e-3, 0.05])
+@pytest.mark.parametrize("step", [rk4, dopri5], ids=["rk4", "dopri5"])
+def test_separation_matches_the_exact_solution(step, r0):
+    dt = 0.01
+    net, x, u, e, c = _pair(r0)
+    xn = step(net, x, u, dt)[0]
+    r = math.sqrt(r0 ** 2 + 4 * GAMMA * dt)
+    # Far from the singularity rk4 is the classical step, with its truncation error (~1e-4 at
+    # r0 = 0.05, where dt gamma / r0^2 = 0.4); near it, the error-controlled substeps.
+    rtol = 1e-3 if (step is rk4 and r0 >= 0.05) else 1e-7
+    np.testing.assert_allclose(xn[0] - xn[1], r * e, rtol=rtol, atol=1e-12)
+    np.testing.assert_allclose(0.5 * (xn[0] + xn[1]), c, rtol=0, atol=1e-12)
+
+
+def test_plain_rk4_jumps_over_the_singularity():
+    """What the guard is for: the unguarded classical step lands orders of magnitude too far."""
+    net, x, u, e, c = _pair(1e-9)
+    dt = 0.01
+    k1 = net.xdot(x, u)
+    k2 = net.xdot(x + 0.5 * dt * k1, u)
+    k3 = net.xdot(x + 0.5 * dt * k2, u)
+    k4 = net.xdot(x + dt * k3, u)
+    plain = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert float((plain[0, 0] - plain[0, 1]).norm()) > 1e3
+
+
+def test_guard_is_silent_on_smooth_runs(monkeypatch):
+    """swap8-weighted (repulsion, 8 agents crossing): rk4 never hands a step to dopri5, so runs
+    are the classical rk4 bit for bit."""
+    calls = []
+    real = integrators.dopri5
+    monkeypatch.setattr(integrators, "dopri5", lambda *a, **k: calls.append(1) or real(*a, **k))
+    b = build(apply_overrides(get_builtin("swap8-weighted"), ["steps=300"]))
+    traj = simulate(b.filter, b.x0, steps=300, progress=False)
+    assert not traj.cut and calls == []
+
+
+def test_near_coincident_agents_in_a_run_stay_sane():
+    """Issue 12: two agents 1e-9 apart, |u| <= 1. One step now separates them by the exact
+    field's amount (plus at most 2 |u| dt), instead of +-1.7e5."""
+    x0 = torch.tensor([[0.0, 0.0], [1e-9, 0.0]], dtype=f64)
+    net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)))
+    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0))
+    traj = simulate(filt, x0, steps=20, progress=False)
+    assert not traj.cut and not traj.health.any()
+    r1 = float(np.linalg.norm(traj.x[1, 0, 0] - traj.x[1, 0, 1]))
+    assert abs(r1 - math.sqrt(4 * GAMMA * 0.01)) <= 2 * 0.01 + 1e-9
+    assert np.abs(traj.x).max() < 2
+
+
+def test_dopri5_gives_up_loudly():
+    net, x, u, e, c = _pair(1e-9)
+    with pytest.raises(RuntimeError, match="substeps"):
+        dopri5(net, x, u, 0.01, max_substeps=3)
+
+
+def test_euler_is_unchanged():
+    net, x, u, e, c = _pair(0.1)
+    np.testing.assert_array_equal(euler(net, x, u, 0.01), x + 0.01 * net.xdot(x, u))
