@@ -299,8 +299,11 @@ class RecordingFilter(HamiltonFilter):
         if out.qp is not None:  # the last call's QP, for the cross-check against Clarabel
             B, n, m = u.shape
             target = out.u_nom if self.objective == "track" else torch.zeros_like(out.u_nom)
+            # In command mode the QP's variable is the command v = u + c and U bounds v (c = u_N).
+            c = self.net.induced_input(x, out.edges) if self.bounds_on == "command" else None
+            c = torch.zeros_like(u) if c is None else c * self.net.input_mask().to(u.dtype)
             self.last = {k: v.detach().reshape(B * n, *v.shape[2:]).numpy().copy() for k, v in dict(
-                H=r.H, p=r.p, s=r.s, target=target, u=u).items()}
+                H=r.H, p=r.p, s=r.s, target=target, u=u, c=c).items()}
             self.last.update(feasible=out.qp.feasible.reshape(-1).numpy().copy(),
                              fallback=out.qp.fallback.reshape(-1).numpy().copy())
         return out

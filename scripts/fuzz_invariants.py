@@ -40,11 +40,15 @@ def check_qp(case, last, *, samples: int = 4, seed: int = 0) -> tuple[list[str],
     """Cross-check up to ``samples`` agents of one filter call against cvxpy + Clarabel.
 
     ``last``: dict with ``H (N, m, m)``, ``p (N, m)``, ``s (N,)``, ``target (N, m)``,
-    ``u (N, m)``, ``feasible (N,)``, ``fallback (N,)`` as numpy arrays. Returns the errors and
+    ``u (N, m)``, ``feasible (N,)``, ``fallback (N,)``, optionally ``c (N, m)`` (the induced
+    command where ``U`` bounds ``u + c``) as numpy arrays. Returns the errors and
     the number of agents checked.
-    """
-    import cvxpy as cp
 
+    Clarabel's point is not trusted as it comes (it may sit ``1e-8`` outside the constraints
+    and so beat a correct answer): it is projected onto ``U`` exactly and, where it still
+    breaks the rule, pulled back towards netalt's answer until it meets it. A mismatch is
+    reported only with such a certified feasible point.
+    """
     rng = np.random.default_rng(seed)
     N, m = last["p"].shape
     errs, checked = [], 0
@@ -52,37 +56,95 @@ def check_qp(case, last, *, samples: int = 4, seed: int = 0) -> tuple[list[str],
         H = 0.5 * (last["H"][j] + last["H"][j].T)
         if np.linalg.eigvalsh(H).min() < -1e-12 * (1 + np.abs(H).max()):
             continue  # non-convex: netalt convexifies it (a different, documented problem)
-        c = max(1.0, np.abs(H).max(), np.abs(last["p"][j]).max(), abs(last["s"][j]))
-        Hn, pn, sn = H / c, last["p"][j] / c, last["s"][j] / c
-        v = cp.Variable(m)
-        cons = [cp.quad_form(v, cp.psd_wrap(Hn)) + pn @ v + sn <= 0] + _bounds(case, v, j)
-        prob = cp.Problem(cp.Minimize(cp.sum_squares(v - last["target"][j])), cons)
-        try:
-            prob.solve(solver=cp.CLARABEL)
-        except cp.SolverError:
+        k = max(1.0, np.abs(H).max(), np.abs(last["p"][j]).max(), abs(last["s"][j]))
+        qp = dict(H=H / k, p=last["p"][j] / k, s=last["s"][j] / k, t=last["target"][j], c=c_j(last, j, m),
+                  case=case, j=j)
+        status, w = _clarabel(qp)
+        if status is None:
             continue
         checked += 1
-        u = last["u"][j]
-        ours = float(np.sum((u - last["target"][j]) ** 2))
-        lhs = float(u @ Hn @ u + pn @ u + sn)
-        if prob.status == cp.OPTIMAL:
-            margin = float(v.value @ Hn @ v.value + pn @ v.value + sn)
-            if last["feasible"][j] and lhs <= 1e-8 and ours > prob.value * (1 + QP_OBJ_RTOL) + 1e-9:
-                errs.append(f"QP agent {j}: netalt objective {ours:.9g} > Clarabel's {prob.value:.9g}")
-            if not last["feasible"][j] and margin < -1e-6:
-                errs.append(f"QP agent {j}: netalt says infeasible, Clarabel finds u with rule {margin:.3g} < 0")
-        if last["feasible"][j] and last["fallback"][j] == 0 and lhs > 1e-8:
-            errs.append(f"QP agent {j}: netalt says feasible but its u breaks the rule by {lhs:.3g} (normalised)")
+        u, feas, fb = last["u"][j], bool(last["feasible"][j]), int(last["fallback"][j])
+        if w is None:  # Clarabel: infeasible; netalt's own claim is still checked
+            w = u
+        errs += [f"QP agent {j}: {e}" for e in _compare(qp, u, feas, fb, w)]
     return errs, checked
 
 
-def _bounds(case, v, j) -> list:
-    bd = case["bounds"]
-    if bd["kind"] == "box":
-        lo, hi = np.broadcast_to(bd["lower"], v.shape), np.broadcast_to(bd["upper"], v.shape)
-        return [v >= lo, v <= hi]
-    if bd["kind"] == "norm":
-        import cvxpy as cp
+def _rule(qp, u) -> float:
+    return float(u @ qp["H"] @ u + qp["p"] @ u + qp["s"])
 
-        return [cp.norm(v, 2) <= float(np.asarray(bd["radius"]).reshape(-1)[0])]
+
+def _clarabel(qp):
+    """Clarabel's status (``None``: no answer) and minimiser (``None`` unless optimal),
+    projected onto ``U`` exactly."""
+    import cvxpy as cp
+
+    m = qp["t"].shape[0]
+    v = cp.Variable(m)
+    # U bounds the command u + c (c = u_N in command mode, 0 otherwise), the rule bounds u.
+    cons = [cp.quad_form(v, cp.psd_wrap(qp["H"])) + qp["p"] @ v + qp["s"] <= 0] + _bounds(qp["case"], v + qp["c"], qp["j"])
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(v - qp["t"])), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.SolverError:
+        return None, None
+    if prob.status == cp.OPTIMAL and v.value is not None:
+        return prob.status, project_u(qp, np.asarray(v.value, dtype=float))
+    return (prob.status, None) if prob.status == cp.INFEASIBLE else (None, None)
+
+
+def project_u(qp, u):
+    """The nearest ``u`` with ``u + c`` in ``U`` (exact: clip to the box, scale into the ball)."""
+    bd, n, j = qp["case"]["bounds"], qp["case"]["n"], qp["j"]
+    v = u + qp["c"]
+    if bd["kind"] == "box":
+        v = np.clip(v, _row(bd["lower"], n, j, v.size), _row(bd["upper"], n, j, v.size))
+    elif bd["kind"] == "norm":
+        r = float(_row(bd["radius"], n, j, 1)[0])
+        nv = float(np.linalg.norm(v))
+        v = v * (r / nv) if nv > r else v
+    return v - qp["c"]
+
+
+def _compare(qp, u, feasible: bool, fallback: int, w) -> list[str]:
+    """netalt's ``u`` against Clarabel's projected point ``w``."""
+    errs, t = [], qp["t"]
+    ours, lhs = float(np.sum((u - t) ** 2)), _rule(qp, u)
+    if feasible and fallback == 0 and lhs > 1e-8:
+        errs.append(f"netalt says feasible but its u breaks the rule by {lhs:.3g} (normalised)")
+    if not feasible and _rule(qp, w) < -1e-6:
+        errs.append(f"netalt says infeasible, Clarabel finds u in U with rule {_rule(qp, w):.3g} < 0")
+    if feasible and lhs <= 1e-8:
+        lo, hi = 0.0, 1.0  # largest step from u towards w that meets the rule (both in the convex U)
+        if _rule(qp, w) > max(lhs, 0.0):
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if _rule(qp, u + mid * (w - u)) <= max(lhs, 0.0) else (lo, mid)
+            hi = lo
+        better = float(np.sum((u + hi * (w - u) - t) ** 2))
+        if ours > better * (1 + QP_OBJ_RTOL) + 1e-12:
+            errs.append(f"netalt objective {ours:.9g} > {better:.9g} at a certified feasible point (Clarabel's)")
+    return errs
+
+
+def c_j(last, j, m):
+    """Agent ``j``'s induced command ``u_N`` where U bounds the command (zeros otherwise)."""
+    return last["c"][j] if "c" in last else np.zeros(m)
+
+
+def _row(a, n: int, j: int, width: int):
+    """Agent ``j``'s row of a bound (``j`` indexes ``B * n``; per-agent bounds are ``(n, width)``)."""
+    a = np.asarray(a, dtype=float)
+    return a.reshape(-1, width)[j % n] if a.size == n * width and a.size != width else np.broadcast_to(a, (width,))
+
+
+def _bounds(case, v, j) -> list:
+    """Agent ``j``'s input set as cvxpy constraints on ``v``."""
+    import cvxpy as cp
+
+    bd, n, m = case["bounds"], case["n"], v.shape[0]
+    if bd["kind"] == "box":
+        return [v >= _row(bd["lower"], n, j, m), v <= _row(bd["upper"], n, j, m)]
+    if bd["kind"] == "norm":
+        return [cp.norm(v, 2) <= float(_row(bd["radius"], n, j, 1)[0])]
     return []

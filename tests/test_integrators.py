@@ -65,12 +65,14 @@ def test_guard_is_silent_on_smooth_runs(monkeypatch):
 
 
 def test_near_coincident_agents_in_a_run_stay_sane():
-    """Issue 12: two agents 1e-9 apart, |u| <= 1. One step now separates them by the exact
-    field's amount (plus at most 2 |u| dt), instead of +-1.7e5."""
+    """Issue 12: two agents 1e-9 apart, |u| <= 1 on the filtered input (``bounds_on="input"``,
+    the issue's case). One step now separates them by the exact field's amount (plus at most
+    2 |u| dt), instead of +-1.7e5."""
     x0 = torch.tensor([[0.0, 0.0], [1e-9, 0.0]], dtype=f64)
     net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
                   certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)))
-    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0))
+    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0),
+                          bounds_on="input")
     traj = simulate(filt, x0, steps=20, progress=False)
     assert not traj.cut and not traj.health.any()
     r1 = float(np.linalg.norm(traj.x[1, 0, 0] - traj.x[1, 0, 1]))
