@@ -34,13 +34,20 @@ from netalt.scenarios import build, get_builtin
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from directed_study import formation_run, structures  # noqa: E402
 
+SIGMA2_RANGE = (0.1, 10.0)
 VARIANTS = {
     "paper": {},
     "team": {"team": "global"},
     "team (connected)": {"team": "connected"},
     "paper, damping 1": {"damping": 1.0},
     "team, damping 1": {"team": "global", "damping": 1.0},
+    "paper, adaptive sigma2": {"sigma2_range": SIGMA2_RANGE},
+    "team, adaptive sigma2": {"team": "global", "sigma2_range": SIGMA2_RANGE},
 }
+#: Variants run on every case; the swap8 cases run all of VARIANTS, the random scenes these plus
+#: the team rule with adaptive sigma2 (CPU: the study shares two cores with other jobs).
+CORE = ("paper", "team", "team (connected)")
+RANDOM = CORE + ("paper, adaptive sigma2", "team, adaptive sigma2")
 
 
 def _spec_run(name: str, rule: dict, *, steps: int | None, smooth: bool = False):
@@ -111,7 +118,12 @@ def summarise(trajs, arrive_tol: float, seconds: float) -> dict:
     }
 
 
-def run_study(*, quick: bool = False, only: str = "") -> list[dict]:
+def _variants(case: str, chosen: tuple) -> list[str]:
+    names = list(VARIANTS) if case.startswith("swap8-weighted") else list(RANDOM if "random" in case else CORE)
+    return [v for v in names if not chosen or v in chosen]
+
+
+def run_study(*, quick: bool = False, only: str = "", variants: tuple = ()) -> list[dict]:
     torch.set_num_threads(1)
     B, steps = (4, 300) if quick else (20, 800)
     cases = {
@@ -120,24 +132,19 @@ def run_study(*, quick: bool = False, only: str = "") -> list[dict]:
         f"{B} random 12-agent scenes": lambda r: _crossing_run(r, B=B, steps=steps),
         "directed formations (chain, cycle, random)": lambda r: _directed_run(r, B=2 if quick else 8, steps=60 if quick else 250),
         "platoon (drafting, w_L = 1e3)": lambda r: _spec_run("platoon", r, steps=200 if quick else None),
+        "unicycles (6 agents)": lambda r: _crossing_run(r, B=2 if quick else 6, steps=150 if quick else 400, n=6,
+                                                        agent=Unicycle()),
     }
     rows = []
     for case, fn in cases.items():
         if only and only not in case:
             continue
-        for vname, rule in VARIANTS.items():
-            if "damping" in vname and not case.startswith("swap8-weighted"):
-                continue
+        for vname in _variants(case, variants):
+            rule = VARIANTS[vname]
             t0 = time.perf_counter()
             trajs, tol = fn(rule)
             rows.append({"case": case, "variant": vname, **summarise(trajs, tol, time.perf_counter() - t0)})
             print(_fmt_row(rows[-1]), flush=True)
-    if only and only not in "unicycles":
-        return rows
-    t0 = time.perf_counter()
-    trajs, tol = _crossing_run({}, B=2 if quick else 6, steps=150 if quick else 400, n=6, agent=Unicycle())
-    rows.append({"case": "unicycles (6 agents)", "variant": "paper", **summarise(trajs, tol, time.perf_counter() - t0)})
-    print(_fmt_row(rows[-1]), flush=True)
     return rows
 
 
@@ -166,9 +173,14 @@ def main(argv=None):
     ap.add_argument("--out", default="results/team")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="", help="run only the cases whose name contains this text")
+    ap.add_argument("--variants", default="", help="comma-separated variant names (default: each case's own list)")
     args = ap.parse_args(argv)
+    chosen = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    unknown = [v for v in chosen if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variant(s) {unknown}; expected names from {list(VARIANTS)}")
     os.makedirs(args.out, exist_ok=True)
-    rows = run_study(quick=args.quick, only=args.only)
+    rows = run_study(quick=args.quick, only=args.only, variants=chosen)
     table = format_table(rows)
     with open(os.path.join(args.out, "team_table.md"), "w") as fh:
         fh.write(table + "\n")

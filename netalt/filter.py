@@ -19,6 +19,7 @@ from .nominal import MinNormCLF, NominalController
 from .qp import SOLVERS, InputBounds, QPResult, solve
 from .qp._common import as_float64, check_finite
 from .rule import RuleOptions, RuleRows, input_rate, rule_rows
+from .sigma2 import adapt_sigma2
 from .team import TeamResult, team_inputs
 from .terms import LieTerms, lie_terms
 from .suggest import suggest
@@ -50,6 +51,9 @@ class FilterOutput:
     command : (B, n, m)
         What each robot receives: ``u + u_N``, the filtered input plus the input command of the
         induced couplings (``u`` itself when no coupling is induced).
+    sigma2 : (B, n) or None
+        The ``sigma2`` the rule used when ``RuleOptions(sigma2_range=...)`` adapts it; None: the
+        certificate's gains.
     """
 
     u: torch.Tensor
@@ -63,6 +67,7 @@ class FilterOutput:
     team: TeamResult | None = None
     barrier: BarrierOutput | None = None
     command: torch.Tensor | None = None
+    sigma2: torch.Tensor | None = None
 
 
 class HamiltonFilter:
@@ -160,6 +165,11 @@ class HamiltonFilter:
         u_n = None if u_n is None else u_n * mask
         # In "command" mode every QP is posed in the command v = u + u_N, whose set is U itself.
         c = u_n if self.bounds_on == "command" and self.bounds.kind != "none" else None
+        s2_used = None
+        if self.rule.sigma2_range is not None:  # adaptive sigma2 (netalt.sigma2), then the rows at it
+            lo, hi = self.rule.sigma2_range
+            s2_used = adapt_sigma2(rows, rterms, s1, s2, lo=lo, hi=hi, target=_shift(u_nom, c), bounds=self.bounds, shift=c)
+            rows = rule_rows(rterms, w, s1, s2_used, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
         if not self.rule.enabled:
             v = _project_bounds(_shift(u_nom, c), self.bounds)
             v, bout = self._barriers(x, edges, terms, w, v, u_nom, _shift(u_nom, c), None, mask, c)
@@ -194,7 +204,7 @@ class HamiltonFilter:
         udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
         # In command mode v is the command itself; u + u_N would add back the round-off of v - c.
         command = _shift(u, u_n) if c is None else v
-        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout, command)
+        return FilterOutput(u, u_nom, udot, terms, rows, res, w, edges, team, bout, command, s2_used)
 
     def _barriers(self, x, edges, terms, w, v, u_nom, target, rule, mask, c):
         """The barrier rows at ``x`` applied to the inputs chosen without them; ``v``, ``target``

@@ -16,6 +16,8 @@ fail, and what this monitor records on every step, directed steps included:
   value any input can guarantee for ``sum_i w_i phi2_i``; ``bound_holds (B,)``: the step met it.
   The paper's filter meets it whenever every rule is feasible (then it is Theorem 1), the team
   rule (:mod:`netalt.team`) on every step.
+* ``sigma2 (B, n)``: the ``sigma2_i`` of this step's ``phi2_i`` (the certificate's, or the
+  adapted one of ``RuleOptions(sigma2_range=...)``, :mod:`netalt.sigma2`).
 * ``deficit_agents (B,)``: how many rules were infeasible (``m_i > tol``); ``total_deficit (B,)``:
   their ``sum_{i in D} w_i m_i``; ``budget_feasible (B,)``: ``sum_i w_i m_i <= 0``, i.e. a team
   input meeting ``sum_i w_i phi2_i <= 0`` exists.
@@ -32,10 +34,10 @@ from .team import capability, shifted_rows
 __all__ = ["MONITOR_FIELDS", "Theorem1Monitor", "monitor_step", "theorem1_scale", "rule_scale", "exact_accounting",
            "undirected"]
 
-#: Per-step fields of the monitor, ``(B,)`` except ``rule_residual (B, n)``.
+#: Per-step fields of the monitor, ``(B,)`` except ``rule_residual`` and ``sigma2`` ``(B, n)``.
 MONITOR_FIELDS = ("sum_w_phi2", "sum_w_phi2_positive", "team_bound", "bound_holds", "deficit_agents", "total_deficit",
                   "budget_feasible", "rule_residual", "residual_alarm", "consistency_checked",
-                  "consistency_violation", "undirected")
+                  "consistency_violation", "undirected", "sigma2")
 
 
 def exact_accounting(rule) -> bool:
@@ -114,7 +116,7 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
         deficit_agents=deficit.sum(-1), total_deficit=torch.where(deficit, wm, torch.zeros_like(wm)).sum(-1),
         budget_feasible=wm.sum(-1) <= 0, rule_residual=resid, residual_alarm=alarm,
         consistency_checked=checked, consistency_violation=checked & (sum_w > slack + tol * scale),
-        undirected=undirected,
+        undirected=undirected, sigma2=sigma2.expand_as(w),
     )
 
 

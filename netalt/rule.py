@@ -71,6 +71,13 @@ class RuleOptions:
         Beyond the paper: the filter minimises ``|u - u_nom|^2 + damping |u - u_prev|^2``
         (default 0, the paper's objective).  Damps the period-2 input zig-zag that the ``1/dt``
         rate term invites; equivalent to tracking ``(u_nom + damping u_prev) / (1 + damping)``.
+    sigma2_range : (lo, hi) or None
+        Beyond the paper: adaptive ``sigma2_i`` (:mod:`netalt.sigma2`).  ``phi2_i`` is affine in
+        ``sigma2_i`` with slope ``phi1_i``; on each step every agent whose rule is infeasible at
+        the certificate's ``sigma2_i`` takes the value in ``[lo, hi]`` nearest to it that makes
+        its rule feasible (the endpoint with the least deficit if none does).  ``0 < lo <= hi``;
+        needs ``order="second"``.  The recorded ``phi2`` uses the chosen value (monitor field
+        ``sigma2``).  Default None: the certificate's gains.
     """
 
     enabled: bool = True
@@ -80,6 +87,7 @@ class RuleOptions:
     accounting: Literal["out", "in_out", "in"] = "out"
     team: Literal["off", "global", "connected"] = "off"
     damping: float = 0.0
+    sigma2_range: tuple[float, float] | None = None
 
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
@@ -92,8 +100,26 @@ class RuleOptions:
         d = self.damping
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < float("inf")):
             raise ValueError(f"rule.damping must be a finite number >= 0, got {d!r}")
+        self._check_sigma2_range()
         if self.team != "off" and not self.enabled:
             raise ValueError(f"rule.team={self.team!r} needs rule.enabled=true (the baseline has no rule to share)")
+
+    def _check_sigma2_range(self) -> None:
+        rng = self.sigma2_range
+        if rng is None:
+            return
+        bad = f"rule.sigma2_range must be two finite numbers 0 < lo <= hi, got {rng!r}"
+        if isinstance(rng, (str, bytes)) or not hasattr(rng, "__len__") or len(rng) != 2:
+            raise ValueError(bad)
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in rng):
+            raise ValueError(bad)
+        lo, hi = float(rng[0]), float(rng[1])
+        if not (0 < lo <= hi < float("inf")):
+            raise ValueError(bad)
+        if self.order != "second" or not self.enabled:
+            raise ValueError(f"rule.sigma2_range needs rule.order='second' and rule.enabled=true (sigma2 enters only "
+                             f"the second-order CCLF rule), got order={self.order!r}, enabled={self.enabled!r}")
+        object.__setattr__(self, "sigma2_range", (lo, hi))  # a TOML list becomes a tuple
 
     def to_dict(self) -> dict:
         return asdict(self)

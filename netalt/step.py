@@ -41,7 +41,7 @@ class Step:
     solver, fallback : (B, n) int8
         QP codes; ``-1`` / ``0`` when there is no QP (the baseline).
     sigma1, sigma2 : (B, n)
-        Certificate gains.
+        Certificate gains (``sigma2``: the one the rule used, ``out.sigma2``, when adapted).
     x_new : (B, n, d)
         State at ``t + dt`` (zero-order hold on ``u``).
     net : Network
@@ -90,6 +90,8 @@ def take_step(filt: HamiltonFilter, x: torch.Tensor, u_prev: torch.Tensor, k: in
     B, n, _ = x.shape
     out = filt(x, u_prev, t, create_graph=create_graph)
     s1, s2 = net.certificate.gains(B, n, dtype=x.dtype, device=x.device)
+    if out.sigma2 is not None:  # RuleOptions(sigma2_range=...): phi2 at the sigma2 the rule used
+        s2 = out.sigma2
     parts = phi_fn(out.terms, out.u, out.udot, s1, s2, quadratic=True)
     lhs = out.rows.value(out.u)
     feas, solver, fb = _statuses(out, B, n, x.device)

@@ -17,6 +17,11 @@ input can guarantee: every input has ``sum_i w_i l_i(u_i) >= sum_i w_i m_i``.  W
 ``sum_i w_i m_i > 0`` the budget is infeasible too; then every agent applies ``argmin_U l_i``
 (which meets the bound with equality) and the step is reported (``budget_feasible``).
 
+An agent whose rule is feasible but whose paper-filter input violates it (a solver fallback:
+measured on directed formations, where an agent resting at its goal has a feasible set of
+radius ~1e-6 and the solver returned ``Proj_U(u_t)``, violating the rule by up to 4) is
+*repaired*: it applies ``argmin_U l_i`` (value ``m_i <= tol``) and is accounted like ``D``.
+
 One price ``mu >= 0`` on the budget makes the problem separable: agent ``i``'s answer is the
 one-row answer with multiplier ``max(mu w_i, lambda_i)`` (``lambda_i`` its own rule's), i.e.
 ``u_i(mu) = u(mu w_i)`` where that meets the own rule and the paper filter's answer otherwise,
@@ -37,8 +42,9 @@ from dataclasses import dataclass
 import torch
 
 from .edges import EdgeIndex
+from .capability import capability, rule_problem, shifted_rows
 from .qp import InputBounds
-from .qp._common import Problem, validate
+from .qp._common import Problem
 from .qp._exact import violation_minimiser
 from .rule import RuleRows
 
@@ -67,6 +73,8 @@ class TeamResult:
     budget_feasible : (B,) bool, every group's budget could be met (``sum_C w m <= 0``)
     group : (B, n) int64 budget group of each agent (flat ids)
     moved : (B, n) bool, the team changed agent ``i``'s input from the paper filter's
+    repaired : (B, n) bool, agent ``i``'s rule is feasible but the paper filter's input violated it
+        (a solver fallback); the team applied ``argmin_U l_i`` instead and counted it like ``D``
     iterations : int, bisection iterations run (0 when no budget was binding)
     """
 
@@ -79,116 +87,8 @@ class TeamResult:
     budget_feasible: torch.Tensor
     group: torch.Tensor
     moved: torch.Tensor
+    repaired: torch.Tensor | None = None
     iterations: int = 0
-
-
-def _problem(rows: RuleRows, target: torch.Tensor, bounds: InputBounds, tol: float) -> Problem:
-    B, n, m = target.shape
-    return validate(rows.H.reshape(B * n, m, m), rows.p.reshape(B * n, m), rows.s.reshape(B * n),
-                    target.reshape(B * n, m), bounds, None, None, tol, 50)
-
-
-def shifted_rows(rows: RuleRows, c: torch.Tensor) -> RuleRows:
-    """The rule rows in the variable ``v = u + c``: ``l(v - c) = v^T H v + (p - 2 H c).v + (s + c^T H c - p.c)``.
-
-    ``c: (B, n, m)``; used where the input set bounds the command ``u + u_N`` (``bounds_on="command"``).
-    """
-    Hc = (rows.H @ c.unsqueeze(-1)).squeeze(-1)
-    return RuleRows(H=rows.H, p=rows.p - 2.0 * Hc, s=rows.s + (c * Hc).sum(-1) - (rows.p * c).sum(-1), r=rows.r)
-
-
-def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol: float = 1e-9):
-    """Every agent's capability ``m_i = min_{u in U_i} l_i(u)`` and a minimiser.
-
-    Closed form where ``H = h I`` (after convexification; the minimiser closest to ``target``);
-    elsewhere :func:`_least_value` (eigenvectors of ``H``: the trust-region problem on a ball, the
-    faces of a box, the unconstrained minimum), with the convexified ``H``.
-
-    Parameters
-    ----------
-    rows : RuleRows with ``H: (B, n, m, m)``, ``p: (B, n, m)``, ``s: (B, n)``
-    target : (B, n, m) the input the minimiser is chosen closest to
-    bounds : InputBounds
-    tol : float
-
-    Returns
-    -------
-    m_i : (B, n); u_min : (B, n, m)
-    """
-    B, n, m = target.shape
-    with torch.no_grad():
-        P = _problem(rows, target.detach(), bounds, tol)
-        u, f = violation_minimiser(P)
-        other = ~P.exact_mask()
-        if bool(other.any()):
-            idx = other.nonzero().squeeze(-1)
-            uq, fq = _least_value(P.subset(idx))
-            u, f = u.clone(), f.clone()
-            u[idx], f[idx] = uq, fq
-    return f.reshape(B, n), u.reshape(B, n, m)
-
-
-def _least_value(P: Problem):
-    """``min_{u in U} u^T Hc u + p.u + s`` for general PSD ``Hc`` (small ``m``): ``(u (N, m), f (N,))``."""
-    lam, V = torch.linalg.eigh(P.Hc)
-    lam = lam.clamp(min=0)
-    q = (V.transpose(-1, -2) @ P.p.unsqueeze(-1)).squeeze(-1)  # p in the eigenbasis
-    big = 1e-12 * (1 + lam.amax(-1, keepdim=True))
-    flat = lam <= big
-
-    def u_of(nu):  # argmin of the quadratic + nu |u|^2, in the original basis
-        z = torch.where(flat & (nu.unsqueeze(-1) == 0), torch.zeros_like(q), -q / (2 * (lam + nu.unsqueeze(-1))).clamp(min=1e-300))
-        return (V @ z.unsqueeze(-1)).squeeze(-1)
-
-    zero = torch.zeros(P.N, dtype=q.dtype)
-    unbounded = (flat & (q.abs() > 1e-12 * (1 + q.abs().amax(-1, keepdim=True)))).any(-1)
-    if P.kind == "none":
-        u = u_of(zero)
-        f = P.rule(u, convex=True)
-        return u, torch.where(unbounded, torch.full_like(f, -float("inf")), f)
-    if P.kind == "norm":
-        u0 = u_of(zero)
-        inside = ~unbounded & (u0.norm(dim=-1) <= P.r)
-        lo, hi = zero.clone(), torch.ones_like(zero)
-        for _ in range(2100):  # |u(nu)| decreases in nu: find nu with |u(nu)| <= r
-            small = u_of(hi).norm(dim=-1) <= P.r
-            if bool((small | inside).all()):
-                break
-            lo, hi = torch.where(small, lo, hi), torch.where(small, hi, 2 * hi)
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            small = u_of(mid).norm(dim=-1) <= P.r
-            lo, hi = torch.where(small, lo, mid), torch.where(small, mid, hi)
-        u = torch.where(inside.unsqueeze(-1), u0, u_of(hi))
-        return u, P.rule(u, convex=True)
-    return _least_value_box(P)
-
-
-def _least_value_box(P: Problem):
-    """Box ``U``: the least value over every face (each coordinate free, at ``lo`` or at ``hi``)."""
-    import itertools
-
-    N, m = P.N, P.m
-    best_f = torch.full((N,), float("inf"), dtype=P.p.dtype)
-    best_u = P.project_U(P.u_nom)
-    A = P.Hc
-    for pattern in itertools.product((0, 1, 2), repeat=m):  # 0 free, 1 lower, 2 upper
-        pat = torch.tensor(pattern)
-        fixed = pat > 0
-        u = torch.where(pat == 1, P.lo, torch.where(pat == 2, P.hi, torch.zeros_like(P.lo)))
-        if bool((~fixed).any()):
-            F = (~fixed).nonzero().squeeze(-1)
-            C = fixed.nonzero().squeeze(-1)
-            rhs = -(P.p[:, F] + 2 * (A[:, F][:, :, C] @ u[:, C].unsqueeze(-1)).squeeze(-1))
-            uF = (torch.linalg.pinv(2 * A[:, F][:, :, F]) @ rhs.unsqueeze(-1)).squeeze(-1)
-            u = u.clone()
-            u[:, F] = uF
-        ok = (u >= P.lo - 1e-12).all(-1) & (u <= P.hi + 1e-12).all(-1)
-        f = P.rule(u.clamp(min=P.lo, max=P.hi), convex=True)
-        better = ok & (f < best_f)
-        best_f = torch.where(better, f, best_f)
-        best_u = torch.where(better.unsqueeze(-1), u.clamp(min=P.lo, max=P.hi), best_u)
-    return best_u, best_f
 
 
 def connected_components(edges: EdgeIndex) -> torch.Tensor:
@@ -302,9 +202,30 @@ def team_inputs(
     return res
 
 
+def _groups(mode: str, edges, B: int, n: int):
+    """Budget group of every agent, flat ``(B n,)`` ids ``0..G-1``, and ``G``."""
+    if mode == "global":
+        gid = torch.arange(B, dtype=torch.int64).repeat_interleave(n)
+    else:
+        if edges is None:
+            raise ValueError("rule.team='connected' needs the step's edges")
+        gid = connected_components(edges).reshape(-1)
+    _, gid = torch.unique(gid, return_inverse=True)
+    return gid, (int(gid.max()) + 1 if gid.numel() else 0)
+
+
+def _own_violated(P: Problem, u0: torch.Tensor, deficit: torch.Tensor, tol: float) -> torch.Tensor:
+    """(N,) bool: agents whose rule is feasible (``m_i <= tol``) but whose paper-filter input
+    violates it beyond the solver's tolerance (relative to the size of the rule's terms, as the
+    monitor's residual): a solver fallback, e.g. ``Proj_U(u_t)`` where the feasible set is a
+    ball of radius ~1e-6 that no iterate could certify."""
+    size = 1 + P.h_scalar * (u0 * u0).sum(-1) + P.p.norm(dim=-1) * u0.norm(dim=-1) + P.s.abs()
+    return ~deficit & (_rule(P, u0) > tol * size)
+
+
 def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResult:
     B, n, m = target.shape
-    P = _problem(rows, target.detach(), bounds, tol)
+    P = rule_problem(rows, target.detach(), bounds, tol)
     if not bool(P.exact_mask().all()):
         i = int((~P.exact_mask()).nonzero()[0])
         raise ValueError(
@@ -313,30 +234,28 @@ def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResu
     w = weights.detach().reshape(-1).to(P.p.dtype)
     u_min, mcap = violation_minimiser(P)
     deficit = mcap > tol
-    if mode == "global":
-        gid = torch.arange(B, dtype=torch.int64).repeat_interleave(n)
-    else:
-        if edges is None:
-            raise ValueError("rule.team='connected' needs the step's edges")
-        gid = connected_components(edges).reshape(-1)
-    _, gid = torch.unique(gid, return_inverse=True)
-    G = int(gid.max()) + 1 if gid.numel() else 0
+    gid, G = _groups(mode, edges, B, n)
     wm = w * mcap
     total = _group_sum(wm, gid, G)  # -inf where some agent is unbounded below
-    beta = -_group_sum(torch.where(deficit, wm, torch.zeros_like(wm)), gid, G)
-    has_def = _group_sum(deficit.to(w.dtype), gid, G) > 0
     feasible_g = total <= 0
-    u0 = u_own.detach().reshape(B * n, m).to(P.p.dtype)
-    # A group whose paper-filter inputs already give sum w l <= 0 keeps them.  Elsewhere the
-    # deficit agents apply this module's argmin l (value m_i exactly, whatever minimiser the
+    u_paper = u_own.detach().reshape(B * n, m).to(P.p.dtype)
+    # Agents whose feasible rule the paper filter's answer violates apply argmin l (value m_i
+    # <= tol) and are accounted like the deficit agents: the others' budget is what is left.
+    repaired = _own_violated(P, u_paper, deficit, tol)
+    fixed = deficit | repaired
+    u0 = torch.where(repaired.unsqueeze(-1), u_min, u_paper)
+    beta = -_group_sum(torch.where(fixed, wm, torch.zeros_like(wm)), gid, G)
+    has_def = _group_sum(deficit.to(w.dtype), gid, G) > 0
+    # A group whose (repaired) paper-filter inputs already give sum w l <= 0 keeps them.  Elsewhere
+    # the deficit agents apply this module's argmin l (value m_i exactly, whatever minimiser the
     # solver chose) and the others meet the budget.
-    todo = has_def & feasible_g & (_group_sum(w * _rule(P, u0), gid, G) > 0)
-    u = torch.where((deficit & todo[gid]).unsqueeze(-1), u_min, u0)
+    todo = (_group_sum(fixed.to(w.dtype), gid, G) > 0) & feasible_g & (_group_sum(w * _rule(P, u0), gid, G) > 0)
+    u = torch.where((fixed & todo[gid]).unsqueeze(-1), u_min, u0)
     price = torch.zeros(B * n, dtype=w.dtype)
     iters = 0
     give_up = has_def & ~feasible_g
     if bool(todo.any()):
-        sel = (~deficit & todo[gid]).nonzero().squeeze(-1)
+        sel = (~fixed & todo[gid]).nonzero().squeeze(-1)
         us, mu, met, iters = _price_bisection(P.subset(sel), w[sel], u0[sel], gid[sel], G, beta, todo)
         u[sel] = us
         price[sel] = mu
@@ -345,15 +264,19 @@ def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResu
     lim = give_up[gid]
     u = torch.where(lim.unsqueeze(-1), u_min, u)
     price = torch.where(lim, torch.full_like(price, float("inf")), price)
+    return _result(u, u_paper, mcap, deficit, repaired, wm, total, feasible_g, price, gid, G, B, n, iters)
+
+
+def _result(u, u_paper, mcap, deficit, repaired, wm, total, feasible_g, price, gid, G, B, n, iters) -> TeamResult:
     # Every agent of a group is in the same scenario: writing each agent's scenario is exact.
-    scen = torch.zeros(G, dtype=torch.int64).index_put((gid,), torch.arange(B, dtype=torch.int64).repeat_interleave(n))
-    bound_g = total.clamp(min=0)
-    guarantee = w.new_zeros(B).index_add(0, scen, bound_g)
-    bound = w.new_zeros(B).index_add(0, torch.arange(B).repeat_interleave(n), wm).clamp(min=0)
+    agent_scen = torch.arange(B, dtype=torch.int64).repeat_interleave(n)
+    scen = torch.zeros(G, dtype=torch.int64).index_put((gid,), agent_scen)
+    guarantee = wm.new_zeros(B).index_add(0, scen, total.clamp(min=0))
+    bound = wm.new_zeros(B).index_add(0, agent_scen, wm).clamp(min=0)
     bfeas = torch.ones(B, dtype=torch.bool).index_put((scen[~feasible_g],), torch.tensor(False))
-    moved = (u != u0).any(-1)
+    moved = (u != u_paper).any(-1)
     return TeamResult(
-        u=u.reshape(B, n, m), capability=mcap.reshape(B, n), deficit=deficit.reshape(B, n), bound=bound,
+        u=u.reshape(B, n, -1), capability=mcap.reshape(B, n), deficit=deficit.reshape(B, n), bound=bound,
         guarantee=guarantee, price=price.reshape(B, n), budget_feasible=bfeas, group=gid.reshape(B, n),
-        moved=moved.reshape(B, n), iterations=iters,
+        moved=moved.reshape(B, n), repaired=repaired.reshape(B, n), iterations=iters,
     )

@@ -290,3 +290,54 @@ def test_capability_general_H_against_clarabel(seed, m, kind):
         assert abs(float(f[0, i]) - prob.value) <= 1e-6 * (1 + abs(prob.value)), (i, float(f[0, i]), prob.value)
         # the minimiser is admissible and attains the value
         assert float(rows.value(u)[0, i]) == pytest.approx(float(f[0, i]), rel=1e-9, abs=1e-9)
+
+
+def _degenerate_rows():
+    """Scenario 1, step 128 of the directed 'random rho=0' formation (examples/directed_study.py):
+    agents 2-4 rest near their goals, their rule balls have radius^2 ~ -1e-11 (m_i ~ 1e-11 <=
+    tol, so D is empty) and the solver returned Proj_U(u_t) there, violating the rule by up to 4."""
+    p = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.5899467018520852e-06, -2.361844873011165e-06],
+                      [-1.011599472411362e-05, 1.948760507342051e-05], [3.510275244783534e-07, -9.487898404714201e-07],
+                      [-0.5, 0.2]], dtype=torch.float64)
+    s = torch.tensor([-1.0, -0.5, 4.863665026277886e-12, 4.982454449020679e-10, 7.16315895488151e-13, -0.05],
+                     dtype=torch.float64)
+    target = torch.tensor([[0.3, 0.1], [0.0, -0.2], [1.8776205820731957, 1.429575809378134],
+                           [0.48012555919175504, 0.37881707571183265], [0.0313901373194862, -1.3799897671281693],
+                           [0.4, 0.4]], dtype=torch.float64)
+    H = torch.eye(2, dtype=torch.float64).expand(6, 2, 2).clone()
+    w = torch.tensor([4.39, 4.12, 896.36, 7.12, 7.58, 3.01], dtype=torch.float64)
+    return RuleRows(H=H[None], p=p[None], s=s[None], r=torch.zeros(0)), w[None], target[None]
+
+
+def test_team_repairs_a_paper_answer_that_violates_a_feasible_rule():
+    """An agent not in D whose paper-filter input violates its rule is repaired (argmin l) and
+    counted against the budget; the bound then holds.  u_own is given (the violating inputs), so
+    the test does not depend on what the solver does on these rows."""
+    rows, w, target = _degenerate_rows()
+    bounds = InputBounds("norm", radius=2.0)
+    u_bad, _ = _paper(rows, target, bounds)
+    u_bad[0, 2:5] = target[0, 2:5]  # the solver's Proj_U(u_t) fallback of the measured step
+    res = team_inputs(rows, w, target, u_bad, bounds=bounds, mode="global", tol=TOL)
+    assert not bool(res.deficit.any())
+    assert res.repaired[0].tolist() == [False, False, True, True, True, False]
+    lval = rows.value(res.u)
+    assert bool((lval[0, 2:5] <= 1e-9).all()), lval
+    total = float((w * lval).sum())
+    before = float((w * rows.value(u_bad)).sum())
+    assert before > 1.0  # the paper's inputs were far above the bound
+    assert total <= float(res.bound[0]) + 1e-9, (total, float(res.bound[0]))
+    # agents whose answers were fine are untouched
+    assert torch.equal(res.u[0, [0, 1, 5]], u_bad[0, [0, 1, 5]])
+
+
+def test_team_rule_meets_the_bound_on_the_degenerate_rows_with_the_solver():
+    """The same rows through the exact solver and the team rule: whatever the solver answers,
+    the team's inputs meet every feasible rule within tol and the bound."""
+    rows, w, target = _degenerate_rows()
+    bounds = InputBounds("norm", radius=2.0)
+    u_own, _ = _paper(rows, target, bounds)
+    res = team_inputs(rows, w, target, u_own, bounds=bounds, mode="global", tol=TOL)
+    lval = rows.value(res.u)
+    size = 1 + (res.u ** 2).sum(-1) + rows.p.norm(dim=-1) * res.u.norm(dim=-1) + rows.s.abs()
+    assert bool((lval[~res.deficit] <= TOL * size[~res.deficit]).all()), lval
+    assert float((w * lval).sum()) <= float(res.bound[0]) + 1e-9
