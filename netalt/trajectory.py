@@ -70,11 +70,10 @@ class Trajectory(RunRecord):
     def save(self, path: str | os.PathLike, *, scenario: int = 0) -> str:
         """Write ``trajectory.npz`` for one scenario (atomically: a temp file then a rename).
 
-        Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``y (T+1, n, p)``, ``u, command, u_nom, udot (T, n, m)``,
-        ``phi0, phi1, phi2, rule_lhs, weights, feasible, active, solver, fallback (T, n)``,
-        ``sum_w_phi2, consistency_checked, consistency_violation, num_edges, min_separation (T,)``,
-        ``goals (n, p)``, ``edges_t, edges_src, edges_dst (E_total,)`` (the interaction graph of
-        every step), ``cut ()``, and ``meta`` (JSON text).
+        Layout: ``t (T+1,)``, ``x (T+1, n, d)``, ``y (T+1, n, p)``, ``goals (n, p)``, every per-step
+        field ``(T, n[, m])`` or ``(T,)`` under the name its recorder declared (the table of
+        docs/recorders.md), ``edges_t, edges_src, edges_dst (E_total,)`` (the interaction graph
+        of every step), ``cut ()``, and ``meta`` (JSON text).
         """
         path = os.fspath(path)
         arrays = self.scenario(scenario)
