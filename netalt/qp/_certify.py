@@ -179,3 +179,104 @@ def attach(P: Problem, u: torch.Tensor, active: torch.Tensor, use: torch.Tensor)
     delta = u_c - u_c.detach()
     delta = torch.where(use[:, None] & torch.isfinite(delta), delta, torch.zeros_like(delta))
     return ud + delta
+
+
+# ---- closed-form certificate of the scalar agents (H = h I, no extra rows) ---------------
+
+def _rsum(x: torch.Tensor) -> torch.Tensor:
+    """Row sums ``(N, m) -> (N,)`` (a product with ones: torch's reduction over a last axis
+    of 2 or 3 elements is several times slower, see ``netalt.ops``)."""
+    return x @ torch.ones(x.shape[-1], dtype=x.dtype, device=x.device)
+
+
+def _safe_div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a / b`` where ``b > 0``, else 0."""
+    pos = b > 0
+    return torch.where(pos, a / torch.where(pos, b, torch.ones_like(b)), torch.zeros_like(a))
+
+
+def _box_multipliers(P: Problem, u, r, J0, z0):
+    """Multipliers of the box rows (``(zu, zl)``, each ``(N, m)``): every pinned coordinate's
+    stationarity residual set to zero, and the rows' values and sizes."""
+    au = (u - P.hi) >= -ACTIVE_TOL * (u.abs() + P.hi.abs())
+    al = (P.lo - u) >= -ACTIVE_TOL * (u.abs() + P.lo.abs())
+    net = -(r + z0.unsqueeze(-1) * J0)
+    zero = torch.zeros_like(net)
+    zu = torch.where(au & (~al | (net > 0)), net, zero)
+    zl = torch.where(al & (~au | (net <= 0)), -net, zero)
+    return zu, zl, au | al
+
+
+def scalar_certificate(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(N,)`` bool: the KKT certificate of ``u: (N, m)`` for agents of ``P`` with
+    ``H = h I`` and no extra rows, in closed form (no scaling, no least-squares solver).
+
+    The same tests as :func:`certificate` (the constraints' values against the size of their
+    terms, multipliers ``>= 0``, stationarity against the size of the terms summed,
+    ``sum z_j |c_j|`` against the objective), with the multipliers of the at most two curved
+    rows (rule, ball) from their 2 x 2 normal equations and those of the box rows read off
+    the pinned coordinates. It accepts only what it can decide reliably: a non-finite term,
+    nearly parallel active gradients or a rule gradient that vanishes on the free coordinates
+    give ``False``, and the caller runs the general :func:`certificate` on those agents.
+    """
+    h, p, s, u0 = P.h_scalar, P.p, P.s, P.u_nom
+    uu = _rsum(u * u)
+    c0 = h * uu + _rsum(p * u) + s
+    t0 = h * uu + _rsum((p * u).abs()) + s.abs()
+    J0 = 2 * h.unsqueeze(-1) * u + p
+    r = 2 * (u - u0)
+    n0 = torch.linalg.vector_norm(J0, dim=-1)
+    a0 = c0 >= -ACTIVE_TOL * t0
+    rmax = r.abs().amax(-1)
+    free = torch.ones_like(u, dtype=torch.bool)
+    if P.kind == "norm":
+        nu = torch.sqrt(uu)
+        c1, t1 = (nu - P.r) * (nu + P.r), uu + P.r * P.r
+        a1 = c1 >= -ACTIVE_TOL * t1
+        J1 = 2 * u
+        n1 = 2 * nu
+    else:
+        a1 = torch.zeros_like(a0)
+        c1 = t1 = torch.zeros_like(c0)
+        J1 = torch.zeros_like(u)
+        n1 = torch.ones_like(c0)
+    if P.kind == "box":
+        _, _, pinned = _box_multipliers(P, u, r, J0, torch.zeros_like(c0))
+        free = ~pinned
+    # normalised active columns (free coordinates only) and their 2 x 2 normal equations
+    w0 = _safe_div(a0.to(u.dtype), n0)
+    w1 = _safe_div(a1.to(u.dtype), n1)
+    fm = free.to(u.dtype)
+    g0, g1 = J0 * (w0.unsqueeze(-1) * fm), J1 * w1.unsqueeze(-1)
+    G00, G11, G01 = _rsum(g0 * g0), _rsum(g1 * g1), _rsum(g0 * g1)
+    b0, b1 = -_rsum(g0 * r), -_rsum(g1 * r)
+    det = G00 * G11 - G01 * G01
+    # both columns: Cramer's rule where they are far from parallel (else 0: rejected below
+    # by stationarity, and left to the general certificate)
+    both = (G00 > 0) & (G11 > 0)
+    well = both & (det > 1e-6 * G00 * G11)
+    y0 = torch.where(both, _safe_div(G11 * b0 - G01 * b1, det * well), _safe_div(b0, G00))
+    y1 = torch.where(both, _safe_div(G00 * b1 - G01 * b0, det * well), _safe_div(b1, G11))
+    z0, z1 = y0 * w0, y1 * w1
+    R = r + z0.unsqueeze(-1) * J0 + z1.unsqueeze(-1) * J1
+    sd = rmax + (z0.abs() * J0.abs().amax(-1)) + (z1.abs() * J1.abs().amax(-1))
+    comp = z0.clamp(min=0) * c0.abs() + z1.clamp(min=0) * c1.abs()
+    prim = torch.maximum(c0 / (c0.abs() + t0 + 1e-300), c1 / (c1.abs() + t1 + 1e-300))
+    zn = [y0, y1]
+    if P.kind == "box":
+        zu, zl, _ = _box_multipliers(P, u, r, J0, z0)
+        R = R + zu - zl
+        sd = sd + torch.maximum(zu.abs(), zl.abs()).amax(-1)
+        cu, cl = u - P.hi, P.lo - u
+        comp = comp + _rsum(zu.clamp(min=0) * cu.abs() + zl.clamp(min=0) * cl.abs())
+        prim = torch.maximum(prim, (cu / (cu.abs() + u.abs() + P.hi.abs() + 1e-300)).amax(-1))
+        prim = torch.maximum(prim, (cl / (cl.abs() + u.abs() + P.lo.abs() + 1e-300)).amax(-1))
+        zn += [zu.amin(-1), zl.amin(-1)]
+    zmin = torch.stack(zn, -1).amin(-1)
+    zpos = torch.stack([y0.clamp(min=0), y1.clamp(min=0)], -1).amax(-1)
+    stat = R.abs().amax(-1) / (sd + 1e-300)
+    f = 0.25 * _rsum(r * r)
+    comp = comp / (f + 1e-300)
+    fin = torch.isfinite(t0) & torch.isfinite(t1) & torch.isfinite(R).all(-1) & torch.isfinite(sd) \
+        & torch.isfinite(comp)
+    return fin & (zmin >= -tol * (zpos + rmax)) & (stat <= tol) & (comp <= tol) & (prim <= tol)

@@ -68,6 +68,17 @@ def _scalar_ok(P: Problem) -> torch.Tensor:
     return P.is_scalar & (big < hi) & (nz > lo)
 
 
+def _scalar_certified(Q: Problem, u: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: the candidates ``cand`` whose closed-form answer is KKT-certified: by the
+    closed-form certificate, and those it rejects by the general one (which can still accept
+    what the closed form cannot decide, e.g. nearly parallel active gradients)."""
+    ok = cand & _certify.scalar_certificate(Q, u, CERT_TOL)
+    rest = (cand & ~ok).nonzero().squeeze(-1)
+    if rest.numel():
+        ok[rest] = _certify.certificate(Q.subset(rest), u[rest], CERT_TOL)[0]
+    return ok
+
+
 def exact_answers(P: Problem, tol: float):
     """The exact solver's answers for all agents of ``P`` (no graph).
 
@@ -82,9 +93,9 @@ def exact_answers(P: Problem, tol: float):
     sc = _scalar_ok(P)
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
-        Q = P.subset(idx)
+        Q = P if idx.numel() == N else P.subset(idx)
         us, fs, infs, _ = _exact.solve_exact_problem(Q, tol)
-        ok = _certify.certificate(Q, us, CERT_TOL)[0] & fs & ~infs
+        ok = _scalar_certified(Q, us, fs & ~infs)
         # infeasible verdicts of the closed form are exact (closed-form minimum over U)
         ok = ok | infs
         u[idx] = us
