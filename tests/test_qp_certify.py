@@ -35,12 +35,14 @@ def test_closed_form_certificate_agrees_with_the_general_one(kind, m):
     """On closed-form answers (most optimal, some not) both certificates accept the same
     agents; moving an accepted answer by 1e-6 of its distance to u_t is rejected by both."""
     P = _scalar_problem(10 * m + len(kind), 3000, m, kind)
-    u, feas, infs, _ = _exact.solve_exact_problem(P, 1e-9)
+    u, feas, infs, _, proj = _exact.solve_exact_problem(P, 1e-9)
     cand = feas & ~infs
     fast = _certify.scalar_certificate(P, u, CERT_TOL) & cand
     general = _certify.certificate(P, u, CERT_TOL)[0] & cand
     assert int(fast.sum()) > 0.8 * int(cand.sum())
     assert torch.equal(fast, general)
+    # the answers taken without a certificate (Proj_U(u_t) meeting the rule) pass both
+    assert int(proj.sum()) > 0 and bool((fast | ~proj).all())
     # a point off the optimum along the objective's gradient: strictly better objective or
     # an infeasible point; neither is an optimum
     moved = fast & ((u - P.u_nom).abs().amax(-1) > 0)

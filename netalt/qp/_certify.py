@@ -272,11 +272,14 @@ def scalar_certificate(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
         prim = torch.maximum(prim, (cu / (cu.abs() + u.abs() + P.hi.abs() + 1e-300)).amax(-1))
         prim = torch.maximum(prim, (cl / (cl.abs() + u.abs() + P.lo.abs() + 1e-300)).amax(-1))
         zn += [zu.amin(-1), zl.amin(-1)]
-    zmin = torch.stack(zn, -1).amin(-1)
-    zpos = torch.stack([y0.clamp(min=0), y1.clamp(min=0)], -1).amax(-1)
+    zmin = zn[0]
+    for x in zn[1:]:
+        zmin = torch.minimum(zmin, x)
+    zpos = torch.maximum(y0, y1).clamp(min=0)
     stat = R.abs().amax(-1) / (sd + 1e-300)
     f = 0.25 * _rsum(r * r)
     comp = comp / (f + 1e-300)
-    fin = torch.isfinite(t0) & torch.isfinite(t1) & torch.isfinite(R).all(-1) & torch.isfinite(sd) \
-        & torch.isfinite(comp)
+    # one test for every term: a sum is finite only if each part is (an overflow of the sum
+    # itself only sends the agent to the general certificate)
+    fin = torch.isfinite(t0 + t1 + sd + comp + _rsum(R))
     return fin & (zmin >= -tol * (zpos + rmax)) & (stat <= tol) & (comp <= tol) & (prim <= tol)

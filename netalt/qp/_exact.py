@@ -81,7 +81,8 @@ def solve_exact_problem(P: Problem, tol: float):
     Returns
     -------
     u : (N, m) tensor; feasible : (N,) bool; infeasible_fallback : (N,) bool;
-    n_bisect : int (bisection iterations run)
+    n_bisect : int (bisection iterations run); projected : (N,) bool (the answer is
+    ``Proj_U(u_nom)``, at which the rule holds exactly: optimal without further check)
     """
     N, m = P.N, P.m
     h, p, s, u0 = P.h_scalar, P.p, P.s, P.u_nom
@@ -91,6 +92,9 @@ def solve_exact_problem(P: Problem, tol: float):
     feasible = f_star <= tol
     todo = (g0 > 0) & feasible
     infeas = ~feasible
+    # Proj_U(u_t) meets the rule exactly: it minimises |u - u_t|^2 over U, so over the smaller
+    # set too (no other check needed: U holds by construction, the rule by g0 <= 0)
+    projected = (g0 <= 0) & feasible
     # infeasible -> violation minimiser (fallback 1)
     u = torch.where(infeas.unsqueeze(-1), u_v, u)
     n_bisect = 0
@@ -101,7 +105,7 @@ def solve_exact_problem(P: Problem, tol: float):
         miss = todo & (_g(P, u) > tol)
         todo = miss
         if not bool(todo.any()):
-            return u, feasible, infeas, 0
+            return u, feasible, infeas, 0, projected
     if P.kind == "norm" and bool(todo.any()):
         u_cf, ok_cf = _norm_closed_form(P, u0, todo, tol)
         u = torch.where((todo & ok_cf).unsqueeze(-1), u_cf, u)
@@ -134,7 +138,7 @@ def solve_exact_problem(P: Problem, tol: float):
         ub = torch.where(use_v.unsqueeze(-1), u_v[idx], ub)
         u = u.clone()
         u[idx] = ub
-    return u, feasible, infeas, n_bisect
+    return u, feasible, infeas, n_bisect, projected
 
 
 def _norm_closed_form(P: Problem, u0: torch.Tensor, todo: torch.Tensor, tol: float):

@@ -26,6 +26,7 @@ __all__ = ["solve_general", "CERT_TOL"]
 #: relative KKT tolerance of the certificate (stationarity, complementarity, primal)
 CERT_TOL = 1e-10
 _SLACK = 1e-12  # relative loosening of the violation level in stage 2
+_PRIMAL_GUARD = 1e-8  # relative primal residual above which a point is no candidate at all
 
 
 def _certified_solve(K: Conic, tol: float):
@@ -46,8 +47,14 @@ def _certified_solve(K: Conic, tol: float):
     Ki = K.subset(idx)
     e, z, w, done, it = ipm(Ki, zero[idx])
     ep, zp, okp = polish(Ki, e, z, z > w)
-    cp = certify(Ki, ep, zp, tol=tol, primal=False)[0] & okp
-    ci = certify(Ki, e, z, tol=tol, primal=False)[0]
+    # the primal test at tol belongs to the caller (untranslated coordinates), but a point
+    # that leaves the feasible set by more than rounding is never an answer: a Newton polish
+    # on a singular KKT system (a violation problem whose minimisers form a subspace) can
+    # jump far outside U while its stationarity and complementarity look perfect
+    okc, _, _, pr = certify(Ki, ep, zp, tol=tol, primal=False)
+    cp = okc & okp & (pr <= _PRIMAL_GUARD)
+    okc, _, _, pr = certify(Ki, e, z, tol=tol, primal=False)
+    ci = okc & (pr <= _PRIMAL_GUARD)
     e_out[idx] = torch.where(cp[:, None], ep, e)
     z_out[idx] = torch.where(cp[:, None], zp, z)
     ok[idx] = cp | ci
@@ -109,6 +116,24 @@ def _snap(P: Problem, u: torch.Tensor) -> torch.Tensor:
     return u
 
 
+def _violation_minimiser(P: Problem, S: Scaled):
+    """The violation problem's interior-point answer ``(u (N, m), certified (N,), iters)``:
+    in the coordinates ``S`` (translated to u_t), and for the agents it does not certify in
+    untranslated ones (units of sigma ~ the size of U and u_t; the translated ones measure e
+    in units of the distance from u_t to the rule, which can be 1e4 times the ball or box)."""
+    ev, _, ok, it = _certified_solve(_violation_problem(S.conic), CERT_TOL)
+    u = S.to_u(ev)
+    n_it = int(it.max()) if it.numel() else 0
+    idx = (~ok).nonzero().squeeze(-1)
+    if idx.numel():
+        Sv = Scaled(P.subset(idx), trust=S.trust, translate=False)
+        e2, _, ok2, it2 = _certified_solve(_violation_problem(Sv.conic), CERT_TOL)
+        u[idx] = torch.where(ok2[:, None], Sv.to_u(e2), u[idx])
+        ok[idx] = ok2
+        n_it = max(n_it, int(it2.max()))
+    return u, ok, n_it
+
+
 def solve_general(P: Problem, tol: float):
     """Solve every agent of ``P`` (any H, U, rows).
 
@@ -142,16 +167,13 @@ def solve_general(P: Problem, tol: float):
         Pi = P.subset(idx)
         Si = Scaled(Pi, trust=(P.kind == "none"))
         Ki = Si.conic
-        V = _violation_problem(Ki)
-        ev, zv, okv, itv = _certified_solve(V, CERT_TOL)
-        n_it = max(n_it, int(itv.max()))
-        # polish and certify the violation minimiser centred on it (as for the main problem)
-        uv = Si.to_u(ev)
+        uv, okv, itv = _violation_minimiser(Pi, Si)
+        n_it = max(n_it, itv)
         Sc = Scaled(Pi, trust=Si.trust, centre=uv)
         ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
         uv = torch.where(okc[:, None], Sc.to_u(ec), uv)
         okv = okv | okc
-        ev = torch.where(okc[:, None], Si.to_e(uv), ev)
+        ev = Si.to_e(uv)
         Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
         fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
         fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)

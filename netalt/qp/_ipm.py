@@ -24,6 +24,8 @@ MAX_ITERS = 150
 _STEP = 0.99  # fraction to the boundary
 _EPS = 1e-13  # relative residuals at which the interior point stops
 _DIVERGED = 1e10
+_STALL = 5  # iterations without a tenfold gain in the worst relative residual ...
+_STALL_RES = 1e-6  # ... at which an agent below this residual stops
 
 
 @dataclass
@@ -87,6 +89,23 @@ def _max_step(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
     return ratio.amin(-1).clamp(max=1.0)
 
 
+def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 10):
+    """Step length per agent with the primal residual ``c(e) + w`` not growing: a curved row's
+    residual after a step is ``(1 - a) rp + a^2 de^T Q de``, not the linear model's
+    ``(1 - a) rp``, and a full step from far outside a small ball can multiply it (the iterates
+    then wander by 1e3 for 150 iterations). Halve ``a`` until the residual is at most
+    ``(1 - a / 2)`` times the old one, or at the rounding level of the row."""
+    r0 = rp.abs().amax(-1)
+    floor = 1e-14 * (1 + w.abs().amax(-1))
+    for _ in range(halvings):
+        r1 = (values(K, e + alpha[:, None] * de) + w + alpha[:, None] * dw).abs().amax(-1)
+        bad = (r1 > (1 - 0.5 * alpha) * r0) & (r1 > floor) & (alpha > 0)
+        if not bool(bad.any()):
+            break
+        alpha = torch.where(bad, 0.5 * alpha, alpha)
+    return alpha
+
+
 def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
     """Mehrotra predictor-corrector from ``e0`` (infeasible start through slacks ``w``).
 
@@ -104,6 +123,8 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
     done = torch.zeros(N, dtype=torch.bool, device=dev)
     iters = torch.zeros(N, dtype=torch.long, device=dev)
     stopped = torch.zeros(N, dtype=torch.bool, device=dev)
+    best = torch.full((N,), float("inf"), dtype=dt, device=dev)
+    since = torch.zeros(N, dtype=torch.long, device=dev)
     C = w.shape[1]
     for _ in range(max_iters):
         act = (~done & ~stopped).nonzero().squeeze(-1)
@@ -121,8 +142,15 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
         sp = 1 + wa.abs().amax(-1)
         fscale = (torch.einsum("nij,ni,nj->n", Ka.F, ea, ea).abs() + (Ka.phi * ea).sum(-1).abs()
                   + (za * (ca.abs() + wa)).sum(-1) + Ka.const() + 1e-300)
-        conv = ((rd.abs().amax(-1) <= _EPS * sd) & (rp.abs().amax(-1) <= _EPS * sp)
-                & (mu * C <= _EPS * fscale))
+        res = torch.maximum(torch.maximum(rd.abs().amax(-1) / sd, rp.abs().amax(-1) / sp), mu * C / fscale)
+        conv = res <= _EPS
+        # stalled at the rounding floor (the stationarity of a row with a large multiplier
+        # stops near 1e-9): no tenfold gain in _STALL iterations; the polish and the
+        # certificate decide on the point reached
+        gain = res < 0.1 * best[act]
+        best[act] = torch.where(gain, res, best[act])
+        since[act] = torch.where(gain, torch.zeros_like(since[act]), since[act] + 1)
+        conv = conv | ((since[act] >= _STALL) & (res <= _STALL_RES))
         done[act] = conv
         # multipliers beyond 1e10 (rows are normalised): most likely infeasible, stop it (the
         # violation problem decides; a feasible one is solved there too)
@@ -160,6 +188,7 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
         alpha = (_STEP * torch.minimum(_max_step(wa, dw), _max_step(za, dz))).clamp(max=1.0)
         fin = torch.isfinite(de).all(-1) & torch.isfinite(dw).all(-1) & torch.isfinite(dz).all(-1)
         alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
+        alpha = _backtrack(Ka, ea, wa, torch.nan_to_num(de), torch.nan_to_num(dw), rp, alpha)
         e[act] = ea + alpha[:, None] * torch.nan_to_num(de)
         w[act] = torch.clamp(wa + alpha[:, None] * torch.nan_to_num(dw), min=1e-300)
         z[act] = torch.clamp(za + alpha[:, None] * torch.nan_to_num(dz), min=1e-300)

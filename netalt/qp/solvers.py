@@ -63,16 +63,22 @@ def _scalar_ok(P: Problem) -> torch.Tensor:
         mags += [P.lo.abs().amax(-1), P.hi.abs().amax(-1)]
     elif P.kind == "norm":
         mags.append(P.r)
-    big = torch.stack(mags, -1).amax(-1)
-    nz = torch.stack([torch.where(x > 0, x, torch.full_like(x, hi)) for x in mags], -1).amin(-1)
-    return P.is_scalar & (big < hi) & (nz > lo)
+    ok = P.is_scalar
+    for x in mags:  # every magnitude below hi, every nonzero one above lo
+        ok = ok & (x < hi) & ((x > lo) | (x == 0))
+    return ok
 
 
-def _scalar_certified(Q: Problem, u: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-    """(N,) bool: the candidates ``cand`` whose closed-form answer is KKT-certified: by the
-    closed-form certificate, and those it rejects by the general one (which can still accept
-    what the closed form cannot decide, e.g. nearly parallel active gradients)."""
-    ok = cand & _certify.scalar_certificate(Q, u, CERT_TOL)
+def _scalar_certified(Q: Problem, u: torch.Tensor, cand: torch.Tensor, proj: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: the candidates ``cand`` whose closed-form answer is optimal: ``Proj_U(u_t)``
+    where the rule holds there exactly (``proj``: optimal by construction), else KKT-certified
+    by the closed-form certificate, and those it rejects by the general one (which can still
+    accept what the closed form cannot decide, e.g. nearly parallel active gradients)."""
+    ok = cand & proj
+    idx = (cand & ~ok).nonzero().squeeze(-1)
+    if idx.numel():
+        Qi = Q if idx.numel() == Q.N else Q.subset(idx)
+        ok[idx] = _certify.scalar_certificate(Qi, u[idx], CERT_TOL)
     rest = (cand & ~ok).nonzero().squeeze(-1)
     if rest.numel():
         ok[rest] = _certify.certificate(Q.subset(rest), u[rest], CERT_TOL)[0]
@@ -94,8 +100,8 @@ def exact_answers(P: Problem, tol: float):
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
         Q = P if idx.numel() == N else P.subset(idx)
-        us, fs, infs, _ = _exact.solve_exact_problem(Q, tol)
-        ok = _scalar_certified(Q, us, fs & ~infs)
+        us, fs, infs, _, proj = _exact.solve_exact_problem(Q, tol)
+        ok = _scalar_certified(Q, us, fs & ~infs, proj)
         # infeasible verdicts of the closed form are exact (closed-form minimum over U)
         ok = ok | infs
         u[idx] = us
