@@ -73,11 +73,7 @@ def test_fuzz_theorem1_undirected(data):
     _run(case)
 
 
-_DEGENERATE_BOX = pytest.mark.xfail(strict=True, reason="the open qp finding of test_qp_degenerate_box_finding "
-                                   "(a box of zero width in one coordinate: a feasible optimum labelled 'safe')")
-
-
-@pytest.mark.parametrize("seed", [3, pytest.param(8, marks=_DEGENERATE_BOX), 15, 42, 77])
+@pytest.mark.parametrize("seed", [3, 8, 15, 42, 77])
 def test_fuzz_fixed_seeds(seed):
     """A handful of campaign seeds, replayed exactly (``scripts/fuzz.py --case SEED``)."""
     _run(fuzz.draw_case(fuzz.RngPick(seed), max_steps=3))
@@ -362,11 +358,9 @@ def test_qp_check_poses_the_command_mode_qp():
     assert inv.check_qp(case, wrong, samples=8, seed=4)[0] != []
 
 
-@pytest.mark.xfail(strict=True, reason="open finding of the second campaign (seed 5), owner qp: with a box "
-                   "of zero width in one coordinate the exact solver labels the optimum Proj_U(u_t), which "
-                   "meets the rule with margin 1, 'safe' (fallback 3) and infeasible")
 def test_qp_degenerate_box_finding():
-    """Minimal form of seed 5 (a unicycle's command box [-0.0056, 0] x [0, 0], linear rule):
+    """Finding of the second campaign (seed 5), fixed: Proj_U(u_t) meeting the rule exactly is
+    the optimum without a certificate (the general one failed on the zero-width box). Minimal form of seed 5 (a unicycle's command box [-0.0056, 0] x [0, 0], linear rule):
     U = [-1, 0] x [0, 0], rule u1 + u2 - 1 <= 0, target (2, 2). The optimum is u = (0, 0)
     (the projection of the target, rule value -1); the same problem with U = [-1, 0] x
     [0, 1e-12] is answered feasible with fallback 0."""
