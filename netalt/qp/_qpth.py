@@ -47,6 +47,7 @@ _FAR = 1e3  # padding rows e_1.x <= far (qpth goes wrong on an all-zero row: tes
 STEP_TOL = 1e-4
 FEAS_TOL = 1e-6
 KKT_TOL = 1e-6
+_QP_TOL = 1e-7  # a qpth answer is its QP's KKT point to this (relative), else it is solved again
 _ACT_TOL = 1e-7  # a QP row within this of equality counts as active for the multiplier fit
 _ARMIJO = 1e-4
 _HALVINGS = 10
@@ -121,10 +122,15 @@ def _subproblem(K: Conic, e: torch.Tensor, z: torch.Tensor, M: torch.Tensor, har
     jn = torch.linalg.vector_norm(J, dim=-1)
     use = jn > 1e-14
     safe = torch.where(use, jn, torch.ones_like(jn))
-    # a row without gradient cannot be linearised: it is left to its slack (0.x - t <= -c), so an
-    # agent whose violated row has no gradient never meets FEAS_TOL and goes to the exact solver
-    Gq = torch.where(use[..., None], J / safe[..., None], torch.zeros_like(J))
-    hq = torch.where(use, (J * e[:, None]).sum(-1) - c, -c) / safe
+    # a row without gradient cannot be linearised: a far padding row e_1.x <= e_1.e + far instead
+    # (left to its slack alone, 0.x - t <= -c, it was parallel to t >= 0: qpth's KKT matrix went
+    # singular as the agent converged, and torch's LU raised for the whole batch); an agent whose
+    # violated row has no gradient is stopped by the caller (the exact solver decides)
+    far = _FAR * (1 + torch.linalg.vector_norm(e, dim=-1) + torch.linalg.vector_norm(q, dim=-1))
+    e1 = torch.zeros(m, dtype=e.dtype, device=e.device)
+    e1[0] = 1.0
+    Gq = torch.where(use[..., None], J / safe[..., None], e1.expand(N, Cq, m))
+    hq = torch.where(use, ((J * e[:, None]).sum(-1) - c) / safe, (e[:, :1] + far[:, None]).expand(N, Cq))
     Gs = torch.cat([Gq, K.G[:, hard:]], 1)
     hs = torch.cat([hq, K.h[:, hard:]], 1)
     ns = Gs.shape[1]
@@ -150,6 +156,35 @@ def _qp_multipliers(W, q, G, h, x):
     r = -(torch.einsum("nij,nj->ni", W, x) + q)
     z = torch.linalg.lstsq(A, r.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
     return torch.where(act, z.clamp(min=0), torch.zeros_like(z)), act
+
+
+def _qp_solved(W, q, G, h, x) -> torch.Tensor:
+    """(N,) bool: ``x`` is a KKT point of its QP to ``_QP_TOL`` (primal rows, least-squares
+    multipliers >= 0 with stationarity, complementarity), relative to the terms' size."""
+    fin = torch.isfinite(x).all(-1)
+    xs = torch.where(fin[:, None], x, torch.zeros_like(x))
+    scale = 1 + torch.linalg.vector_norm(xs, dim=-1) + torch.linalg.vector_norm(q, dim=-1)
+    slack = torch.einsum("nlm,nm->nl", G, xs) - h
+    z, _ = _qp_multipliers(W, q, G, h, xs)
+    stat = torch.einsum("nij,nj->ni", W, xs) + q + torch.einsum("nlm,nl->nm", G, z)
+    ok = (slack.amax(-1) <= _QP_TOL * scale) & (torch.linalg.vector_norm(stat, dim=-1) <= _QP_TOL * scale)
+    return fin & ok & ((z * slack.abs()).sum(-1) <= _QP_TOL * scale * scale)
+
+
+def _solve_qps(W, q, G, h, stats: QpthStats) -> torch.Tensor:
+    """The QPs in one batched qpth call, and once more (a second call) for the agents whose
+    answer is not a KKT point of their QP while others' are: qpth returns the whole batch's
+    current iterates when torch's LU fails on one agent's KKT matrix (a degenerate vertex as
+    that agent converges; measured: 18 of 95 feasible agents of one batch left unconverged)."""
+    x = qp_call(W, q, G, h, stats)
+    ok = _qp_solved(W, q, G, h, x)
+    if bool(ok.any()) and not bool(ok.all()):
+        idx = (~ok).nonzero().squeeze(-1)
+        x2 = qp_call(W[idx], q[idx], G[idx], h[idx], stats)
+        ok2 = _qp_solved(W[idx], q[idx], G[idx], h[idx], x2) | ~torch.isfinite(x[idx]).all(-1)
+        x = x.clone()
+        x[idx] = torch.where(ok2[:, None], x2, x[idx])
+    return x
 
 
 def _merit(K: Conic, e: torch.Tensor, rho: torch.Tensor):
@@ -212,7 +247,7 @@ def _iterate(K: Conic, e, z, M, hard: int, stats: QpthStats):
     N, m = e.shape
     Cq, L = K.Q.shape[1], K.G.shape[1]
     W, q, G, h, jn = _subproblem(K, e, z, M, hard)
-    xt = qp_call(W, q, G, h, stats)
+    xt = _solve_qps(W, q, G, h, stats)
     fin = torch.isfinite(xt).all(-1) & (xt.abs() < 1e150).all(-1)
     xt = torch.where(fin[:, None], xt, torch.cat([e, torch.zeros_like(xt[:, m:])], 1))
     zl, act = _qp_multipliers(W, q, G, h, xt)
@@ -235,6 +270,7 @@ def _iterate(K: Conic, e, z, M, hard: int, stats: QpthStats):
     # the linearised rows contain the convex rows they linearise: a QP that needs a slack means
     # an empty feasible set (or a multiplier above M): stop, the exact solver decides
     elastic = xt[:, m:].amax(-1) > FEAS_TOL * M
+    elastic |= ((jn == 0) & (values(K, e)[:, :Cq] > FEAS_TOL)).any(-1)  # a violated row without gradient
     alive = fin & (ok | done) & ~elastic
     done &= ~elastic
     z = torch.where(alive[:, None], zq, z)
