@@ -15,6 +15,7 @@ helpers' arrivals and how often the barrier changed an input or relaxed the rule
     python examples/platoon_wheel.py --quick          # 300 m course, four runs
     python examples/platoon_wheel.py                  # 1000 m, the same four runs
     python examples/platoon_wheel.py --study --out results/platoon_wheel   # w_L/w_h sweep, figure
+    python examples/platoon_wheel.py --ratios 1e3 1e4 --brake 20   # baseline + rule at these ratios
 """
 from __future__ import annotations
 
@@ -46,25 +47,35 @@ def leader_goal() -> float:
     return Rider().draft_speed(3.0, R)
 
 
-def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int) -> dict:
+def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int,
+             brake: float = 0.0, leader_speed: float | None = None) -> dict:
+    """The platoon scenario of this study; ``brake > 0`` [W/kg] lets every rider brake down to
+    ``u = -brake`` (docs/platoon.md, "Riders that can brake"); ``leader_speed`` replaces the
+    leader's target (default :func:`leader_goal`)."""
     spec = get_builtin("platoon")
     n = len(spec["agents"]["initial"])
     spec["agents"]["goals"] = [[finish]] * n
     spec["steps"] = steps
     spec["couplings"][0]["r_max"] = R_MAX
-    spec["certificate"]["speeds"] = [leader_goal()] + [10.5] * (n - 1)
+    spec["certificate"]["speeds"] = [leader_speed or leader_goal()] + [10.5] * (n - 1)
     spec["agents"]["weights"] = [float(ratio)] + [1.0] * (n - 1)
     spec["rule"] = {"enabled": rule}
     if max_gap:
         spec["barriers"] = [{"type": "wheel_gap", "agents": 0, "max_gap": max_gap, "alpha1": 0.5, "alpha2": 0.5}]
     if horizon:
         spec["horizon"] = horizon
+    if brake:
+        spec["bounds"]["lower"] = -float(brake)
     return spec
 
 
-def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100) -> dict:
-    b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps))
-    tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator)
+def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100, brake=0.0, leader_speed=None,
+            recorders=()) -> dict:
+    """One run: the leader's arrival and final wheel gap, the helpers' arrivals, the barrier's
+    counts; ``_traj`` (t, x, u) for the figures and ``_trajectory`` the whole run."""
+    b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps, brake=brake,
+                       leader_speed=leader_speed))
+    tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator, recorders=recorders)
     t, x = tr.t, tr.x[:, 0]
     k = np.nonzero(x[:, 0, 0] >= finish)[0]
     k = int(k[0]) if k.size else len(t) - 1
@@ -79,6 +90,7 @@ def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps
         "rule_relaxed_frac": float(st["rule_relaxed"].mean()) if "rule_relaxed" in st else 0.0,
         "barrier_violated_steps": int(st["barrier_violated"].any(-1).sum()) if "barrier_violated" in st else 0,
         "_traj": (t, x, st["u"][:, 0, :, 0]),
+        "_trajectory": tr,
     }
 
 
@@ -109,11 +121,12 @@ def study(out: str, *, finish: float, steps: int) -> list[dict]:
     print(table)
     with open(os.path.join(out, "platoon_wheel_table.md"), "w") as fh:
         fh.write(table + "\n")
-    _figure(rows, os.path.join(out, "platoon_wheel.png"))
+    figure(rows, os.path.join(out, "platoon_wheel.png"))
     return rows
 
 
-def _figure(rows, path):
+def figure(rows, path):
+    """Leader speed, mean helper power, leader wheel gap over time, and the time gained per ratio."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -130,7 +143,8 @@ def _figure(rows, path):
         ax[2].plot(t, ahead, ls, label=lab)
     on = [r for r in rows if r["rule"]]
     off = {r["ratio"]: r for r in rows if not r["rule"]}
-    ax[3].semilogx([r["ratio"] for r in on], [off[r["ratio"]]["leader_arrival_s"] - r["leader_arrival_s"] for r in on], "o-")
+    first = next(iter(off.values()))  # the no-rule run of the same ratio, else the first one
+    ax[3].semilogx([r["ratio"] for r in on], [off.get(r["ratio"], first)["leader_arrival_s"] - r["leader_arrival_s"] for r in on], "o-")
     ax[0].set(xlabel="t [s]", ylabel="leader speed [m/s]")
     ax[1].set(xlabel="t [s]", ylabel="mean helper power [W/kg]")
     ax[2].set(xlabel="t [s]", ylabel="leader's wheel gap [m]")
@@ -141,27 +155,48 @@ def _figure(rows, path):
     plt.close(fig)
 
 
+HEADER = ("| w_L/w_h | rule | max_gap | horizon | brake | leader arrival [s] | gap at finish [m] | largest gap [m] | helpers [s] | "
+          "re-solved | rule relaxed | barrier violated steps |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def row(ratio, rule, gap, hz, **kw) -> str:
+    """One run of :func:`run_one` as a row of :data:`HEADER`."""
+    t0 = time.time()
+    r = run_one(ratio, rule=rule, max_gap=gap, horizon=hz, **kw)
+    t, x, _ = r["_traj"]
+    k = int(np.searchsorted(t, r["leader_arrival_s"]))  # up to the leader's finish
+    ahead = np.where(x[:k, 1:, 0] > x[:k, :1, 0], x[:k, 1:, 0] - x[:k, :1, 0], np.inf).min(1) - BIKE
+    return (f"| {ratio:g} | {rule} | {gap} | {hz} | {kw.get('brake', 0.0):g} | {r['leader_arrival_s']:.2f} | "
+            f"{r['gap_at_finish_m']:.2f} | {ahead.max():.2f} | {', '.join(f'{v:.1f}' for v in r['helper_arrival_s'])} | "
+            f"{r['resolved_frac']:.3f} | {r['rule_relaxed_frac']:.3f} | {r['barrier_violated_steps']} |  ({time.time() - t0:.0f} s)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="300 m course")
-    ap.add_argument("--horizon", type=float, default=None, help="also run w = 1e3 with look-ahead terms [s]")
+    ap.add_argument("--horizon", type=float, default=None, help="look-ahead benefit terms [s] (default: one-step)")
     ap.add_argument("--study", action="store_true", help="the w_L/w_h sweep with and without the rule")
     ap.add_argument("--out", default="results/platoon_wheel")
+    ap.add_argument("--ratios", type=float, nargs="+", default=None,
+                    help="run the no-rule baseline and the rule at these w_L/w_h (with --brake, --max-gap, ...)")
+    ap.add_argument("--brake", type=float, default=0.0, help="riders can brake down to u = -BRAKE [W/kg]")
+    ap.add_argument("--max-gap", type=float, default=1.0, help="the WheelGap barrier's max_gap [m] (0: no barrier)")
+    ap.add_argument("--leader-speed", type=float, default=None, help="the leader's target [m/s] (default: one wheel's draft)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
     if args.study:
         return study(args.out, finish=finish, steps=steps)
-    configs = CONFIGS + ([(1e3, True, 1.0, args.horizon)] if args.horizon else [])
-    print(f"leader goal {leader_goal():.2f} m/s, course {finish:g} m")
-    print("| w_L/w_h | rule | max_gap | horizon | leader arrival [s] | gap at finish [m] | helpers [s] | re-solved | rule relaxed | barrier violated steps |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for ratio, rule, gap, hz in configs:
-        t0 = time.time()
-        r = run_one(ratio, rule=rule, max_gap=gap, horizon=hz, finish=finish, steps=steps)
-        print(f"| {ratio:g} | {rule} | {gap} | {hz} | {r['leader_arrival_s']:.2f} | {r['gap_at_finish_m']:.2f} | "
-              f"{', '.join(f'{v:.1f}' for v in r['helper_arrival_s'])} | {r['resolved_frac']:.3f} | "
-              f"{r['rule_relaxed_frac']:.3f} | {r['barrier_violated_steps']} |  ({time.time() - t0:.0f} s)", flush=True)
+    kw = dict(finish=finish, steps=steps, brake=args.brake, leader_speed=args.leader_speed)
+    gap = args.max_gap or None
+    if args.ratios:
+        configs = [(1.0, False, gap, None)] + [(r, True, gap, args.horizon) for r in args.ratios]
+    else:
+        configs = CONFIGS + ([(1e3, True, 1.0, args.horizon)] if args.horizon else [])
+    print(f"leader goal {args.leader_speed or leader_goal():.2f} m/s, course {finish:g} m")
+    print(HEADER)
+    for ratio, rule, g, hz in configs:
+        print(row(ratio, rule, g, hz, **kw), flush=True)
 
 
 if __name__ == "__main__":

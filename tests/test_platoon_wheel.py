@@ -7,31 +7,44 @@ import torch
 
 from netalt import Drafting, Rider
 
-EX = pathlib.Path(__file__).resolve().parents[1] / "examples" / "platoon_wheel.py"
+EX = pathlib.Path(__file__).resolve().parents[1] / "examples"
+KW = dict(finish=300.0, steps=340)
 
 
-@pytest.fixture(scope="module")
-def mod():
-    spec = importlib.util.spec_from_file_location("platoon_wheel", EX)
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, EX / f"{name}.py")
     m = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(m)
     return m
 
 
 @pytest.fixture(scope="module")
-def runs(mod):
+def mod():
+    return _load("platoon_wheel")
+
+
+@pytest.fixture(scope="module")
+def one_thread():
     n = torch.get_num_threads()
     torch.set_num_threads(1)
-    try:
-        kw = dict(finish=300.0, steps=340)
-        return {
-            "base": mod.run_one(1.0, rule=False, **kw),
-            "equal": mod.run_one(1.0, rule=True, **kw),
-            "hi": mod.run_one(1e3, rule=True, **kw),
-            "hi_nobarrier": mod.run_one(1e3, rule=True, max_gap=None, **kw),
-        }
-    finally:
-        torch.set_num_threads(n)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def terms(one_thread):
+    """The w = 1e3 run with the rule's terms recorded (examples/platoon_rule_terms.py)."""
+    return _load("platoon_rule_terms").rule_terms(1e3, **KW)
+
+
+@pytest.fixture(scope="module")
+def runs(mod, terms, one_thread):
+    return {
+        "base": mod.run_one(1.0, rule=False, **KW),
+        "equal": mod.run_one(1.0, rule=True, **KW),
+        "hi": terms["run"],
+        "hi_nobarrier": mod.run_one(1e3, rule=True, max_gap=None, **KW),
+    }
 
 
 def test_calibration_against_the_literature():
@@ -55,3 +68,30 @@ def test_rule_never_slower_than_the_same_nominal_and_equal_weights_change_nothin
     base, eq, hi = runs["base"], runs["equal"], runs["hi"]
     assert hi["leader_arrival_s"] <= base["leader_arrival_s"]
     assert abs(eq["leader_arrival_s"] - base["leader_arrival_s"]) <= 1e-3 * base["leader_arrival_s"]
+
+
+def test_why_the_gain_is_small_the_rules_terms(terms):
+    """docs/platoon.md, "Why the gain is small at w = 1e3": every domestique's rule is infeasible
+    (no power in U offsets the benefit term's state part), so each applies the violation
+    minimiser; at a steady speed that holds the rider dt-ish above its own target, by
+    |slope| sqrt(v^2 + v0^2) / (1/dt + sigma1 + sigma2), which the runs' medians must match."""
+    excess = _load("platoon_rule_terms").excess
+    helpers = range(1, 4)
+    for i in helpers:
+        assert terms["infeasible"][i] >= 0.85, i
+        assert terms["ben_state"][i] > 10 * 4.5 * abs(terms["ben_slope"][i]), i  # far beyond what 0..4.5 W/kg offsets
+    # the front rider sets the line's pace; its excess over its own target is predicted
+    front = 3
+    measured = (2 * terms["V"][front]) ** 0.5
+    predicted = excess(terms["ben_slope"][front], terms["v"][front])
+    assert abs(measured - predicted) <= 0.2 * predicted
+    assert predicted < 0.05  # m/s: why the line (and the leader) gains so little at w = 1e3
+    assert abs(terms["ben_slope"][front]) < abs(terms["ben_slope"][1]) / 5  # its wake reaches the leader over 5 m
+
+
+def test_riders_that_can_brake_keep_the_leader_in_the_wheel_at_1e4(mod, one_thread):
+    """Without brakes (u >= 0) the rider ahead cannot wait and the leader is dropped at w = 1e4."""
+    free = mod.run_one(1e4, rule=True, **KW)
+    brakes = mod.run_one(1e4, rule=True, brake=20.0, **KW)
+    assert free["gap_at_finish_m"] > 3.0
+    assert brakes["gap_at_finish_m"] <= 1.05 and brakes["barrier_violated_steps"] <= 10
