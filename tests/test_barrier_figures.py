@@ -142,3 +142,13 @@ def test_live_logger_draws_the_spec_barriers(tmp_path):
     assert sorted(rings) == [0, 1, 2]
     for i, ring in enumerate(rings[2]):
         np.testing.assert_allclose(np.linalg.norm(np.asarray(ring) - (x[i] + 0.2), axis=1), 0.25, rtol=1e-5)
+
+
+def test_animation_of_a_run_with_barriers(run, tmp_path):
+    from PIL import Image
+
+    from netalt.plots import animate_run
+
+    path = animate_run(run["traj"], str(tmp_path / "bar.gif"), max_frames=4, dpi=40)
+    with Image.open(path) as im:
+        assert im.n_frames == 4

@@ -95,3 +95,28 @@ def test_riders_that_can_brake_keep_the_leader_in_the_wheel_at_1e4(mod, one_thre
     brakes = mod.run_one(1e4, rule=True, brake=20.0, **KW)
     assert free["gap_at_finish_m"] > 3.0
     assert brakes["gap_at_finish_m"] <= 1.05 and brakes["barrier_violated_steps"] <= 10
+
+
+def test_batch_of_wheel_holding_platoons_equals_the_single_builds(mod, one_thread):
+    """The batched build of the barrier-carrying platoon (CruiseGoal + WheelGap, two weight ratios)
+    runs like each single build, scenario by scenario (tests/test_spec_build.py covers the
+    built-in scenarios, which have no barriers); scenarios with different barriers do not batch."""
+    import numpy as np
+
+    from netalt import CruiseGoal, simulate
+    from netalt.scenarios import ScenarioError, build
+
+    specs = [mod.spec_for(r, rule=True, max_gap=1.0, horizon=None, finish=300.0, steps=8) for r in (1.0, 1e3)]
+    batch = build(specs, batched=True)
+    assert isinstance(batch.net.certificate, CruiseGoal) and [type(b).__name__ for b in batch.filter.barriers] == ["WheelGap"]
+    tb = simulate(batch.filter, batch.x0, steps=8)
+    for i, spec in enumerate(specs):
+        one = build(spec)
+        ts = simulate(one.filter, one.x0, steps=8)
+        np.testing.assert_allclose(tb.x[:, i], ts.x[:, 0], rtol=1e-12, atol=1e-12)
+        for name in ("u", "phi2", "barrier_h_min", "barrier_resolved"):
+            np.testing.assert_allclose(tb.steps[name][:, i], ts.steps[name][:, 0], rtol=1e-12, atol=1e-12, err_msg=name)
+    assert not np.allclose(tb.steps["u"][:, 0], tb.steps["u"][:, 1])  # the two ratios do differ
+    other = mod.spec_for(1.0, rule=True, max_gap=2.0, horizon=None, finish=300.0, steps=8)
+    with pytest.raises(ScenarioError, match="batchable"):
+        build([specs[0], other], batched=True)

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..barriers.shapes import BarrierShapes, shapes_of
 from ..runview import RunView
 from ._base import agent_style, pyplot, view_of
+from .barriers import draw_barriers
 from .world import draw_edges
 
 __all__ = ["animate_run", "frame_steps"]
@@ -62,9 +64,11 @@ def animate_run(run, path: str, *, fps: int = 15, max_frames: int = 120, dpi: in
     if v.goals is not None and not one_d:
         g = v.plane(v.goals)
         ax.scatter(g[:, 0], g[:, 1], marker="*", s=150, c=cols, edgecolors="k", linewidths=0.5, zorder=2)
+    shapes = shapes_of(v)  # obstacles and walls once, the distance circles every frame
+    draw_barriers(ax, BarrierShapes(obstacles=shapes.obstacles, walls=shapes.walls))
     trails = [ax.plot([], [], color=cols[i], lw=1.4, zorder=2)[0] for i in range(v.n)] if trail else []
     dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=cols, s=50, edgecolors="k", linewidths=0.6, zorder=5)
-    lo, hi = _limits(xy)
+    lo, hi = _limits(np.concatenate([xy.reshape(-1, 2)] + [np.stack([w[0], w[1]]) for w in shapes.walls]))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     if one_d:
@@ -91,6 +95,8 @@ def animate_run(run, path: str, *, fps: int = 15, max_frames: int = 120, dpi: in
         dots.set_offsets(xy[k])
         if k < v.T:
             edges.extend(draw_edges(ax, v, int(k), xy[k], cols))
+        if shapes.distance:
+            edges.extend(draw_barriers(ax, BarrierShapes(distance=shapes.distance), positions=xy[k], colors=cols))
         if one_d:  # follow the riders along the road
             span = max(np.ptp(xy[k, :, 0]), 1.0)
             ax.set_xlim(xy[k, :, 0].min() - 0.3 * span, xy[k, :, 0].max() + 0.3 * span)
