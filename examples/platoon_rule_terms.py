@@ -14,6 +14,7 @@ per rider (medians over the run; rider 0 is the leader at the back, 3 the front 
 
     python examples/platoon_rule_terms.py --ratio 1e3            # 1000 m course
     python examples/platoon_rule_terms.py --ratio 1e3 --quick    # 300 m
+    python examples/platoon_rule_terms.py --ratio 1 10 100 1e3 1e6  # and the front rider, ratio by ratio
 """
 from __future__ import annotations
 
@@ -104,14 +105,31 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def front_rows(results: list) -> str:
+    """One row per ratio: the leader's arrival, the front rider's benefit slope, its speed above
+    its own target predicted by :func:`excess` and measured (``sqrt(2 V)``, medians)."""
+    lines = ["| w_L/w_h | leader arrival [s] | front rider's slope [1/(W/kg)] | predicted excess [m/s] | measured sqrt(2V) [m/s] | "
+             "helpers' rules infeasible |", "|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['ratio']:g} | {r['leader_arrival_s']:.2f} | {r['ben_slope'][-1]:.3g} | "
+                     f"{excess(r['ben_slope'][-1], r['v'][-1]):.4f} | {np.sqrt(2 * r['V'][-1]):.4f} | "
+                     f"{', '.join(f'{100 * f:.0f} %' for f in r['infeasible'][1:])} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--ratio", type=float, default=1e3, help="w_leader / w_helper")
+    ap.add_argument("--ratio", type=float, nargs="+", default=[1e3], help="w_leader / w_helper (several: a summary row each)")
     ap.add_argument("--quick", action="store_true", help="300 m course")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
-    print(table(rule_terms(args.ratio, finish=finish, steps=steps)))
+    results = []
+    for ratio in args.ratio:
+        results.append(rule_terms(ratio, finish=finish, steps=steps))
+        print(table(results[-1]), flush=True)
+    if len(results) > 1:
+        print(front_rows(results))
 
 
 if __name__ == "__main__":
