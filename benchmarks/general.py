@@ -22,7 +22,9 @@ again at the end).
 the first step (process CPU time, median of ``--reps`` calls of each stage on its own, the
 stage's inputs computed once beforehand): ``lie_terms``, the nominal controller, ``rule_rows``,
 ``qp.solve`` on the step's rows, the induced command, one RK4 step (four drift evaluations, each
-with its own neighbour search) and the whole filter call (edges, terms, nominal, rows, QP).
+with its own neighbour search) and the whole filter call (edges, terms, nominal, rows, QP);
+``rest`` = filter - qp.solve + rk4, the step without the QP, and its ratio to the single
+integrators' (recorders not included).
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ from pathlib import Path
 
 import torch
 
+import netalt
 from netalt import (Agent, DoubleIntegrator, HamiltonFilter, LookaheadGoal, Network, QuadraticGoal, Repulsion,
                     SingleIntegrator, Unicycle, simulate)
 from netalt.integrators import rk4
@@ -49,6 +52,8 @@ from netalt.step import take_step
 from netalt.terms import lie_terms
 
 ROOT = Path(__file__).resolve().parent.parent
+#: The checkout of the netalt being measured (PYTHONPATH may point at another one than this script's).
+LIB = Path(netalt.__file__).resolve().parent.parent
 
 
 class SlowInTheMud(Agent):
@@ -114,11 +119,14 @@ def measure(kind: str, n: int, steps: int) -> dict:
 STAGES = ("lie_terms", "nominal", "rule_rows", "qp.solve", "induced", "rk4", "filter")
 
 
-def _cpu_ms(fn, reps: int) -> float:
-    """Median process CPU time of ``reps`` calls of ``fn`` after one warm-up call, in ms."""
+def _cpu_ms(fn, reps: int, prep=None) -> float:
+    """Median process CPU time of ``reps`` calls of ``fn`` after one warm-up call, in ms;
+    ``prep()`` runs (untimed) before each call."""
     fn()
     ts = []
     for _ in range(reps):
+        if prep is not None:
+            prep()
         t0 = time.process_time()
         fn()
         ts.append(time.process_time() - t0)
@@ -148,7 +156,9 @@ def stages(kind: str, n: int, reps: int) -> dict:
         "rk4": lambda: rk4(net, x, up, dt),
         "filter": lambda: filt(x, up, t),
     }
-    return {name: _cpu_ms(calls[name], reps) for name in STAGES}
+    # Every call starts from the neighbour cache at x (the RK4 stages move it to other states),
+    # as the filter call of a step does: its search at x is the previous step's last one.
+    return {name: _cpu_ms(calls[name], reps, prep=lambda: net.edges(x)) for name in STAGES}
 
 
 def load_average() -> str:
@@ -159,12 +169,13 @@ def load_average() -> str:
 
 
 def commit() -> str:
-    """The checkout's short commit, with ``+changes`` when the tracked files differ from it."""
+    """The short commit of the netalt checkout being measured, with ``+changes`` when its tracked
+    files differ from it."""
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=LIB,
                               check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=ROOT, check=True).stdout.strip()
+                               text=True, cwd=LIB, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+changes" if dirty else "")
@@ -204,13 +215,19 @@ def step_table(sizes, steps: int) -> list[str]:
 
 
 def stage_table(sizes, reps: int) -> None:
+    """Print :data:`STAGES` per agent type; ``rest`` is the step without the QP (filter - qp.solve
+    + rk4) and ``rest ratio`` its ratio to the single integrators' (what the solver does not decide)."""
     print(f"\nCPU ms per stage on the state after the first step (median of {reps} calls each):")
-    print("| agents | n | " + " | ".join(STAGES) + " |")
-    print("|---|---|" + "---|" * len(STAGES))
+    print("| agents | n | " + " | ".join(STAGES) + " | rest | rest ratio |")
+    print("|---|---|" + "---|" * (len(STAGES) + 2))
     for n in sizes:
+        base = None
         for kind in KINDS:
             r = stages(kind, n, reps)
-            print(f"| {kind} | {n} | " + " | ".join(f"{r[k]:.2f}" for k in STAGES) + " |", flush=True)
+            rest = r["filter"] - r["qp.solve"] + r["rk4"]
+            base = rest if kind == "single_integrator" else base
+            print(f"| {kind} | {n} | " + " | ".join(f"{r[k]:.2f}" for k in STAGES) + f" | {rest:.2f} | {rest / base:.2f} |",
+                  flush=True)
 
 
 def main(argv=None) -> None:
