@@ -1,7 +1,7 @@
 """What torch's thread count does to each path: the exact QP solver, the qpth solver, the Lie terms, the whole step.
 
 Run:  .venv/bin/python benchmarks/threads.py [--threads 1 2] [--sizes 8 64 512 4096 32768 100000]
-      [--qpth-max 512] [--repeat 3]
+      [--qpth-max 512] [--general-max 100000] [--repeat 3]
 
 Single integrators spread uniformly at about 3 neighbours each, ``Repulsion(0.1, 0.5)``, the
 paper's rule, norm bound 1. For each team size ``n`` and each thread count (set with
@@ -57,6 +57,7 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, nargs="*", default=[1, 2])
     ap.add_argument("--sizes", type=int, nargs="*", default=[8, 64, 512, 4096, 32768, 100000])
     ap.add_argument("--qpth-max", type=int, default=512, help="largest n for the qpth path (it is slow)")
+    ap.add_argument("--general-max", type=int, default=100000, help="largest n for the general path")
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
     before = torch.get_num_threads()
@@ -85,9 +86,9 @@ def _rows(filt, x):
 def measure(n: int, a) -> dict:
     """``{(path, threads): ms}`` for one team size, the thread counts interleaved path by path."""
     filt, x = team(n)
-    mud, _ = team(n, agent=SlowInTheMud())
+    mud = team(n, agent=SlowInTheMud())[0] if n <= a.general_max else None
     u_prev = torch.zeros(1, n, 2, dtype=torch.float64)
-    args, margs = _rows(filt, x), _rows(mud, x)
+    args, margs = _rows(filt, x), (_rows(mud, x) if mud is not None else None)
     edges = filt.net.edges(x)
     euler = INTEGRATORS["euler"]
     calls = {
@@ -101,7 +102,8 @@ def measure(n: int, a) -> dict:
     for path in PATHS:
         for k in a.threads:
             torch.set_num_threads(k)
-            res[path, k] = math.nan if path == "qpth" and n > a.qpth_max else median_ms(calls[path], a.repeat)
+            skip = (path == "qpth" and n > a.qpth_max) or (path == "general" and n > a.general_max)
+            res[path, k] = math.nan if skip else median_ms(calls[path], a.repeat)
     return res
 
 
