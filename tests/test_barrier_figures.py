@@ -152,3 +152,36 @@ def test_animation_of_a_run_with_barriers(run, tmp_path):
     path = animate_run(run["traj"], str(tmp_path / "bar.gif"), max_frames=4, dpi=40)
     with Image.open(path) as im:
         assert im.n_frames == 4
+
+
+def test_a_user_barrier_with_tensor_parameters_still_saves(tmp_path):
+    """meta['barriers'] holds plain (JSON) values whatever a user's params() returns."""
+    from netalt.barriers import Barrier, BarrierIndex
+
+    class Disc(Barrier):
+        def __init__(self, center):
+            super().__init__(alpha1=2.0)
+            self.center = torch.as_tensor(center, dtype=torch.float64)
+
+        def constraints(self, x, y):
+            B, n, _ = y.shape
+            a = torch.arange(n).repeat(B)
+            return BarrierIndex(torch.arange(B).repeat_interleave(n), a, torch.full_like(a, -1), torch.zeros_like(a))
+
+        def h(self, x_a, y_a, x_b, y_b, index):
+            return 4.0 - ((y_a - self.center) ** 2).sum(-1)
+
+        def params(self):
+            return dict(center=self.center, shape=object(), **super().params())
+
+    net = Network(SingleIntegrator(), n=1, certificate=QuadraticGoal(torch.tensor([[0.5, 0.0]])))
+    f = HamiltonFilter(net, weights=[1.0], dt=0.05, barriers=[Disc([0.0, 0.0])])
+    tr = simulate(f, torch.zeros(1, 1, 2, dtype=torch.float64), steps=3)
+    import json
+
+    json.dumps(tr.meta["barriers"])  # plain values in memory too, for any consumer of the meta
+    path = tmp_path / "t.npz"
+    tr.save(str(path))
+    for meta in (tr.meta, load_trajectory(str(path))["meta"]):
+        (tab,) = meta["barriers"]
+        assert tab["type"] == "Disc" and tab["center"] == [0.0, 0.0] and tab["shape"].startswith("<object")

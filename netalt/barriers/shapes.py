@@ -19,7 +19,22 @@ def describe_barriers(barriers) -> list[dict]:
     from . import BARRIERS
 
     kind_of = {cls: name for name, cls in BARRIERS.items()}
-    return [{"type": kind_of.get(type(b), type(b).__name__), **b.params()} for b in barriers]
+    return [{"type": kind_of.get(type(b), type(b).__name__), **{k: _plain(v) for k, v in b.params().items()}}
+            for b in barriers]
+
+
+def _plain(value):
+    """A JSON-safe copy of a parameter (a user's ``params()`` may hold tensors or arrays), so that
+    saving the trajectory's meta never fails on it; anything else unknown becomes its ``repr``."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if hasattr(value, "tolist"):  # torch tensors and numpy arrays
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return repr(value)
 
 
 @dataclass
