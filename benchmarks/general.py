@@ -48,6 +48,7 @@ from netalt.qp import solve
 from netalt.qp.types import SOLVER_NAMES
 from netalt.recorders import Recorder
 from netalt.rule import rule_rows
+from netalt.simulate import SimulationError
 from netalt.step import take_step
 from netalt.terms import lie_terms
 
@@ -106,14 +107,21 @@ class StepClock(Recorder):
 
 
 def measure(kind: str, n: int, steps: int) -> dict:
+    """One row: a run of ``steps + 1`` steps; a run that fails is reported with its reason (NaN
+    times if it did not get past its first step)."""
     filt, x0 = team(kind, n)
     clock = StepClock()
-    traj = simulate(filt, x0, steps=steps + 1, record_edges=False, progress=False, recorders=[clock])
+    try:
+        traj = simulate(filt, x0, steps=steps + 1, record_edges=False, progress=False, recorders=[clock])
+    except SimulationError as exc:
+        traj = exc.trajectory
     dts = [b - a for a, b in zip(clock.t[:-1], clock.t[1:])][1:]  # the first step warms caches up
     cpus = [b - a for a, b in zip(clock.cpu[:-1], clock.cpu[1:])][1:]
-    solver = {name: int((traj.steps["solver"][1:] == code).sum()) for code, name in SOLVER_NAMES.items()}
-    return {"ms": 1e3 * statistics.median(dts), "cpu": 1e3 * statistics.median(cpus), "solver": solver, "qpth_calls": max(clock.calls[1:]),
-            "iters": max(clock.iters[1:]), "cut": bool(traj.cut), "reason": traj.cut_reason}
+    codes = traj.steps.get("solver")
+    solver = {name: 0 if codes is None else int((codes[1:] == code).sum()) for code, name in SOLVER_NAMES.items()}
+    med = (lambda v: 1e3 * statistics.median(v)) if dts else (lambda v: math.nan)
+    return {"ms": med(dts), "cpu": med(cpus), "solver": solver, "qpth_calls": max(clock.calls[1:], default=0),
+            "iters": max(clock.iters[1:], default=0), "cut": bool(traj.cut), "reason": traj.cut_reason}
 
 
 STAGES = ("lie_terms", "nominal", "rule_rows", "qp.solve", "induced", "rk4", "filter")
@@ -158,7 +166,14 @@ def stages(kind: str, n: int, reps: int) -> dict:
     }
     # Every call starts from the neighbour cache at x (the RK4 stages move it to other states),
     # as the filter call of a step does: its search at x is the previous step's last one.
-    return {name: _cpu_ms(calls[name], reps, prep=lambda: net.edges(x)) for name in STAGES}
+    out = {}
+    for name in STAGES:
+        try:
+            out[name] = _cpu_ms(calls[name], reps, prep=lambda: net.edges(x))
+        except RuntimeError as exc:  # a stage that fails (e.g. an integrator giving up) is reported, not fatal
+            print(f"stage {name} of {kind} n={n} failed: {exc}", flush=True)
+            out[name] = math.nan
+    return out
 
 
 def load_average() -> str:
@@ -223,10 +238,15 @@ def stage_table(sizes, reps: int) -> None:
     for n in sizes:
         base = None
         for kind in KINDS:
-            r = stages(kind, n, reps)
+            try:
+                r = stages(kind, n, reps)
+            except RuntimeError as exc:  # the first step itself failed
+                print(f"| {kind} | {n} | failed: {exc} |", flush=True)
+                continue
             rest = r["filter"] - r["qp.solve"] + r["rk4"]
             base = rest if kind == "single_integrator" else base
-            print(f"| {kind} | {n} | " + " | ".join(f"{r[k]:.2f}" for k in STAGES) + f" | {rest:.2f} | {rest / base:.2f} |",
+            ratio = rest / base if base else math.nan
+            print(f"| {kind} | {n} | " + " | ".join(f"{r[k]:.2f}" for k in STAGES) + f" | {rest:.2f} | {ratio:.2f} |",
                   flush=True)
 
 
