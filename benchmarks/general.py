@@ -1,15 +1,16 @@
 """Any dynamics at the single integrators' speed? One step for four agent types at three team sizes.
 
 Run:  .venv/bin/python benchmarks/general.py [--sizes 8 512 4096] [--threads 1] [--steps 5]
-      [--readme] [--stages] [--reps 5]
+      [--readme] [--stages] [--reps 5] [--solver qpth]
 
 Teams of ``n`` agents spread uniformly at about three neighbours each (``Repulsion(0.1, 0.5)``),
-random goals, the paper's rule (default ``RuleOptions``), the default solver ``auto``, no
+random goals, the paper's rule (default ``RuleOptions``), the solver ``--solver`` (default ``auto``), no
 bounds, RK4, ``dt = 0.01``: single integrators, unicycles (``QuadraticGoal`` on the look-ahead
 point), double integrators (``LookaheadGoal``) and the README's state-dependent agent
 ``SlowInTheMud`` (``x' = (1 + 0.5 sin x_0) u``). For each: milliseconds per ``simulate`` step
 (median over ``--steps`` steps of one run, after one warm-up step; every recorder on), the solver that answered (agent-step
-counts), batched qpth calls and most interior-point iterations per step, and the ratio to the
+counts, and with ``--solver qpth`` the agent-steps whose qpth answer failed its certificate and
+got the exact one), batched qpth calls and most interior-point iterations per step, and the ratio to the
 single-integrator step at the same ``n`` (all with ``--threads`` torch threads, in one process).
 The same median in process CPU time (``time.process_time``) and its ratio are printed beside
 the wall clock: on a machine shared with other jobs they are the steadier of the two.
@@ -45,7 +46,7 @@ from netalt import (Agent, DoubleIntegrator, HamiltonFilter, LookaheadGoal, Netw
                     SingleIntegrator, Unicycle, simulate)
 from netalt.integrators import rk4
 from netalt.qp import solve
-from netalt.qp.types import SOLVER_NAMES
+from netalt.qp.types import FALLBACK_EXACT, SOLVER_NAMES
 from netalt.recorders import Recorder
 from netalt.rule import rule_rows
 from netalt.simulate import SimulationError
@@ -70,7 +71,7 @@ class SlowInTheMud(Agent):
         return gain[:, None, None] * torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)
 
 
-def team(kind: str, n: int, seed: int = 0):
+def team(kind: str, n: int, seed: int = 0, solver: str = "auto"):
     """``(filter, x0)`` for ``n`` agents of ``kind`` at about three neighbours each."""
     g = torch.Generator().manual_seed(seed)
     side = math.sqrt(n * math.pi * 0.5**2 / 3.0)
@@ -86,7 +87,7 @@ def team(kind: str, n: int, seed: int = 0):
         agent = SingleIntegrator() if kind == "single_integrator" else SlowInTheMud()
         cert, x0 = QuadraticGoal(goals), pos
     net = Network(agent, n=n, couplings=[Repulsion(0.1, 0.5)], certificate=cert)
-    return HamiltonFilter(net, weights=torch.ones(n, dtype=torch.float64), dt=0.01), x0
+    return HamiltonFilter(net, weights=torch.ones(n, dtype=torch.float64), dt=0.01, solver=solver), x0
 
 
 class StepClock(Recorder):
@@ -106,10 +107,10 @@ class StepClock(Recorder):
         self.iters.append(s.out.qp.iterations)
 
 
-def measure(kind: str, n: int, steps: int) -> dict:
+def measure(kind: str, n: int, steps: int, solver: str = "auto") -> dict:
     """One row: a run of ``steps + 1`` steps; a run that fails is reported with its reason (NaN
     times if it did not get past its first step)."""
-    filt, x0 = team(kind, n)
+    filt, x0 = team(kind, n, solver=solver)
     clock = StepClock()
     try:
         traj = simulate(filt, x0, steps=steps + 1, record_edges=False, progress=False, recorders=[clock])
@@ -119,6 +120,9 @@ def measure(kind: str, n: int, steps: int) -> dict:
     cpus = [b - a for a, b in zip(clock.cpu[:-1], clock.cpu[1:])][1:]
     codes = traj.steps.get("solver")
     solver = {name: 0 if codes is None else int((codes[1:] == code).sum()) for code, name in SOLVER_NAMES.items()}
+    # agent-steps whose qpth answer failed its certificate and got the exact answer instead
+    fb = traj.steps.get("fallback")
+    solver["qpth fallback to exact"] = 0 if fb is None else int((fb[1:] == FALLBACK_EXACT).sum())
     med = (lambda v: 1e3 * statistics.median(v)) if dts else (lambda v: math.nan)
     return {"ms": med(dts), "cpu": med(cpus), "solver": solver, "qpth_calls": max(clock.calls[1:], default=0),
             "iters": max(clock.iters[1:], default=0), "cut": bool(traj.cut), "reason": traj.cut_reason}
@@ -209,7 +213,7 @@ def readme_block_seconds() -> float:
 KINDS = ("single_integrator", "unicycle", "double_integrator", "slow_in_the_mud")
 
 
-def step_table(sizes, steps: int) -> list[str]:
+def step_table(sizes, steps: int, solver: str = "auto") -> list[str]:
     """Print the ms-per-step table; return the cut reasons of the runs that were cut."""
     print("| agents | n | ms / step | CPU ms / step | solver (agent-steps) | qpth calls / step | IP iterations (max) "
           "| ratio to single integrators (wall) | ratio (CPU) |")
@@ -218,7 +222,7 @@ def step_table(sizes, steps: int) -> list[str]:
     for n in sizes:
         base = None
         for kind in KINDS:
-            r = measure(kind, n, steps)
+            r = measure(kind, n, steps, solver)
             base = (r["ms"], r["cpu"]) if kind == "single_integrator" else base
             used = ", ".join(f"{k} {v}" for k, v in r["solver"].items() if v)
             print(f"| {kind} | {n} | {r['ms']:.1f} | {r['cpu']:.1f} | {used} | {r['qpth_calls']} | {r['iters']} "
@@ -258,12 +262,13 @@ def main(argv=None) -> None:
     ap.add_argument("--readme", action="store_true", help="also time the README's custom-dynamics block")
     ap.add_argument("--stages", action="store_true", help="also print the per-stage CPU time table")
     ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages")
+    ap.add_argument("--solver", default="auto", help="the filter's QP solver (a key of netalt.qp.SOLVERS)")
     a = ap.parse_args(argv)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
     print(f"netalt {commit()}, torch {torch.__version__}, {a.threads} thread(s), load average {load_average()}; "
-          f"median ms per simulate step over {a.steps} steps (RK4, dt 0.01)")
-    cuts = step_table(a.sizes, a.steps)
+          f"median ms per simulate step over {a.steps} steps (RK4, dt 0.01), solver {a.solver!r}")
+    cuts = step_table(a.sizes, a.steps, a.solver)
     for c in cuts:
         print(f"cut: {c}")
     if a.stages:

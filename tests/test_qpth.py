@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import netalt.qp as Q
-from netalt.qp import InputBounds, _qpth
+from netalt.qp import InputBounds, _qpth, _sqp
 
 DT = torch.float64
 HSET = settings(max_examples=10, deadline=None, suppress_health_check=list(HealthCheck))
@@ -127,10 +127,10 @@ def test_a_step_that_does_not_decrease_the_merit_is_rejected():
     rho = torch.full((N,), 1e4, dtype=DT)
     d = worse - e
     pred = torch.ones(N, dtype=DT)
-    out, ok = _qpth._accept(K, e, d, worse, worse, rho, pred)
+    out, ok = _sqp._accept(K, e, d, worse, worse, rho, pred)
     assert not ok.any() and torch.equal(out, e)
     better = S.to_e(2.0 * u0 / 3.0)  # the optimum (on the circle of radius 2)
-    out, ok = _qpth._accept(K, e, better - e, better, better, rho, pred * 1e-3)
+    out, ok = _sqp._accept(K, e, better - e, better, better, rho, pred * 1e-3)
     assert ok.all() and torch.allclose(S.to_u(out), 2.0 * u0 / 3.0)
 
 
