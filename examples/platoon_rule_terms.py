@@ -14,7 +14,7 @@ per rider (medians over the run; rider 0 is the leader at the back, 3 the front 
 
     python examples/platoon_rule_terms.py --ratio 1e3            # 1000 m course
     python examples/platoon_rule_terms.py --ratio 1e3 --quick    # 300 m
-    python examples/platoon_rule_terms.py --ratio 1 10 100 1e3 1e6  # and the front rider, ratio by ratio
+    python examples/platoon_rule_terms.py --ratio 1 10 100 1e3 1e6 --out DIR  # and the front rider, ratio by ratio
 """
 from __future__ import annotations
 
@@ -117,10 +117,36 @@ def front_rows(results: list) -> str:
     return "\n".join(lines)
 
 
+def figure(results: list, base_s: float, path: str) -> None:
+    """Left: the front rider's speed above its own target, predicted (:func:`excess`) and measured,
+    against ``w_L/w_h``; right: the leader's time gained over the no-rule arrival ``base_s`` [s]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w = [r["ratio"] for r in results]
+    pred = [excess(r["ben_slope"][-1], r["v"][-1]) for r in results]
+    meas = [float(np.sqrt(2 * r["V"][-1])) for r in results]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax[0].loglog(w, pred, "o-", label="predicted |slope| sqrt(v^2+v0^2) / (1/dt + s1 + s2)")
+    ax[0].loglog(w, meas, "x--", ms=9, label="measured sqrt(2 V) (median)")
+    ax[0].set(xlabel="w_leader / w_helper", ylabel="front rider above its own target [m/s]")
+    ax[0].legend(fontsize=7)
+    ax[1].semilogx(w, [100 * (base_s - r["leader_arrival_s"]) / base_s for r in results], "o-")
+    ax[1].axhline(5.0, color="0.5", ls=":", label="5 %")
+    ax[1].set(xlabel="w_leader / w_helper", ylabel="leader's time gained vs no rule [%]")
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ratio", type=float, nargs="+", default=[1e3], help="w_leader / w_helper (several: a summary row each)")
     ap.add_argument("--quick", action="store_true", help="300 m course")
+    ap.add_argument("--out", default=None, help="also write the figure and the table to this folder")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
@@ -130,6 +156,15 @@ def main(argv=None):
         print(table(results[-1]), flush=True)
     if len(results) > 1:
         print(front_rows(results))
+    if args.out:
+        import os
+
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "platoon_rule_terms.md"), "w") as fh:
+            fh.write("\n\n".join([table(r) for r in results] + [front_rows(results)]) + "\n")
+        base = platoon_wheel.run_one(1.0, rule=False, finish=finish, steps=steps)["leader_arrival_s"]
+        print(f"no-rule baseline: leader arrival {base:.2f} s")
+        figure(results, base, os.path.join(args.out, "platoon_rule_terms.png"))
 
 
 if __name__ == "__main__":
