@@ -201,7 +201,7 @@ def test_bad_steps_rejected(steps):
 
 
 def test_bad_integrator_rejected():
-    with pytest.raises(ValueError, match=r"integrator must be one of \['euler', 'rk4'\], got 'rk5'"):
+    with pytest.raises(ValueError, match=r"integrator must be one of \['dopri5', 'euler', 'rk4'\], got 'rk5'"):
         simulate(_filt(), X0, steps=1, integrator="rk5")
 
 
@@ -244,7 +244,7 @@ def _spec(**kw):
     (_spec(rule=dict(accounting="in-out")), r"rule.accounting .* got 'in-out'; did you mean 'in_out'\?"),
     (_spec(rule=dict(quadratic="yes")), r"rule.quadratic must be true or false, got 'yes'"),
     (_spec(solver="qpht"), r"solver must be one of \['auto', 'exact', 'qpth'\], got 'qpht'; did you mean 'qpth'\?"),
-    (_spec(integrator="rk5"), r"integrator must be one of \['euler', 'rk4'\], got 'rk5'; did you mean 'rk4'\?"),
+    (_spec(integrator="rk5"), r"integrator must be one of \['dopri5', 'euler', 'rk4'\], got 'rk5'; did you mean 'rk4'\?"),
     (_spec(bounds=dict(kind="norm", raduis=1.0)), r"unknown key bounds.'raduis'; did you mean 'radius'\?"),
     (_spec(couplings=[dict(type="repulsoin")]), r"couplings\[0\].type must be one of .*got 'repulsoin'; did you mean 'repulsion'\?"),
     (_spec(couplings=[dict(type="repulsion", gama=0.1)]), r"unknown key couplings\[0\].'gama'; did you mean 'gamma'\?"),
