@@ -11,8 +11,8 @@ import itertools
 import torch
 
 from .qp import InputBounds
-from .qp._common import Problem, validate
-from .qp._exact import violation_minimiser
+from .qp import Problem, validate
+from .qp import violation_minimiser
 from .rule import RuleRows
 
 __all__ = ["capability", "shifted_rows", "rule_problem"]

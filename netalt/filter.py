@@ -17,7 +17,7 @@ from .importance import Importance
 from .network import Network
 from .nominal import MinNormCLF, NominalController
 from .qp import SOLVERS, InputBounds, QPResult, solve
-from .qp._common import as_float64, check_finite
+from .qp import as_float64, check_finite
 from .rule import RuleOptions, RuleRows, input_rate, rule_rows
 from .sigma2 import adapt_sigma2
 from .team import TeamResult, team_inputs

@@ -44,8 +44,8 @@ import torch
 from .edges import EdgeIndex
 from .capability import capability, rule_problem, shifted_rows
 from .qp import InputBounds
-from .qp._common import Problem
-from .qp._exact import violation_minimiser
+from .qp import Problem
+from .qp import violation_minimiser
 from .rule import RuleRows
 
 __all__ = ["TEAM_MODES", "TeamResult", "team_inputs", "capability", "connected_components", "shifted_rows"]

@@ -124,8 +124,57 @@ def conv_rule(Hi, pi, si, x):
     return (ev @ (y * y) + pi @ x + si), terms
 
 
+def mat_rule(Hi, pi, si, x):
+    """The convexified rule in the matrix form ``x^T H+ x + p.x + s`` and the size of its
+    terms ``|x|^T |H+| |x| + |p|.|x| + |s|``: the rounding scale of the rule as given (a
+    float64 matrix). The eigenbasis form of ``conv_rule`` leaves the ``eps |H| |x|^2`` of
+    the matrix out of its terms: at |x| = 6e5 along a null direction the two forms differ by
+    1e-5 on a rule whose eigenbasis terms are 752 (both of the solver's and the reference's
+    points: ``docs/solvers.md``)."""
+    V, ev, _ = _psd(Hi)
+    Hc = (V * ev) @ V.T
+    g = x @ Hc @ x + pi @ x + si
+    t = np.abs(x) @ np.abs(Hc) @ np.abs(x) + np.abs(pi) @ np.abs(x) + abs(si)
+    return g, t, Hc
+
+
+def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4):
+    """``x`` moved along the rule's gradient (projected onto the extra rows active at ``x``,
+    so that they stay active) until the matrix-form rule is <= 0: Clarabel's points meet the
+    rule to its own 1e-12 slack, which can put them 1e-2 beyond the boundary as the float64
+    matrix defines it, and such a point is not allowed to beat a feasible answer."""
+    act = None
+    if Ai is not None:
+        act = Ai[np.abs(Ai @ x - bi) <= 1e-8 * (np.abs(bi) + np.abs(Ai) @ np.abs(x) + 1e-300)]
+    for _ in range(iters):
+        g, _, Hc = mat_rule(Hi, pi, si, x)
+        if g <= 0:
+            break
+        d = 2 * Hc @ x + pi
+        if act is not None and len(act):
+            d = d - act.T @ np.linalg.lstsq(act.T, d, rcond=None)[0]
+        gd = float((2 * Hc @ x + pi) @ d)
+        if not gd > 0:
+            break
+        x = x - (g / gd) * (1 + 1e-12) * d
+    return x
+
+
+def rounding_floor(Hi, pi, si, ui, x, fr):
+    """Relative change of the optimal distance that the rounding of the rule as given allows:
+    the rule is evaluated to ``m eps`` times its matrix-form terms, and the optimum moves by
+    the rule's multiplier (``|2 (x - u_t)| / |grad g|``, the rule alone active) per unit of
+    rule value. At |x| ~ 7e5 on a null direction of H+ this is 2e-8 (``docs/solvers.md``)."""
+    g, t, Hc = mat_rule(Hi, pi, si, x)
+    gn = np.linalg.norm(2 * Hc @ x + pi)
+    if not gn > 0:
+        return 0.0
+    z = 2 * np.linalg.norm(x - ui) / gn
+    return x.size * np.finfo(float).eps * t * z / max(fr, 1e-300)
+
+
 def feasible_rel(Hi, pi, si, x, b, i, Ai, bi, tol=FEAS_TOL):
-    g, t = conv_rule(Hi, pi, si, x)
+    g, t, _ = mat_rule(Hi, pi, si, x)
     ok = g <= tol * t
     if b["kind"] == "box":
         sc = np.abs(b["lower"][i]).max() + np.abs(b["upper"][i]).max()
@@ -165,7 +214,7 @@ def collect(args) -> dict:
     rng = np.random.default_rng(args.seed)
     counts = dict(problems=0, feasible=0, infeasible=0, suboptimal=0, false_infeasible=0,
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
-                  unbounded_answer=0, safe=0, worst_rel_sub=0.0)
+                  unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0)
     t_solve = 0.0
     examples = []
     dumps = []
@@ -227,6 +276,7 @@ def collect(args) -> dict:
                 y = refine(H[i], p[i], s[i], u0[i], b, i, Ai, bi, x)
                 if y is not None:
                     cand.append(y)
+                cand = [pull_back(H[i], p[i], s[i], c, Ai, bi) for c in cand]
                 cand = [c for c in cand if feasible_rel(H[i], p[i], s[i], c, b, i, Ai, bi)]
                 if not cand:
                     ref_feasible = None  # the reference could not produce a feasible point
@@ -234,7 +284,7 @@ def collect(args) -> dict:
                 counts["feasible"] += 1
                 if not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9):
                     # within the caller's absolute tol: allowed (documented); else a false feasible
-                    g, _ = conv_rule(H[i], p[i], s[i], u[i])
+                    g, _, _ = mat_rule(H[i], p[i], s[i], u[i])
                     if g > 1e-9:
                         counts["false_feasible"] += 1
                         record(i, ("false_feasible", m, kind, k, i))
@@ -247,8 +297,13 @@ def collect(args) -> dict:
                         rel = 0.0 if f == 0.0 else np.inf
                     counts["worst_rel_sub"] = max(counts["worst_rel_sub"], rel)
                     if rel > SUB_TOL:
-                        counts["suboptimal"] += 1
-                        record(i, ("suboptimal", rel, m, kind, k, i))
+                        best = min(cand, key=lambda c: float((c - u0[i]) @ (c - u0[i])))
+                        if rel <= SUB_TOL + rounding_floor(H[i], p[i], s[i], u0[i], best, fr):
+                            counts["suboptimal_within_rounding"] += 1
+                            record(i, ("suboptimal_within_rounding", rel, m, kind, k, i))
+                        else:
+                            counts["suboptimal"] += 1
+                            record(i, ("suboptimal", rel, m, kind, k, i))
                 elif ref_feasible is None:
                     counts["reference_failed"] += 1
             else:

@@ -16,23 +16,12 @@ by the exact answer) and ``'auto'`` (= exact, which applies to every agent). See
 from __future__ import annotations
 
 from ..suggest import suggest
-from ._common import validate
-from ._exact import attach_gradients, violation_minimiser  # noqa: F401  (kept public names)
+from . import types as _types
+from ._common import Problem, as_float64, check_finite, validate
+from ._exact import attach_gradients, violation_minimiser  # noqa: F401  (attach_gradients kept importable)
 from .solvers import SOLVERS, AutoSolver, ExactSolver, QPSolver, QpthSolver
-from .types import (
-    FALLBACK_EXACT,
-    FALLBACK_INFEASIBLE,
-    FALLBACK_NAMES,
-    FALLBACK_NONE,
-    FALLBACK_SAFE,
-    SOLVER_EXACT,
-    SOLVER_NAMES,
-    SOLVER_QPTH,
-    Fallback,
-    InputBounds,
-    QPResult,
-    Solver,
-)
+from .types import *  # noqa: F401,F403  (the data types and status codes, listed in types.__all__)
+from .types import InputBounds, QPResult
 
 __all__ = [
     "solve",
@@ -44,19 +33,12 @@ __all__ = [
     "ExactSolver",
     "QpthSolver",
     "AutoSolver",
-    "Solver",
-    "Fallback",
-    "InputBounds",
-    "QPResult",
-    "SOLVER_EXACT",
-    "SOLVER_QPTH",
-    "SOLVER_NAMES",
-    "FALLBACK_NONE",
-    "FALLBACK_INFEASIBLE",
-    "FALLBACK_EXACT",
-    "FALLBACK_SAFE",
-    "FALLBACK_NAMES",
-]
+    "Problem",
+    "validate",
+    "violation_minimiser",
+    "as_float64",
+    "check_finite",
+] + list(_types.__all__)
 
 DEFAULT_MAX_ITER = 50
 

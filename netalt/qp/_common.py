@@ -33,6 +33,8 @@ def as_float64(name: str, x, device=None) -> torch.Tensor:
 
 
 def check_finite(name: str, t: torch.Tensor) -> None:
+    """Raise ``ValueError`` naming ``name``, the first non-finite entry and its index, and how
+    many there are, if ``t`` (any shape) has a NaN or an infinite entry."""
     if not bool(torch.isfinite(t).all()):
         bad = (~torch.isfinite(t)).nonzero()
         idx = tuple(int(i) for i in bad[0])
@@ -58,7 +60,14 @@ def _broadcast(name: str, t: torch.Tensor, shape: tuple, symbolic: str) -> torch
 
 @dataclass
 class Problem:
-    """Validated, float64 problem data (internal)."""
+    """Validated float64 data of N per-agent QPs (made by :func:`validate`).
+
+    ``H`` (N, m, m) symmetric and ``Hc`` its PSD part, ``p`` (N, m), ``s`` (N,), ``u_nom``
+    (N, m); the input set ``kind`` with ``lo``/``hi`` (N, m) or ``r`` (N,); extra rows ``A``
+    (N, k, m), ``b`` (N, k) normalised to unit rows (``None`` without rows); ``convexified``
+    (N,) whether ``H`` had a negative eigenvalue; ``h_scalar`` (N,) and ``is_scalar`` (N,)
+    where ``Hc = h I``.
+    """
 
     H: torch.Tensor  # (N,m,m) original (symmetric)
     Hc: torch.Tensor  # (N,m,m) convexified (PSD part)
@@ -178,8 +187,65 @@ def scalar_part(Hc: torch.Tensor):
     return h.clamp(min=0), ok
 
 
+def _validate_bounds(bounds: InputBounds, N: int, m: int, dev):
+    """``(lower (N, m), upper (N, m), radius (N,))`` of ``bounds`` as float64 (``None`` where
+    the kind has none), checked finite, ``lower <= upper``, ``radius > 0``."""
+    lo = hi = r = None
+    if bounds.kind == "box":
+        lo = _broadcast("bounds.lower", as_float64("bounds.lower", bounds.lower, dev), (N, m), "(N, m)")
+        hi = _broadcast("bounds.upper", as_float64("bounds.upper", bounds.upper, dev), (N, m), "(N, m)")
+        check_finite("bounds.lower", lo)
+        check_finite("bounds.upper", hi)
+        badb = lo > hi
+        if bool(badb.any()):
+            i, j = (int(x) for x in badb.nonzero()[0])
+            raise ValueError(
+                f"Invalid value for bounds.lower/bounds.upper: lower[{i}, {j}] = {lo[i, j].item()} "
+                f"> upper[{i}, {j}] = {hi[i, j].item()}"
+            )
+    elif bounds.kind == "norm":
+        r = _broadcast("bounds.radius", as_float64("bounds.radius", bounds.radius, dev), (N,), "(N,)")
+        check_finite("bounds.radius", r)
+        badr = r <= 0
+        if bool(badr.any()):
+            i = int(badr.nonzero()[0])
+            raise ValueError(f"Invalid value for bounds.radius: radius[{i}] = {r[i].item()}, expected > 0")
+    return lo, hi, r
+
+
+def _validate_rows(A, b, N: int, m: int, dev):
+    """Extra rows ``A: (N, k, m), b: (N, k)`` as float64, checked, each row normalised to unit
+    length (scale-invariant tolerances); ``(None, None)`` without rows."""
+    if (A is None) != (b is None):
+        raise ValueError("A and b must be given together (got only " + ("A" if b is None else "b") + ")")
+    if A is not None:
+        A = as_float64("A", A, dev)
+        b = as_float64("b", b, dev)
+        if A.dim() != 3:
+            raise ValueError(f"Invalid shape for A: got {_shape(A)}, expected (N, k, m)")
+        k = A.shape[1]
+        _check_shape("A", A, (N, k, m), "(N, k, m)")
+        _check_shape("b", b, (N, k), "(N, k)")
+        check_finite("A", A)
+        check_finite("b", b)
+        if k == 0:
+            A = b = None
+        else:
+            # normalise rows (scale-invariant feasibility/KKT tolerances)
+            nrm = torch.linalg.vector_norm(A, dim=-1)
+            if bool((nrm == 0).any()):
+                i, j = (int(x) for x in (nrm == 0).nonzero()[0])
+                raise ValueError(f"Invalid value for A: row A[{i}, {j}] is zero")
+            A = A / nrm.unsqueeze(-1)
+            b = b / nrm
+    return A, b
+
+
 def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
-    """Convert to float64 tensors and validate; raise errors naming the field."""
+    """The arguments of :func:`netalt.qp.solve` as a :class:`Problem`: float64 tensors,
+    shapes ``H: (N, m, m)``, ``p: (N, m)``, ``s: (N,)``, ``u_nom: (N, m)``, ``A: (N, k, m)``,
+    ``b: (N, k)`` checked, ``H`` symmetrised and convexified. Raises ``ValueError`` or
+    ``TypeError`` naming the field and the value."""
     if not isinstance(bounds, InputBounds):
         raise TypeError(f"Invalid type for bounds: got {type(bounds).__name__}, expected InputBounds")
     u_nom = as_float64("u_nom", u_nom)
@@ -207,49 +273,8 @@ def validate(H, p, s, u_nom, bounds, A, b, tol, max_iter) -> Problem:
         )
     H = 0.5 * (H + H.transpose(-1, -2))
 
-    lo = hi = r = None
-    if bounds.kind == "box":
-        lo = _broadcast("bounds.lower", as_float64("bounds.lower", bounds.lower, dev), (N, m), "(N, m)")
-        hi = _broadcast("bounds.upper", as_float64("bounds.upper", bounds.upper, dev), (N, m), "(N, m)")
-        check_finite("bounds.lower", lo)
-        check_finite("bounds.upper", hi)
-        badb = lo > hi
-        if bool(badb.any()):
-            i, j = (int(x) for x in badb.nonzero()[0])
-            raise ValueError(
-                f"Invalid value for bounds.lower/bounds.upper: lower[{i}, {j}] = {lo[i, j].item()} "
-                f"> upper[{i}, {j}] = {hi[i, j].item()}"
-            )
-    elif bounds.kind == "norm":
-        r = _broadcast("bounds.radius", as_float64("bounds.radius", bounds.radius, dev), (N,), "(N,)")
-        check_finite("bounds.radius", r)
-        badr = r <= 0
-        if bool(badr.any()):
-            i = int(badr.nonzero()[0])
-            raise ValueError(f"Invalid value for bounds.radius: radius[{i}] = {r[i].item()}, expected > 0")
-
-    if (A is None) != (b is None):
-        raise ValueError("A and b must be given together (got only " + ("A" if b is None else "b") + ")")
-    if A is not None:
-        A = as_float64("A", A, dev)
-        b = as_float64("b", b, dev)
-        if A.dim() != 3:
-            raise ValueError(f"Invalid shape for A: got {_shape(A)}, expected (N, k, m)")
-        k = A.shape[1]
-        _check_shape("A", A, (N, k, m), "(N, k, m)")
-        _check_shape("b", b, (N, k), "(N, k)")
-        check_finite("A", A)
-        check_finite("b", b)
-        if k == 0:
-            A = b = None
-        else:
-            # normalise rows (scale-invariant feasibility/KKT tolerances)
-            nrm = torch.linalg.vector_norm(A, dim=-1)
-            if bool((nrm == 0).any()):
-                i, j = (int(x) for x in (nrm == 0).nonzero()[0])
-                raise ValueError(f"Invalid value for A: row A[{i}, {j}] is zero")
-            A = A / nrm.unsqueeze(-1)
-            b = b / nrm
+    lo, hi, r = _validate_bounds(bounds, N, m, dev)
+    A, b = _validate_rows(A, b, N, m, dev)
 
     if not (isinstance(tol, (int, float)) and tol > 0 and tol == tol and tol != float("inf")):
         raise ValueError(f"Invalid value for tol: got {tol!r}, expected a finite float > 0")

@@ -22,7 +22,9 @@ _MAX_DOUBLINGS = 2100  # lam up to 2**2100 would overflow: stop at ~1e300 anyway
 
 
 def violation_minimiser(P: Problem):
-    """Closed-form minimiser over U of the rule ``h|u|^2 + p.u + s`` (closest to u_nom).
+    """Closed-form minimiser over U of the rule ``h|u|^2 + p.u + s`` (closest to u_nom), for
+    agents of a :class:`~netalt.qp.Problem` whose convexified rule is scalar (``Hc = h I``,
+    ``P.is_scalar``) and without extra rows; ``h`` is read from ``P.h_scalar``.
 
     Returns
     -------

@@ -134,6 +134,19 @@ def _violation_minimiser(P: Problem, S: Scaled):
     return u, ok, n_it
 
 
+def _constant_rules(K: Conic, P: Problem, tol: float):
+    """``K`` with the rule of agents whose rule is a constant (``H+ = 0``, ``p = 0``: true
+    everywhere or nowhere) dropped, and ``(N,)`` the agents whose constant rule fails."""
+    rq = K.Q[:, 0].abs().flatten(1).amax(-1) + K.a[:, 0].abs().amax(-1)
+    const = rq == 0
+    const_bad = const & (K.d[:, 0] > 0) & (P.s > tol)
+    if bool(const.any()):
+        Kd = _drop_rule(K)
+        K = Conic(K.F, K.phi, torch.where(const[:, None, None, None], Kd.Q, K.Q),
+                  torch.where(const[:, None, None], Kd.a, K.a), torch.where(const[:, None], Kd.d, K.d), K.G, K.h)
+    return K, const_bad
+
+
 def solve_general(P: Problem, tol: float):
     """Solve every agent of ``P`` (any H, U, rows).
 
@@ -145,14 +158,7 @@ def solve_general(P: Problem, tol: float):
     N, m = P.N, P.m
     dev = P.u_nom.device
     S = Scaled(P)
-    K = S.conic
-    rq = K.Q[:, 0].abs().flatten(1).amax(-1) + K.a[:, 0].abs().amax(-1)
-    const = rq == 0  # the rule is the constant d: true everywhere or nowhere
-    const_bad = const & (K.d[:, 0] > 0) & (P.s > tol)
-    if bool(const.any()):
-        Kd = _drop_rule(K)
-        K = Conic(K.F, K.phi, torch.where(const[:, None, None, None], Kd.Q, K.Q),
-                  torch.where(const[:, None, None], Kd.a, K.a), torch.where(const[:, None], Kd.d, K.d), K.G, K.h)
+    K, const_bad = _constant_rules(S.conic, P, tol)
     e, z, ok, it = _certified_solve(K, CERT_TOL)
     n_it = int(it.max()) if it.numel() else 0
     fallback = torch.where(const_bad, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)

@@ -106,8 +106,61 @@ def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 10):
     return alpha
 
 
+def _residuals(K: Conic, e, w, z):
+    """Jacobian ``(N, C, m)``, dual residual ``rd (N, m)``, primal residual ``rp (N, C)``,
+    ``mu (N,)`` and the worst relative residual ``(N,)``; the scales are those of the terms
+    summed."""
+    C = w.shape[1]
+    c, J = values(K, e), jacobian(K, e)
+    rd = _objective_grad(K, e) + torch.einsum("ncm,nc->nm", J, z)
+    rp = c + w
+    mu = (w * z).sum(-1) / C
+    sd = _grad_terms(K, e) + (z.unsqueeze(-1) * J).abs().amax((-1, -2)) + 1e-300
+    sp = 1 + w.abs().amax(-1)
+    fscale = (torch.einsum("nij,ni,nj->n", K.F, e, e).abs() + (K.phi * e).sum(-1).abs()
+              + (z * (c.abs() + w)).sum(-1) + K.const() + 1e-300)
+    res = torch.maximum(torch.maximum(rd.abs().amax(-1) / sd, rp.abs().amax(-1) / sp), mu * C / fscale)
+    return J, rd, rp, mu, res
+
+
+def _direction(J, L, rd, rp, w, z, rc):
+    """Newton direction ``(de, dw, dz)`` for the complementarity target ``rc`` (Cholesky
+    factor ``L`` of the reduced system)."""
+    rhs = -rd - torch.einsum("ncm,nc->nm", J, (rc + z * rp) / w)
+    de = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    dw = -rp - torch.einsum("ncm,nm->nc", J, de)
+    dz = (rc - z * dw) / w
+    return de, dw, dz
+
+
+def _step(K: Conic, e, w, z, J, rd, rp, mu):
+    """One Mehrotra predictor-corrector step: ``(de, dw, dz, alpha)`` (NaN-free, ``alpha``
+    0 where a direction is not finite)."""
+    N, m = e.shape
+    C = w.shape[1]
+    M = _lagrangian_hessian(K, z) + torch.einsum("ncm,nc,nck->nmk", J, z / w, J)
+    L, info = torch.linalg.cholesky_ex(M)
+    bad = info != 0
+    if bool(bad.any()):  # rounding made M indefinite: regularise those agents only
+        eye = torch.eye(m, dtype=e.dtype, device=e.device)
+        reg = 1e-14 * M.diagonal(dim1=-2, dim2=-1).abs().amax(-1) + 1e-300
+        L2, _ = torch.linalg.cholesky_ex(M + reg[:, None, None] * eye)
+        L = torch.where(bad[:, None, None], L2, L)
+    de, dw, dz = _direction(J, L, rd, rp, w, z, -w * z)
+    a_aff = torch.minimum(_max_step(w, dw), _max_step(z, dz))
+    mu_aff = ((w + a_aff[:, None] * dw) * (z + a_aff[:, None] * dz)).sum(-1) / C
+    sigma = (mu_aff / torch.clamp(mu, min=1e-300)).clamp(0, 1) ** 3
+    de, dw, dz = _direction(J, L, rd, rp, w, z, sigma[:, None] * mu[:, None] - w * z - dw * dz)
+    alpha = (_STEP * torch.minimum(_max_step(w, dw), _max_step(z, dz))).clamp(max=1.0)
+    fin = torch.isfinite(de).all(-1) & torch.isfinite(dw).all(-1) & torch.isfinite(dz).all(-1)
+    alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
+    de, dw, dz = torch.nan_to_num(de), torch.nan_to_num(dw), torch.nan_to_num(dz)
+    return de, dw, dz, _backtrack(K, e, w, de, dw, rp, alpha)
+
+
 def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
-    """Mehrotra predictor-corrector from ``e0`` (infeasible start through slacks ``w``).
+    """Mehrotra predictor-corrector from ``e0: (N, m)`` (infeasible start through slacks
+    ``w``); only the agents still running are computed at each iteration.
 
     Returns
     -------
@@ -117,40 +170,27 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
     N, m = e0.shape
     dt, dev = e0.dtype, e0.device
     e = e0.clone()
-    c = values(K, e)
-    w = torch.clamp(-c, min=1.0)
+    w = torch.clamp(-values(K, e), min=1.0)
     z = torch.ones_like(w)
     done = torch.zeros(N, dtype=torch.bool, device=dev)
     iters = torch.zeros(N, dtype=torch.long, device=dev)
     stopped = torch.zeros(N, dtype=torch.bool, device=dev)
     best = torch.full((N,), float("inf"), dtype=dt, device=dev)
     since = torch.zeros(N, dtype=torch.long, device=dev)
-    C = w.shape[1]
     for _ in range(max_iters):
         act = (~done & ~stopped).nonzero().squeeze(-1)
         if act.numel() == 0:
             break
         Ka = K.subset(act)
         ea, wa, za = e[act], w[act], z[act]
-        ca, Ja = values(Ka, ea), jacobian(Ka, ea)
-        gobj = _objective_grad(Ka, ea)
-        rd = gobj + torch.einsum("ncm,nc->nm", Ja, za)
-        rp = ca + wa
-        mu = (wa * za).sum(-1) / C
-        # relative stopping test, per agent: the scales are those of the terms summed
-        sd = _grad_terms(Ka, ea) + (za.unsqueeze(-1) * Ja).abs().amax((-1, -2)) + 1e-300
-        sp = 1 + wa.abs().amax(-1)
-        fscale = (torch.einsum("nij,ni,nj->n", Ka.F, ea, ea).abs() + (Ka.phi * ea).sum(-1).abs()
-                  + (za * (ca.abs() + wa)).sum(-1) + Ka.const() + 1e-300)
-        res = torch.maximum(torch.maximum(rd.abs().amax(-1) / sd, rp.abs().amax(-1) / sp), mu * C / fscale)
-        conv = res <= _EPS
+        Ja, rd, rp, mu, res = _residuals(Ka, ea, wa, za)
         # stalled at the rounding floor (the stationarity of a row with a large multiplier
         # stops near 1e-9): no tenfold gain in _STALL iterations; the polish and the
         # certificate decide on the point reached
         gain = res < 0.1 * best[act]
         best[act] = torch.where(gain, res, best[act])
         since[act] = torch.where(gain, torch.zeros_like(since[act]), since[act] + 1)
-        conv = conv | ((since[act] >= _STALL) & (res <= _STALL_RES))
+        conv = (res <= _EPS) | ((since[act] >= _STALL) & (res <= _STALL_RES))
         done[act] = conv
         # multipliers beyond 1e10 (rows are normalised): most likely infeasible, stop it (the
         # violation problem decides; a feasible one is solved there too)
@@ -162,36 +202,11 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
         sel = keep.nonzero().squeeze(-1)
         act = act[sel]
         Ka = Ka.subset(sel)
-        ea, wa, za, Ja, rd, rp, mu = ea[sel], wa[sel], za[sel], Ja[sel], rd[sel], rp[sel], mu[sel]
-        D = za / wa
-        M = _lagrangian_hessian(Ka, za) + torch.einsum("ncm,nc,nck->nmk", Ja, D, Ja)
-        L, info = torch.linalg.cholesky_ex(M)
-        bad = info != 0
-        if bool(bad.any()):  # rounding made M indefinite: regularise those agents only
-            eye = torch.eye(m, dtype=dt, device=dev)
-            reg = 1e-14 * M.diagonal(dim1=-2, dim2=-1).abs().amax(-1) + 1e-300
-            L2, _ = torch.linalg.cholesky_ex(M + reg[:, None, None] * eye)
-            L = torch.where(bad[:, None, None], L2, L)
-
-        def direction(rc):
-            rhs = -rd - torch.einsum("ncm,nc->nm", Ja, (rc + za * rp) / wa)
-            de = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-            dw = -rp - torch.einsum("ncm,nm->nc", Ja, de)
-            dz = (rc - za * dw) / wa
-            return de, dw, dz
-
-        de, dw, dz = direction(-wa * za)
-        a_aff = torch.minimum(_max_step(wa, dw), _max_step(za, dz))
-        mu_aff = ((wa + a_aff[:, None] * dw) * (za + a_aff[:, None] * dz)).sum(-1) / C
-        sigma = (mu_aff / torch.clamp(mu, min=1e-300)).clamp(0, 1) ** 3
-        de, dw, dz = direction(sigma[:, None] * mu[:, None] - wa * za - dw * dz)
-        alpha = (_STEP * torch.minimum(_max_step(wa, dw), _max_step(za, dz))).clamp(max=1.0)
-        fin = torch.isfinite(de).all(-1) & torch.isfinite(dw).all(-1) & torch.isfinite(dz).all(-1)
-        alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
-        alpha = _backtrack(Ka, ea, wa, torch.nan_to_num(de), torch.nan_to_num(dw), rp, alpha)
-        e[act] = ea + alpha[:, None] * torch.nan_to_num(de)
-        w[act] = torch.clamp(wa + alpha[:, None] * torch.nan_to_num(dw), min=1e-300)
-        z[act] = torch.clamp(za + alpha[:, None] * torch.nan_to_num(dz), min=1e-300)
+        ea, wa, za = ea[sel], wa[sel], za[sel]
+        de, dw, dz, alpha = _step(Ka, ea, wa, za, Ja[sel], rd[sel], rp[sel], mu[sel])
+        e[act] = ea + alpha[:, None] * de
+        w[act] = torch.clamp(wa + alpha[:, None] * dw, min=1e-300)
+        z[act] = torch.clamp(za + alpha[:, None] * dz, min=1e-300)
         iters[act] += 1
     return e, z, w, done, iters
 

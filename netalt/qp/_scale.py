@@ -115,7 +115,20 @@ class Scaled:
             As.append(2 * off / R2)
             Ds.append((off * off).sum(-1) / R2[:, 0] - 1)
             sizes.append(torch.ones_like(R))
-        rows_G, rows_h = [], []
+        G, h, lin_sizes = self._linear_rows(P, c, et, lo1, hi1, b1)
+        sizes = [x if x.dim() == 2 else x.unsqueeze(-1) for x in sizes + lin_sizes]
+        self.conic = Conic(F=eye.clone(), phi=2 * off, Q=torch.stack(Qs, 1), a=torch.stack(As, 1),
+                           d=torch.stack(Ds, 1), G=G, h=h, f0=(off * off).sum(-1),
+                           size=torch.cat(sizes, 1))
+        self.trust = trust
+
+    @staticmethod
+    def _linear_rows(P, c, et, lo1, hi1, b1):
+        """Box rows (``+e_i`` then ``-e_i``) and extra rows at centre ``c`` in units of tau:
+        ``G (N, L, m)``, ``h (N, L)`` and the rounding sizes of their values at ``c``."""
+        N, m = c.shape
+        eye = torch.eye(m, dtype=c.dtype, device=c.device).expand(N, m, m)
+        rows_G, rows_h, sizes = [], [], []
         if P.kind == "box":
             rows_G += [eye, -eye]
             rows_h += [_ld(hi1 - c, -et), _ld(c - lo1, -et)]
@@ -124,13 +137,9 @@ class Scaled:
             rows_G.append(P.A)
             rows_h.append(_ld(b1 - torch.einsum("nkm,nm->nk", P.A, c), -et))
             sizes.append(_ld(b1.abs() + torch.einsum("nkm,nm->nk", P.A.abs(), c.abs()), -et))
-        G = torch.cat(rows_G, 1) if rows_G else torch.zeros(N, 0, m, dtype=dt, device=dev)
-        h = torch.cat(rows_h, 1) if rows_h else torch.zeros(N, 0, dtype=dt, device=dev)
-        sizes = [x if x.dim() == 2 else x.unsqueeze(-1) for x in sizes]
-        self.conic = Conic(F=eye.clone(), phi=2 * off, Q=torch.stack(Qs, 1), a=torch.stack(As, 1),
-                           d=torch.stack(Ds, 1), G=G, h=h, f0=(off * off).sum(-1),
-                           size=torch.cat(sizes, 1))
-        self.trust = trust
+        G = torch.cat(rows_G, 1) if rows_G else torch.zeros(N, 0, m, dtype=c.dtype, device=c.device)
+        h = torch.cat(rows_h, 1) if rows_h else torch.zeros(N, 0, dtype=c.dtype, device=c.device)
+        return G, h, sizes
 
     @staticmethod
     def _distance(P, H1, p1, s1, y, lo1, hi1, r1, b1):
