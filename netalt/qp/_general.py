@@ -207,7 +207,7 @@ def solve_general(P: Problem, tol: float):
         v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
         sz = Scaled(Pi, translate=False)
         t2 = _terms(sz.conic, sz.to_e(uv))[:, 0]
-        s2 = s2 & (v2 <= vv + 1e-9 * t2)
+        s2 = s2 & (v2 <= vv + 1e-13 * t2)
         uvs = restore(Pi, uv, skip_rule=True)
         inf_ok = okv & infeas & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
         u_inf = torch.where(s2[:, None], u2s, uvs)
