@@ -20,7 +20,9 @@ __all__ = ["certificate", "refine", "attach", "restore", "primal_ok", "ACTIVE_TO
 ACTIVE_TOL = 1e-9
 
 
-def _terms(K, e):
+def term_sizes(K, e):
+    """``(N, rows)``: the size of each constraint's terms at ``e`` (the sum of their absolute
+    values, plus ``K.size`` when given): the scale against which a residual is small."""
     t = torch.cat([
         torch.einsum("ncij,ni,nj->nc", K.Q.abs(), e.abs(), e.abs())
         + torch.einsum("nci,ni->nc", K.a.abs(), e.abs()) + K.d.abs(),
@@ -42,7 +44,7 @@ def primal_ok(P: Problem, u: torch.Tensor, tol: float, *, skip_rule: bool = Fals
     times the size of its terms, evaluated in scaled but untranslated coordinates."""
     Sv, use = _rows(P, skip_rule)
     v = Sv.to_e(u)
-    rel = values(Sv.conic, v) / _terms(Sv.conic, v)
+    rel = values(Sv.conic, v) / term_sizes(Sv.conic, v)
     return torch.isfinite(u).all(-1) & ((rel <= tol) | ~use).all(-1)
 
 
@@ -58,7 +60,7 @@ def restore(P: Problem, u: torch.Tensor, *, skip_rule: bool = False, iters: int 
     v = torch.where(fin[:, None], v, torch.zeros_like(v))
     for _ in range(iters):
         c, J = values(K, v), jacobian(K, v)
-        t = _terms(K, v)
+        t = term_sizes(K, v)
         act = ((c >= -1e-12 * t) & use).to(v.dtype)
         Js = J * act[..., None]
         M = Js @ Js.transpose(-1, -2) + torch.diag_embed(1 - act)
@@ -66,7 +68,7 @@ def restore(P: Problem, u: torch.Tensor, *, skip_rule: bool = False, iters: int 
         step = (Js.transpose(-1, -2) @ lam).squeeze(-1)
         good = (info == 0) & torch.isfinite(step).all(-1)
         vn = v - torch.where(good[:, None], step, torch.zeros_like(step))
-        worse = ((values(K, vn) / _terms(K, vn)) * use).amax(-1) > ((c / t) * use).amax(-1)
+        worse = ((values(K, vn) / term_sizes(K, vn)) * use).amax(-1) > ((c / t) * use).amax(-1)
         v = torch.where(worse[:, None], v, vn)
     return torch.where(fin[:, None], Sv.to_u(v), u)
 
@@ -81,7 +83,7 @@ def _centred(P: Problem, u: torch.Tensor, act_tol: float = ACTIVE_TOL):
     K = S.conic
     e = torch.zeros_like(uc)
     c = values(K, e)
-    active = c >= -act_tol * _terms(K, e)
+    active = c >= -act_tol * term_sizes(K, e)
     J = jacobian(K, e) * active.unsqueeze(-1).to(e.dtype)
     rhs = -K.phi  # grad of |e + off|^2 at 0, + J^T z = 0
     if K.C:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._certify import _terms, primal_ok, refine, restore
+from ._certify import primal_ok, refine, restore, term_sizes
 from ._ipm import jacobian
 from ._ipm import Conic, certify, ipm, polish, values
 from ._scale import Scaled
@@ -67,7 +67,7 @@ def _refine_centred(K: Conic, tol: float):
     least-squares multipliers read there), and its certificate: ``(e, ok)``."""
     N, m = K.phi.shape
     e = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
-    act = values(K, e) >= -1e-9 * _terms(K, e)
+    act = values(K, e) >= -1e-9 * term_sizes(K, e)
     J = jacobian(K, e) * act.unsqueeze(-1).to(e.dtype)
     z = torch.linalg.lstsq(J.transpose(-1, -2), -K.phi.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
     z = z * act.to(e.dtype)
@@ -206,7 +206,7 @@ def solve_general(P: Problem, tol: float):
         # stage 2 must not violate the rule more than the certified minimiser does
         v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
         sz = Scaled(Pi, translate=False)
-        t2 = _terms(sz.conic, sz.to_e(uv))[:, 0]
+        t2 = term_sizes(sz.conic, sz.to_e(uv))[:, 0]
         s2 = s2 & (v2 <= vv + 1e-13 * t2)
         uvs = restore(Pi, uv, skip_rule=True)
         inf_ok = okv & infeas & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
