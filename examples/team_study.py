@@ -8,8 +8,9 @@ cost per step (wall clock; the machine is shared, so compare within one run only
 
 Cases: ``swap8-weighted`` (the paper's Fig. 2b / Fig. 3), 20 random 12-agent crossing scenes,
 directed formations (chain, cycle, random digraph, from examples/directed_study.py), the
-drafting platoon (built-in ``platoon``) and unicycles (paper filter only: the team rule needs
-``L_g^2 V = h I``, which unicycles do not have).
+drafting platoon (built-in ``platoon``) and 6 scenes of 6 unicycles (non-scalar ``L_g^2 V``).
+Variants: ``VARIANTS`` (the swap8 cases run all of them; the others ``CORE``, the random scenes
+also adaptive sigma2).
 
     python examples/team_study.py --out results/team            # ~10 min on 2 loaded cores
     python examples/team_study.py --out /tmp/team --quick       # CI, ~1 min
@@ -50,7 +51,7 @@ CORE = ("paper", "team", "team (connected)")
 RANDOM = CORE + ("paper, adaptive sigma2", "team, adaptive sigma2")
 
 
-def _spec_run(name: str, rule: dict, *, steps: int | None, smooth: bool = False):
+def spec_run(name: str, rule: dict, *, steps: int | None, smooth: bool = False):
     spec = get_builtin(name)
     spec["rule"] = dict(spec.get("rule", {}), **rule)
     if smooth:
@@ -62,7 +63,7 @@ def _spec_run(name: str, rule: dict, *, steps: int | None, smooth: bool = False)
 
 
 def _crossing_run(rule: dict, *, B: int, steps: int, seed: int = 0, n: int = 12, agent=None):
-    """``B`` random scenes of ``n`` agents on a disk of radius 1.2 heading to roughly antipodal
+    """``B`` random scenes of ``n`` agents (explicit Euler steps) on a disk of radius 1.2 heading to roughly antipodal
     goals (so that they cross in the middle), weights log-uniform in [1, 1e3], ``|u| <= 1``."""
     g = torch.Generator().manual_seed(seed)
     ang = torch.rand(B, n, generator=g, dtype=torch.float64) * 2 * math.pi
@@ -75,7 +76,9 @@ def _crossing_run(rule: dict, *, B: int, steps: int, seed: int = 0, n: int = 12,
     net = Network(agent or SingleIntegrator(), n=n, couplings=[Repulsion(0.1, 0.5)],
                   certificate=QuadraticGoal(goals, sigma1=1.0, sigma2=1.0))
     filt = HamiltonFilter(net, weights=w, dt=0.01, rule=RuleOptions(**rule), bounds=InputBounds("norm", radius=1.0))
-    return simulate(filt, x0, steps=steps, record_edges=False), 0.05
+    # Euler: rk4's singular-field guard redoes steps at the repulsion's hard cutoff by dopri5,
+    # which did not converge there (20000 substeps at step 0 of these scenes).
+    return simulate(filt, x0, steps=steps, integrator="euler", record_edges=False), 0.05
 
 
 def _directed_run(rule: dict, *, B: int, steps: int, seed: int = 0):
@@ -125,13 +128,13 @@ def _variants(case: str, chosen: tuple) -> list[str]:
 
 def run_study(*, quick: bool = False, only: str = "", variants: tuple = ()) -> list[dict]:
     torch.set_num_threads(1)
-    B, steps = (4, 300) if quick else (20, 800)
+    B, steps = (4, 300) if quick else (20, 400)
     cases = {
-        "swap8-weighted": lambda r: _spec_run("swap8-weighted", r, steps=400 if quick else None),
-        "swap8-weighted, smooth cutoff": lambda r: _spec_run("swap8-weighted", r, steps=400 if quick else None, smooth=True),
+        "swap8-weighted": lambda r: spec_run("swap8-weighted", r, steps=400 if quick else None),
+        "swap8-weighted, smooth cutoff": lambda r: spec_run("swap8-weighted", r, steps=400 if quick else None, smooth=True),
         f"{B} random 12-agent scenes": lambda r: _crossing_run(r, B=B, steps=steps),
         "directed formations (chain, cycle, random)": lambda r: _directed_run(r, B=2 if quick else 8, steps=60 if quick else 250),
-        "platoon (drafting, w_L = 1e3)": lambda r: _spec_run("platoon", r, steps=200 if quick else None),
+        "platoon (drafting, w_L = 1e3)": lambda r: spec_run("platoon", r, steps=200 if quick else None),
         "unicycles (6 agents)": lambda r: _crossing_run(r, B=2 if quick else 6, steps=150 if quick else 400, n=6,
                                                         agent=Unicycle()),
     }

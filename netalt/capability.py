@@ -15,7 +15,7 @@ from .qp import Problem, validate
 from .qp import violation_minimiser
 from .rule import RuleRows
 
-__all__ = ["capability", "shifted_rows", "rule_problem"]
+__all__ = ["capability", "least_values", "shifted_rows", "rule_problem"]
 
 
 def rule_problem(rows: RuleRows, target: torch.Tensor, bounds: InputBounds, tol: float) -> Problem:
@@ -54,15 +54,20 @@ def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol
     """
     B, n, m = target.shape
     with torch.no_grad():
-        P = rule_problem(rows, target.detach(), bounds, tol)
-        u, f = violation_minimiser(P)
-        other = ~P.exact_mask()
-        if bool(other.any()):
-            idx = other.nonzero().squeeze(-1)
-            uq, fq = _least_value(P.subset(idx))
-            u, f = u.clone(), f.clone()
-            u[idx], f[idx] = uq, fq
+        u, f = least_values(rule_problem(rows, target.detach(), bounds, tol))
     return f.reshape(B, n), u.reshape(B, n, m)
+
+
+def least_values(P: Problem):
+    """``(argmin_U l, min_U l)`` of every agent of ``P``: ``u (N, m)``, ``f (N,)`` (see :func:`capability`)."""
+    u, f = violation_minimiser(P)
+    other = ~P.exact_mask()
+    if bool(other.any()):
+        idx = other.nonzero().squeeze(-1)
+        uq, fq = _least_value(P.subset(idx))
+        u, f = u.clone(), f.clone()
+        u[idx], f[idx] = uq, fq
+    return u, f
 
 
 def _least_value(P: Problem):

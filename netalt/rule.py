@@ -65,8 +65,8 @@ class RuleOptions:
         shared budget so that ``sum_i w_i phi2_i <= max(0, sum_i w_i m_i)`` (``m_i`` the least
         value agent ``i``'s rule can take in ``U``); identical to ``"off"`` on steps where every
         rule is feasible.  ``"connected"``: one budget per connected component of the step's
-        interaction graph (budget moves only along edges).  Needs ``L_g^2 V = h I`` (single and
-        double integrators, riders) and ``enabled=True``.
+        interaction graph (budget moves only along edges).  Needs ``enabled=True``; a non-scalar
+        ``L_g^2 V`` (unicycles) is taken with its PSD part, as the solver takes it.
     damping : float >= 0
         Beyond the paper: the filter minimises ``|u - u_nom|^2 + damping |u - u_prev|^2``
         (default 0, the paper's objective).  Damps the period-2 input zig-zag that the ``1/dt``

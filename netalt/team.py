@@ -25,7 +25,10 @@ radius ~1e-6 and the solver returned ``Proj_U(u_t)``, violating the rule by up t
 One price ``mu >= 0`` on the budget makes the problem separable: agent ``i``'s answer is the
 one-row answer with multiplier ``max(mu w_i, lambda_i)`` (``lambda_i`` its own rule's), i.e.
 ``u_i(mu) = u(mu w_i)`` where that meets the own rule and the paper filter's answer otherwise,
-with ``u(lam) = Proj_U((u_nom - lam p / 2) / (1 + lam h))`` for ``H = h I``.  The budget is
+with ``u(lam) = argmin_U |u - u_nom|^2 + lam l(u)`` (:mod:`netalt.lagrangian`: closed form
+for ``H = h I``, the eigenbasis otherwise, e.g. unicycles).  A non-scalar ``H`` is replaced
+by its PSD part, as the solver does; since that part is ``>= H``, the bound computed with it
+holds for the true rows too, but it may be larger than the true least value.  The budget is
 nonincreasing in ``mu``, so the smallest ``mu`` meeting it is found by bisection, batched over
 all budget groups at once.  Groups whose deficit is already covered by the paper filter's
 inputs, and groups without deficit, keep those inputs bit for bit.
@@ -42,10 +45,10 @@ from dataclasses import dataclass
 import torch
 
 from .edges import EdgeIndex
-from .capability import capability, rule_problem, shifted_rows
+from .capability import capability, least_values, rule_problem, shifted_rows
+from .lagrangian import Lagrangian
 from .qp import InputBounds
 from .qp import Problem
-from .qp import violation_minimiser
 from .rule import RuleRows
 
 __all__ = ["TEAM_MODES", "TeamResult", "team_inputs", "capability", "connected_components", "shifted_rows"]
@@ -111,53 +114,38 @@ def connected_components(edges: EdgeIndex) -> torch.Tensor:
     return lab.reshape(B, n)
 
 
-def _u_of_lam(P: Problem, lam: torch.Tensor) -> torch.Tensor:
-    """``argmin_{u in U} |u - u_nom|^2 + lam l(u)`` for ``H = h I``: ``(N,) -> (N, m)``."""
-    x = (P.u_nom - 0.5 * lam.unsqueeze(-1) * P.p) / (1 + lam * P.h_scalar).unsqueeze(-1)
-    return P.project_U(x)
-
-
-def _rule(P: Problem, u: torch.Tensor) -> torch.Tensor:
-    return P.h_scalar * (u * u).sum(-1) + (P.p * u).sum(-1) + P.s
-
-
 def _group_sum(v: torch.Tensor, gid: torch.Tensor, G: int) -> torch.Tensor:
     return v.new_zeros(G).index_add(0, gid, v)
 
 
-def _price_bisection(P: Problem, w: torch.Tensor, u_own: torch.Tensor, gid: torch.Tensor, G: int,
+def _price_bisection(L: Lagrangian, w: torch.Tensor, u_own: torch.Tensor, gid: torch.Tensor, G: int,
                      beta: torch.Tensor, todo: torch.Tensor):
     """Smallest price per group meeting its budget, for the groups in ``todo`` (G,) bool.
 
-    ``P``, ``w``, ``u_own``, ``gid`` are restricted to the non-deficit agents of those groups.
-    Returns ``(u, mu_agent, met, iterations)``: ``met`` (G,) is False where even
-    ``mu = 1e300`` does not meet the budget (the limit ``argmin l`` is then used by the caller).
+    ``L`` (the agents' Lagrangian minimisers), ``w``, ``u_own``, ``gid`` are restricted to the
+    non-deficit agents of those groups.  Returns ``(u, mu_agent, met, iterations)``: ``met`` (G,)
+    is False where even ``mu = 1e300`` does not meet the budget (the limit ``argmin l`` is then
+    used by the caller).
     """
     def inputs(mu_g):
-        lam = mu_g[gid] * w
-        u = _u_of_lam(P, lam)
-        return torch.where((_rule(P, u) <= 0).unsqueeze(-1), u, u_own)
+        u = L(mu_g[gid] * w)
+        return torch.where((L.rule(u) <= 0).unsqueeze(-1), u, u_own)
 
     def meets(mu_g):
-        u = inputs(mu_g)
-        return _group_sum(w * _rule(P, u), gid, G) <= beta, u
+        return _group_sum(w * L.rule(inputs(mu_g)), gid, G) <= beta
 
     lo = torch.zeros(G, dtype=w.dtype)
     hi = torch.ones(G, dtype=w.dtype)
-    ok, _ = meets(hi)
-    ok = ok | ~todo
+    ok = meets(hi) | ~todo
     while not bool(ok.all()):
         lo = torch.where(ok, lo, hi)
         hi = torch.where(ok, hi, hi * 4)
-        now, _ = meets(hi)
-        ok = ok | now | (hi >= _MU_MAX)
-    met, _ = meets(hi)
-    met = met | ~todo
+        ok = ok | meets(hi) | (hi >= _MU_MAX)
+    met = meets(hi) | ~todo
     it = 0
     for it in range(1, _BISECTION_ITERS + 1):
         mid = 0.5 * (lo + hi)
-        okm, _ = meets(mid)
-        okm = okm & met
+        okm = meets(mid) & met
         hi = torch.where(okm, mid, hi)
         lo = torch.where(okm | ~met, lo, mid)
         if bool((((hi - lo) <= 1e-15 * hi) | ~todo | ~met).all()):
@@ -180,7 +168,7 @@ def team_inputs(
 
     Parameters
     ----------
-    rows : RuleRows, every agent's rule (``H: (B, n, m, m)``, which must be ``h I``)
+    rows : RuleRows, every agent's rule (``H: (B, n, m, m)``)
     weights : (B, n) importance ``w_i > 0``
     target : (B, n, m) the input each agent tracks (``u_nom``, or 0 for ``objective="min_norm"``)
     u_own : (B, n, m) the paper filter's answer (each agent's one-row problem, exact solver)
@@ -214,25 +202,30 @@ def _groups(mode: str, edges, B: int, n: int):
     return gid, (int(gid.max()) + 1 if gid.numel() else 0)
 
 
-def _own_violated(P: Problem, u0: torch.Tensor, deficit: torch.Tensor, tol: float) -> torch.Tensor:
+def _own_violated(L: Lagrangian, u0: torch.Tensor, deficit: torch.Tensor, tol: float) -> torch.Tensor:
     """(N,) bool: agents whose rule is feasible (``m_i <= tol``) but whose paper-filter input
     violates it beyond the solver's tolerance (relative to the size of the rule's terms, as the
     monitor's residual): a solver fallback, e.g. ``Proj_U(u_t)`` where the feasible set is a
     ball of radius ~1e-6 that no iterate could certify."""
-    size = 1 + P.h_scalar * (u0 * u0).sum(-1) + P.p.norm(dim=-1) * u0.norm(dim=-1) + P.s.abs()
-    return ~deficit & (_rule(P, u0) > tol * size)
+    P = L.P
+    size = 1 + torch.einsum("ni,nij,nj->n", u0.abs(), P.Hc.abs(), u0.abs()) + P.p.norm(dim=-1) * u0.norm(dim=-1) + P.s.abs()
+    return ~deficit & (L.rule(u0) > tol * size)
+
+
+def _check_box_size(P: Problem, mode: str) -> None:
+    """Non-scalar ``H`` in a box: the minimisers try every face (``3^m`` of them)."""
+    if P.kind == "box" and P.m > 6 and not bool(P.is_scalar.all()):
+        raise ValueError(f"rule.team={mode!r} with a non-scalar L_g^2 V and box bounds needs m <= 6 inputs per agent "
+                         f"(every face of the box is tried: 3^m), got m = {P.m}; use norm bounds or rule.team='off'")
 
 
 def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResult:
     B, n, m = target.shape
     P = rule_problem(rows, target.detach(), bounds, tol)
-    if not bool(P.exact_mask().all()):
-        i = int((~P.exact_mask()).nonzero()[0])
-        raise ValueError(
-            f"rule.team={mode!r} needs every agent's L_g^2 V to be h I (h >= 0); agent {i % n} of "
-            f"scenario {i // n} has H = {P.H[i].tolist()}; use rule.team='off' or rule.quadratic=false")
+    _check_box_size(P, mode)
+    L = Lagrangian(P)
     w = weights.detach().reshape(-1).to(P.p.dtype)
-    u_min, mcap = violation_minimiser(P)
+    u_min, mcap = least_values(P)
     deficit = mcap > tol
     gid, G = _groups(mode, edges, B, n)
     wm = w * mcap
@@ -241,7 +234,7 @@ def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResu
     u_paper = u_own.detach().reshape(B * n, m).to(P.p.dtype)
     # Agents whose feasible rule the paper filter's answer violates apply argmin l (value m_i
     # <= tol) and are accounted like the deficit agents: the others' budget is what is left.
-    repaired = _own_violated(P, u_paper, deficit, tol)
+    repaired = _own_violated(L, u_paper, deficit, tol)
     fixed = deficit | repaired
     u0 = torch.where(repaired.unsqueeze(-1), u_min, u_paper)
     beta = -_group_sum(torch.where(fixed, wm, torch.zeros_like(wm)), gid, G)
@@ -249,14 +242,14 @@ def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResu
     # A group whose (repaired) paper-filter inputs already give sum w l <= 0 keeps them.  Elsewhere
     # the deficit agents apply this module's argmin l (value m_i exactly, whatever minimiser the
     # solver chose) and the others meet the budget.
-    todo = (_group_sum(fixed.to(w.dtype), gid, G) > 0) & feasible_g & (_group_sum(w * _rule(P, u0), gid, G) > 0)
+    todo = (_group_sum(fixed.to(w.dtype), gid, G) > 0) & feasible_g & (_group_sum(w * L.rule(u0), gid, G) > 0)
     u = torch.where((fixed & todo[gid]).unsqueeze(-1), u_min, u0)
     price = torch.zeros(B * n, dtype=w.dtype)
     iters = 0
     give_up = has_def & ~feasible_g
     if bool(todo.any()):
         sel = (~fixed & todo[gid]).nonzero().squeeze(-1)
-        us, mu, met, iters = _price_bisection(P.subset(sel), w[sel], u0[sel], gid[sel], G, beta, todo)
+        us, mu, met, iters = _price_bisection(Lagrangian(P.subset(sel)), w[sel], u0[sel], gid[sel], G, beta, todo)
         u[sel] = us
         price[sel] = mu
         give_up = give_up | (todo & ~met)

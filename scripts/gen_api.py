@@ -20,6 +20,7 @@ MODULES = [
     ("netalt.team", ["team_inputs", "connected_components", "TeamResult"]),
     ("netalt.capability", ["capability", "shifted_rows"]),
     ("netalt.sigma2", ["adapt_sigma2"]),
+    ("netalt.lagrangian", ["Lagrangian"]),
     ("netalt.cclf", ["q_c", "a_edges", "b_nodes", "phi"]),
     ("netalt.qp", ["solve", "InputBounds", "QPResult", "Problem", "validate", "violation_minimiser", "as_float64",
                    "check_finite"]),

@@ -89,6 +89,10 @@ def _check(path, arrays, edges):
         np.testing.assert_array_equal(_scalars(data, f"/metrics/agent_{i}/active")[1], arrays["active"][:, i])
         np.testing.assert_array_equal(_scalars(data, f"/metrics/agent_{i}/solver")[1], arrays["solver"][:, i])
     np.testing.assert_allclose(_scalars(data, "/metrics/team/min_separation")[1], arrays["min_separation"], atol=1e-9, rtol=0)
+    # the Theorem 1 monitor's team series, as recorded (and saved in trajectory.npz)
+    for f in ("team_bound", "bound_holds", "residual_alarm", "deficit_agents", "total_deficit", "budget_feasible"):
+        np.testing.assert_allclose(_scalars(data, f"/metrics/team/{f}")[1], np.asarray(arrays[f], dtype=np.float64),
+                                   atol=1e-9, rtol=0)
     # positions: Rerun stores 2-D points as float32
     s, pos = _series(data, "/world/agents", "Points2D:positions")
     np.testing.assert_array_equal(s, np.arange(T))
@@ -139,6 +143,10 @@ def test_log_run_trajectory(run, tmp_path):
 def test_log_run_loaded_dict(run, tmp_path):
     path = tmp_path / "file.rrd"
     log_run(run["file"], path=str(path), quiet=True)  # spec from meta['spec']
+    from netalt.monitor import MONITOR_FIELDS
+
+    missing = [f for f in MONITOR_FIELDS if f not in run["file"]]
+    assert not missing, f"monitor fields missing from trajectory.npz: {missing}"
     _check(str(path), run["file"], _file_edges(run["file"]))
     _verify(path)
 

@@ -201,15 +201,155 @@ def test_filter_team_rule_bounds_sum_w_phi2(seed, radius):
             assert torch.equal(team.u[b], paper.u[b])
 
 
-def test_team_rule_rejects_non_scalar_H():
-    from netalt import Unicycle
+def _general_rows(seed, B, n, m, deficit_frac, r):
+    """Random PSD, non-scalar H (rank-deficient on some agents) with a random subset infeasible in
+    the ball of radius r; the least value from the module is only used to place s."""
+    g = torch.Generator().manual_seed(seed)
+    R = torch.randn(B, n, m, m, generator=g, dtype=torch.float64)
+    H = R @ R.transpose(-1, -2) * torch.rand(B, n, 1, 1, generator=g, dtype=torch.float64)
+    H[:, 0] = torch.outer(R[0, 0, 0], R[0, 0, 0])  # rank one: a flat direction
+    p = torch.randn(B, n, m, generator=g, dtype=torch.float64) * 3
+    rows0 = RuleRows(H=H, p=p, s=torch.zeros(B, n, dtype=torch.float64), r=torch.zeros(0))
+    least, _ = capability(rows0, torch.zeros(B, n, m, dtype=torch.float64), bounds=InputBounds("norm", radius=r))
+    bad = torch.rand(B, n, generator=g, dtype=torch.float64) < deficit_frac
+    gap = torch.rand(B, n, generator=g, dtype=torch.float64) * 2
+    s = torch.where(bad, -least + gap + 0.01, -least - gap - 0.1)
+    w = torch.exp(torch.randn(B, n, generator=g, dtype=torch.float64) * 2.5)
+    u_nom = torch.randn(B, n, m, generator=g, dtype=torch.float64)
+    return RuleRows(H=H, p=p, s=s, r=torch.zeros(0)), w, u_nom
 
-    goals = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
-    net = Network(Unicycle(), n=2, couplings=[Repulsion(0.1, 0.6)], certificate=QuadraticGoal(goals))
-    f = HamiltonFilter(net, weights=[1.0, 2.0], dt=0.01, rule=RuleOptions(team="global"))
-    x = torch.tensor([[[0.0, 0.0, 0.3], [0.2, 0.1, 1.0]]], dtype=torch.float64)
-    with pytest.raises(ValueError, match="rule.team='global' needs every agent's L_g\\^2 V to be h I"):
-        f(x, torch.zeros(1, 2, 2, dtype=torch.float64))
+
+def _cvx_team_general(rows, w, u_nom, fixed, mcap, r, b):
+    idx = [i for i in range(w.shape[1]) if not bool(fixed[b, i])]
+    beta = -float(sum(float(w[b, i] * mcap[b, i]) for i in range(w.shape[1]) if bool(fixed[b, i])))
+    U = cp.Variable((len(idx), u_nom.shape[-1]))
+    cons, spend, obj = [], 0, 0
+    for k, i in enumerate(idx):
+        li = cp.quad_form(U[k], cp.psd_wrap(rows.H[b, i].numpy())) + rows.p[b, i].numpy() @ U[k] + float(rows.s[b, i])
+        cons += [li <= 0, cp.norm(U[k]) <= r]
+        spend = spend + float(w[b, i]) * li
+        obj = obj + cp.sum_squares(U[k] - u_nom[b, i].numpy())
+    cons.append(spend <= beta)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    except cp.error.SolverError:
+        return "error", None, idx
+    return prob.status, prob.value, idx
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(2, 6), m=st.sampled_from([2, 3]),
+       frac=st.sampled_from([0.0, 0.3, 0.6]), r=st.sampled_from([0.5, 1.0, 2.0]))
+def test_team_rule_with_non_scalar_H(seed, n, m, frac, r):
+    """Non-scalar PSD H (unicycles' L_g^2 V): the bound on every scenario, the paper's filter bit
+    for bit where D is empty, and the team QP's optimum against cvxpy + Clarabel."""
+    B = 2
+    rows, w, u_nom = _general_rows(seed, B, n, m, frac, r)
+    bounds = InputBounds("norm", radius=r)
+    u_own, _ = _paper(rows, u_nom, bounds)
+    res = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="global", tol=TOL)
+    u, lval = res.u, rows.value(res.u)
+    assert bool((u.norm(dim=-1) <= r * (1 + 1e-12)).all())
+    size = 1 + torch.einsum("bni,bnij,bnj->bn", u.abs(), rows.H.abs(), u.abs()) + rows.p.norm(dim=-1) * u.norm(dim=-1) + rows.s.abs()
+    scale = 1 + (w * size).sum(-1)
+    total = (w * lval).sum(-1)
+    assert bool((total <= res.bound + 1e-9 * scale).all()), (total, res.bound)
+    fixed = res.deficit | res.repaired
+    assert bool((lval[~fixed] <= 1e-9 * size[~fixed]).all())
+    for b in range(B):
+        if not bool(fixed[b].any()):
+            assert torch.equal(u[b], u_own[b])
+        elif bool(res.budget_feasible[b]) and bool((res.price[b] > 0).any()) and bool(torch.isfinite(res.price[b]).all()):
+            status, val, idx = _cvx_team_general(rows, w, u_nom, fixed, res.capability, r, b)
+            if status != cp.OPTIMAL:
+                continue
+            ours = float(((u[b, idx] - u_nom[b, idx]) ** 2).sum())
+            assert abs(ours - val) <= 1e-6 * (1 + abs(val)), (ours, val)
+
+
+def test_team_rule_non_scalar_H_matches_clarabel_where_the_budget_binds():
+    """Fixed draws, so that the comparison above is not vacuous: the budget binds on several
+    scenarios and there the team's inputs reach Clarabel's optimal value."""
+    compared = 0
+    for seed in range(12):
+        n, m, r = 2 + seed % 5, 2 + seed % 2, [0.5, 1.0, 2.0][seed % 3]
+        rows, w, u_nom = _general_rows(seed, 2, n, m, 0.5, r)
+        bounds = InputBounds("norm", radius=r)
+        u_own, _ = _paper(rows, u_nom, bounds)
+        res = team_inputs(rows, w, u_nom, u_own, bounds=bounds, mode="global", tol=TOL)
+        fixed = res.deficit | res.repaired
+        for b in range(2):
+            if not (bool(res.budget_feasible[b]) and bool((res.price[b] > 0).any()) and bool(torch.isfinite(res.price[b]).all())):
+                continue
+            status, val, idx = _cvx_team_general(rows, w, u_nom, fixed, res.capability, r, b)
+            if status != cp.OPTIMAL:
+                continue
+            compared += 1
+            ours = float(((res.u[b, idx] - u_nom[b, idx]) ** 2).sum())
+            assert abs(ours - val) <= 1e-8 * (1 + abs(val)), (ours, val)
+    assert compared >= 3, compared
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 100_000), m=st.sampled_from([2, 3]), kind=st.sampled_from(["norm", "box", "none"]),
+       lam=st.sampled_from([0.0, 0.3, 5.0, 1e6, 1e300]))
+def test_lagrangian_minimiser_against_clarabel(seed, m, kind, lam):
+    """u(lam) = argmin_U |u - t|^2 + lam l(u) for non-scalar PSD H, against cvxpy + Clarabel
+    (compared on the scaled objective |u - t|^2 / (1 + lam) + lam / (1 + lam) l(u))."""
+    from netalt.capability import rule_problem
+    from netalt.lagrangian import Lagrangian
+
+    g = torch.Generator().manual_seed(seed)
+    N = 5
+    R = torch.randn(1, N, m, m, generator=g, dtype=torch.float64)
+    H = R @ R.transpose(-1, -2)
+    p = torch.randn(1, N, m, generator=g, dtype=torch.float64) * 2
+    s = torch.randn(1, N, generator=g, dtype=torch.float64)
+    t = torch.randn(1, N, m, generator=g, dtype=torch.float64)
+    bounds = {"norm": InputBounds("norm", radius=0.7), "box": InputBounds("box", lower=-0.5, upper=0.8),
+              "none": InputBounds()}[kind]
+    P = rule_problem(RuleRows(H=H, p=p, s=s, r=torch.zeros(0)), t, bounds, TOL)
+    u = Lagrangian(P)(torch.full((N,), lam, dtype=torch.float64))
+    a, bta = lam / (1 + lam), 1 / (1 + lam)
+    for i in range(N):
+        x = cp.Variable(m)
+        cons = {"norm": [cp.norm(x) <= 0.7], "box": [x >= -0.5, x <= 0.8], "none": []}[kind]
+        f = bta * cp.sum_squares(x - t[0, i].numpy()) + a * (cp.quad_form(x, cp.psd_wrap(H[0, i].numpy())) + p[0, i].numpy() @ x)
+        prob = cp.Problem(cp.Minimize(f), cons)
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            continue
+        if prob.status != cp.OPTIMAL:
+            continue
+        ui = u[i].numpy()
+        ours = bta * float(((ui - t[0, i].numpy()) ** 2).sum()) + a * float(ui @ H[0, i].numpy() @ ui + p[0, i].numpy() @ ui)
+        assert ours <= prob.value + 1e-7 * (1 + abs(prob.value)), (i, ours, prob.value)
+        if kind == "norm":
+            assert np.linalg.norm(ui) <= 0.7 * (1 + 1e-12)
+        if kind == "box":
+            assert (ui >= -0.5).all() and (ui <= 0.8).all()
+
+
+def test_team_rule_on_unicycles_meets_the_bound():
+    """Through HamiltonFilter with unicycles (L_g^2 V not h I): every step of a short run meets
+    the bound, and the run differs from the paper's filter only where some rule is infeasible."""
+    from netalt import Unicycle, simulate
+
+    g = torch.Generator().manual_seed(2)
+    n, B = 5, 2
+    ang = torch.rand(B, n, generator=g, dtype=torch.float64) * 6.28
+    x0 = torch.stack([torch.cos(ang), torch.sin(ang), ang + 3.14], -1)
+    goals = -x0[..., :2]
+    w = torch.exp(torch.rand(B, n, generator=g, dtype=torch.float64) * 6.9)
+    net = Network(Unicycle(), n=n, couplings=[Repulsion(0.1, 0.5)], certificate=QuadraticGoal(goals))
+    kw = dict(weights=w, dt=0.01, bounds=InputBounds("norm", radius=1.0))
+    tr = simulate(HamiltonFilter(net, rule=RuleOptions(team="global"), **kw), x0, steps=40, record_edges=False)
+    st_ = tr.steps
+    assert st_["bound_holds"].all(), int((~st_["bound_holds"]).sum())
+    assert (st_["deficit_agents"] > 0).any(), "the run should have infeasible rules"
+    assert not st_["residual_alarm"].any()
 
 
 def test_team_option_validation():
