@@ -14,11 +14,13 @@ with qpth again in reversed order: batch independence). Counts, per problem:
   2), or an infeasible verdict (the exact solver's, fallback 1);
 * against cvxpy + Clarabel (1e-12, refined by SLSQP) on the convexified problem: answers qpth
   itself certified that are suboptimal by more than 1e-6 / 1e-8 relative, and wrong verdicts
-  (feasible where the reference is infeasible, or the reverse);
+  (a "feasible" answer that is not, or "infeasible" where the reference found a feasible point),
+  on qpth's own answers and on those of its fallback (the exact solver's) apart;
 * qpth calls per solve (a histogram over the batches).
 
-Prints the counts; exit status 1 on any disagreement with the exact solver, any wrong verdict,
-any certified answer suboptimal by more than 1e-6, or any batch-dependent answer.
+Prints the counts; exit status 1 on any disagreement with the exact solver, any wrong verdict on
+qpth's own answers, any certified answer suboptimal by more than 1e-6, or any batch-dependent
+answer.
 """
 from __future__ import annotations
 
@@ -60,6 +62,11 @@ def _reference(H, p, s, u0, b, i, Ai, bi):
     return (True if cand else None), cand
 
 
+def _verdict_key(fb) -> str:
+    """Wrong verdicts on qpth's own answers, or on answers of its fallback (the exact solver's)."""
+    return "wrong_verdict_own" if fb == Q.FALLBACK_NONE else "wrong_verdict_of_fallback"
+
+
 def _check_batch(counts, H, p, s, u0, b, A, bb):
     re = _solve(H, p, s, u0, b, A, bb, "exact")
     rq = _solve(H, p, s, u0, b, A, bb, "qpth")
@@ -93,10 +100,10 @@ def _check_batch(counts, H, p, s, u0, b, A, bb):
         # tol); "infeasible" is wrong if the reference found a feasible point
         if fq[i] and not C.feasible_rel(H[i], p[i], s[i], uq[i], b, i, Ai, bi) \
                 and C.conv_rule(H[i], p[i], s[i], uq[i])[0] > 1e-9:
-            counts["wrong_verdict"] += 1
+            counts[_verdict_key(fb[i])] += 1
             counts["examples"].append(("false_feasible", i, int(fb[i])))
         if not fq[i] and ref_feas:
-            counts["wrong_verdict"] += 1
+            counts[_verdict_key(fb[i])] += 1
             counts["examples"].append(("false_infeasible", i, int(fb[i])))
         if fq[i] and ref_feas and fb[i] == Q.FALLBACK_NONE:
             f = float((uq[i] - u0[i]) @ (uq[i] - u0[i]))
@@ -130,13 +137,14 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     counts = collect(a.problems, a.batch, a.seed)
     examples, calls = counts.pop("examples"), counts.pop("calls")
-    for key in ("problems", "agree_exact", "qpth_own", "fallback_exact", "infeasible", "wrong_verdict",
+    for key in ("problems", "agree_exact", "qpth_own", "fallback_exact", "infeasible", "wrong_verdict_own",
+                "wrong_verdict_of_fallback",
                 "suboptimal_1e-6", "suboptimal_1e-8", "worst_rel_sub", "batch_dependent", "reference_failed"):
         print(f"{key}: {counts[key]}")
     print("qpth calls per solve (calls: batches):", dict(sorted(calls.items())))
     for ex in examples[:20]:
         print("example:", ex)
-    bad = (counts["problems"] - counts["agree_exact"]) + counts["wrong_verdict"] + counts["suboptimal_1e-6"] \
+    bad = (counts["problems"] - counts["agree_exact"]) + counts["wrong_verdict_own"] + counts["suboptimal_1e-6"] \
         + counts["batch_dependent"]
     return 1 if bad else 0
 

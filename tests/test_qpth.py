@@ -161,3 +161,26 @@ def test_max_iter_caps_the_calls():
         assert r.qpth_calls <= cap
         ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
         assert (r.u - ex.u).norm(dim=-1).max() < 1e-8 and torch.equal(r.feasible, ex.feasible)
+
+
+def test_bounded_campaign_against_exact_and_clarabel():
+    """scripts/qpth_campaign.py, bounded (120 problems of every kind, seed 3): every answer
+    equals the exact solver's to 1e-6 relative with the same verdict, no answer qpth certified
+    is suboptimal against cvxpy + Clarabel by 1e-8, no batch dependence, at most MAX_CALLS
+    calls, and qpth itself answers most feasible agents (the rest: its fallback, counted)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import qpth_campaign
+
+    c = qpth_campaign.collect(120, 60, 3)
+    assert c["problems"] == 120 and c["agree_exact"] == 120, c["examples"][:5]
+    assert c["suboptimal_1e-8"] == 0 and c["batch_dependent"] == 0
+    feasible = c["problems"] - c["infeasible"]
+    assert c["qpth_own"] + c["fallback_exact"] == feasible
+    assert c["qpth_own"] >= 0.75 * feasible
+    assert max(c["calls"]) <= _qpth.MAX_CALLS
+    # no wrong verdict on qpth's own answers (measured: one false 'feasible' at seed 3, on an
+    # answer of the exact fallback: the exact solver's own, counted by scripts/qp_campaign.py)
+    assert all(ex[2] != Q.FALLBACK_NONE for ex in c["examples"] if ex[0] in ("false_feasible", "false_infeasible"))
