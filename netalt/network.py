@@ -95,6 +95,8 @@ class Network:
         self.certificate = certificate
         self.dtype, self.device = dtype, torch.device(device)
         self._G0 = _common_constant_g(self.groups, dtype, self.device)
+        # Some type computes its output (a unicycle's look-ahead point): compute it once per node.
+        self._custom_output = any(type(t).output is not Agent.output for t in types)
         self._g_eye = self._G0 is not None and self.d == self.m and torch.equal(
             self._G0, torch.eye(self.d, dtype=dtype, device=self.device))
         self._check_certificate()
@@ -307,8 +309,10 @@ class Network:
         return self.nodes(AgentGroup.coupling_input, x, induced)
 
     def _flat_outputs(self, x: torch.Tensor, edges: Sequence[EdgeIndex], y: torch.Tensor | None = None):
-        """The outputs at ``x`` as ``(B n, p)`` rows, computed once for every edge list (None without edges)."""
-        if not any(e.num_edges for e in edges):
+        """The outputs at ``x`` as ``(B n, p)`` rows, computed once for every edge list; None
+        without edges, or when every agent type has the default output (the first ``p`` state
+        coordinates: a free view of the gathered states, where a gather of outputs would copy)."""
+        if not self._custom_output or not any(e.num_edges for e in edges):
             return None
         y = self.output(x) if y is None else y
         return y.reshape(-1, self.p)
@@ -317,18 +321,19 @@ class Network:
                       yf: torch.Tensor) -> torch.Tensor:
         """One coupling's effect summed over each agent's in-edges: ``(B, n, p)`` (induced) or ``(B, n, d)``.
 
-        ``yf: (B n, p)``: the outputs at ``x``; an edge's outputs are gathered from them (the
-        same rows :meth:`output` would give), except a source whose state is its own leaf
+        ``yf: (B n, p)`` or None: the outputs at ``x``; an edge's outputs are gathered from them
+        (the same rows :meth:`output` would give), except a source whose state is its own leaf
         ``x_src: (E, d)`` (the term computation's per-edge derivatives), whose output is
-        computed from that leaf."""
+        computed from that leaf. Without ``yf`` they are computed from the gathered states."""
         B, n, d = x.shape
         # Gathers along one flattened axis: their backward is an index_add, much cheaper
         # than the accumulating index_put of two-tensor advanced indexing.
         xf = x.reshape(B * n, d)
         x_dst = gather_rows(xf, e.dst_flat)
-        y_dst = gather_rows(yf, e.dst_flat)
+        y_dst = self.rows(AgentGroup.output, x_dst, e.dst) if yf is None else gather_rows(yf, e.dst_flat)
         if x_src is None:
-            x_src, y_src = gather_rows(xf, e.src_flat), gather_rows(yf, e.src_flat)
+            x_src = gather_rows(xf, e.src_flat)
+            y_src = self.rows(AgentGroup.output, x_src, e.src) if yf is None else gather_rows(yf, e.src_flat)
         else:
             y_src = self.rows(AgentGroup.output, x_src, e.src)
         val = coupling_pair(c, x_dst, x_src, y_dst, y_src, e)
