@@ -1,7 +1,7 @@
 """Any dynamics at the single integrators' speed? One step for four agent types at three team sizes.
 
 Run:  .venv/bin/python benchmarks/general.py [--sizes 8 512 4096] [--threads 1] [--steps 5]
-      [--readme] [--stages] [--reps 5] [--solver qpth]
+      [--readme] [--stages] [--reps 5] [--solver qpth] [--terms]
 
 Teams of ``n`` agents spread uniformly at about three neighbours each (``Repulsion(0.1, 0.5)``),
 random goals, the paper's rule (default ``RuleOptions``), the solver ``--solver`` (default ``auto``), no
@@ -25,7 +25,8 @@ stage's inputs computed once beforehand): ``lie_terms``, the nominal controller,
 ``qp.solve`` on the step's rows, the induced command, one RK4 step (four drift evaluations, each
 with its own neighbour search) and the whole filter call (edges, terms, nominal, rows, QP);
 ``rest`` = filter - qp.solve + rk4, the step without the QP, and its ratio to the single
-integrators' (recorders not included).
+integrators' (recorders not included). ``--terms`` prints only ``lie_terms`` and one ``xdot``
+(edges fixed) at the start state, per agent type (for A/B runs of two trees).
 """
 from __future__ import annotations
 
@@ -180,6 +181,22 @@ def stages(kind: str, n: int, reps: int) -> dict:
     return out
 
 
+def terms_table(sizes, reps: int) -> None:
+    """CPU ms of ``lie_terms`` and of one ``xdot`` (edges fixed) at the start state, per agent type."""
+    print(f"\nCPU ms at the start state, edges fixed (median of {reps} calls each):")
+    print("| agents | n | lie_terms | xdot |")
+    print("|---|---|---|---|")
+    for n in sizes:
+        for kind in KINDS:
+            filt, x0 = team(kind, n)
+            net, x = filt.net, x0.unsqueeze(0)
+            edges = net.edges(x)
+            u = torch.randn(1, n, net.m, dtype=x.dtype, generator=torch.Generator().manual_seed(0))
+            lt = _cpu_ms(lambda: lie_terms(net, x, edges=edges), reps)
+            xd = _cpu_ms(lambda: net.xdot(x, u, edges), reps)
+            print(f"| {kind} | {n} | {lt:.3f} | {xd:.3f} |", flush=True)
+
+
 def load_average() -> str:
     try:
         return "%.2f %.2f %.2f" % os.getloadavg()
@@ -261,13 +278,18 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--readme", action="store_true", help="also time the README's custom-dynamics block")
     ap.add_argument("--stages", action="store_true", help="also print the per-stage CPU time table")
-    ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages")
+    ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages and --terms")
     ap.add_argument("--solver", default="auto", help="the filter's QP solver (a key of netalt.qp.SOLVERS)")
+    ap.add_argument("--terms", action="store_true", help="only the lie_terms / xdot table (no runs)")
     a = ap.parse_args(argv)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
     print(f"netalt {commit()}, torch {torch.__version__}, {a.threads} thread(s), load average {load_average()}; "
           f"median ms per simulate step over {a.steps} steps (RK4, dt 0.01), solver {a.solver!r}")
+    if a.terms:
+        terms_table(a.sizes, a.reps)
+        torch.set_num_threads(default_threads)
+        return
     cuts = step_table(a.sizes, a.steps, a.solver)
     for c in cuts:
         print(f"cut: {c}")
