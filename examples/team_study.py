@@ -122,8 +122,10 @@ def summarise(trajs, arrive_tol: float, seconds: float) -> dict:
 
 
 def _variants(case: str, chosen: tuple) -> list[str]:
-    names = list(VARIANTS) if case.startswith("swap8-weighted") else list(RANDOM if "random" in case else CORE)
-    return [v for v in names if not chosen or v in chosen]
+    """The variants named on the command line, else the case's own list."""
+    if chosen:
+        return list(chosen)
+    return list(VARIANTS) if case.startswith("swap8-weighted") else list(RANDOM if "random" in case.split(" (")[0] else CORE)
 
 
 def run_study(*, quick: bool = False, only: str = "", variants: tuple = ()) -> list[dict]:
@@ -140,7 +142,7 @@ def run_study(*, quick: bool = False, only: str = "", variants: tuple = ()) -> l
     }
     rows = []
     for case, fn in cases.items():
-        if only and only not in case:
+        if only and only not in case.split(" (")[0]:  # the name before its parenthesis
             continue
         for vname in _variants(case, variants):
             rule = VARIANTS[vname]
@@ -176,9 +178,10 @@ def main(argv=None):
     ap.add_argument("--out", default="results/team")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="", help="run only the cases whose name contains this text")
-    ap.add_argument("--variants", default="", help="comma-separated variant names (default: each case's own list)")
+    ap.add_argument("--variant", action="append", default=[],
+                    help="a variant name (repeatable), run on every chosen case (default: each case's own list)")
     args = ap.parse_args(argv)
-    chosen = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    chosen = tuple(args.variant)
     unknown = [v for v in chosen if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variant(s) {unknown}; expected names from {list(VARIANTS)}")

@@ -31,7 +31,7 @@ by its PSD part, as the solver does; since that part is ``>= H``, the bound comp
 holds for the true rows too, but it may be larger than the true least value.  The budget is
 nonincreasing in ``mu``, so the smallest ``mu`` meeting it is found by bisection, batched over
 all budget groups at once.  Groups whose deficit is already covered by the paper filter's
-inputs, and groups without deficit, keep those inputs bit for bit.
+inputs, and groups without deficit (and without a repaired agent), keep those inputs bit for bit.
 
 Modes (``RuleOptions(team=...)``): ``"global"``, one budget per scenario (needs every agent's
 ``l_i``: a centralised team); ``"connected"``, one budget per connected component of the step's
