@@ -89,3 +89,53 @@ def test_dopri5_gives_up_loudly():
 def test_euler_is_unchanged():
     net, x, u, e, c = _pair(0.1)
     np.testing.assert_array_equal(euler(net, x, u, 0.01), x + 0.01 * net.xdot(x, u))
+
+
+def _held_pair(r0, a):
+    """Two agents ``r0`` apart on the x axis, each pushed towards the other at speed ``a``
+    (the held input), in the ``1/r`` field: ``r' = 2 gamma / r - 2 a``, a stiff stable
+    equilibrium at ``r* = gamma / a`` with eigenvalue ``-2 a^2 / gamma``."""
+    net, _, _, _, _ = _pair(r0)
+    x = torch.tensor([[[0.0, 0.0], [r0, 0.0]]], dtype=f64)
+    u = torch.tensor([[[a, 0.0], [-a, 0.0]]], dtype=f64)
+    return net, x, u
+
+
+def test_stiff_step_settles_on_the_exact_equilibrium():
+    """Bounds on the command hold u = v - u_N(x_k), which cancels the field at x_k: the
+    explicit substeps stall (stability limit h ~ 1e-17) and the implicit ones take over.
+    After one step of 0.01 (1e15 time constants) the exact solution sits on r* = gamma / a;
+    the classical step and the explicit substeps alone cannot get there."""
+    for r0, rstar in [(1e-9, 1.25e-9), (1e-9, 0.8e-9), (1e-6, 2e-6)]:
+        net, x, u = _held_pair(r0, GAMMA / rstar)
+        xn = rk4(net, x, u, 0.01)[0]
+        r = float(xn[1, 0] - xn[0, 0])
+        assert abs(r - rstar) <= integrators.IMPLICIT_RTOL * rstar, (r0, rstar, r)
+        assert abs(float(xn[:, 1].abs().max())) == 0.0 and abs(float(xn[:, 0].sum()) - r0) <= 1e-3 * rstar
+        with pytest.raises(RuntimeError, match="substeps"):
+            dopri5(net, x, u, 0.01)
+
+
+def test_guard_redoes_only_the_scenarios_in_trouble():
+    """A batch of a near-coincident pair and a far one: the far scenario gets the classical
+    RK4 step bit for bit (its result does not depend on its batch companion)."""
+    net, x1, u1, _, _ = _pair(1e-9)
+    _, x2, u2, _, _ = _pair(0.3)
+    both = rk4(net, torch.cat([x1, x2]), torch.cat([u1, u2]), 0.01)
+    alone = rk4(net, x2, u2, 0.01)
+    assert torch.equal(both[1], alone[0])
+    np.testing.assert_allclose(float((both[0, 0] - both[0, 1]).norm()), math.sqrt(1e-18 + 4 * GAMMA * 0.01), rtol=1e-7)
+
+
+def test_near_coincident_agents_with_command_bounds():
+    """The issue's pair with the default bounds on the command u + u_N (|u + u_N| <= 1): the
+    run is not cut, nothing blows up, and the pair is never pushed through each other."""
+    x0 = torch.tensor([[0.0, 0.0], [1e-9, 0.0]], dtype=f64)
+    net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)))
+    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0))
+    traj = simulate(filt, x0, steps=5, progress=False)
+    assert not traj.cut and not traj.health.any()
+    gap = traj.x[:, 0, 1, 0] - traj.x[:, 0, 0, 0]
+    assert (gap > 0).all() and np.abs(traj.x).max() < 1e-6
+    assert np.linalg.norm(traj.steps["command"], axis=-1).max() <= 1 + 1e-9
