@@ -15,14 +15,30 @@ from .qp import Problem, validate
 from .qp import violation_minimiser
 from .rule import RuleRows
 
-__all__ = ["capability", "least_values", "shifted_rows", "rule_problem"]
+__all__ = ["capability", "least_values", "shifted_rows", "rule_problem", "batch_bounds"]
 
 
 def rule_problem(rows: RuleRows, target: torch.Tensor, bounds: InputBounds, tol: float) -> Problem:
     """The ``B * n`` one-row problems of ``rows`` (``H: (B, n, m, m)``) around ``target: (B, n, m)``."""
     B, n, m = target.shape
     return validate(rows.H.reshape(B * n, m, m), rows.p.reshape(B * n, m), rows.s.reshape(B * n),
-                    target.reshape(B * n, m), bounds, None, None, tol, 50)
+                    target.reshape(B * n, m), batch_bounds(bounds, B, n), None, None, tol, 50)
+
+
+def batch_bounds(bounds: InputBounds, B: int, n: int) -> InputBounds:
+    """Per-agent bounds (``lower/upper: (n, m)``, ``radius: (n,)``) repeated for every scenario
+    of a batch, as the ``B * n`` agents of one solve (a batch with per-agent bounds failed to
+    broadcast them at step 0); other bounds are returned as they are."""
+    if B == 1 or n == 1 or bounds.kind == "none":
+        return bounds
+    if bounds.kind == "norm":
+        r = torch.as_tensor(bounds.radius, dtype=torch.float64)
+        return InputBounds("norm", radius=r.repeat(B)) if r.ndim == 1 and r.shape[0] == n else bounds
+    lo, hi = (torch.as_tensor(t, dtype=torch.float64) for t in (bounds.lower, bounds.upper))
+    if not any(t.ndim == 2 and t.shape[0] == n for t in (lo, hi)):
+        return bounds
+    lo, hi = (t.repeat(B, 1) if t.ndim == 2 and t.shape[0] == n else t for t in (lo, hi))
+    return InputBounds("box", lower=lo, upper=hi)
 
 
 def shifted_rows(rows: RuleRows, c: torch.Tensor) -> RuleRows:

@@ -11,6 +11,7 @@ import torch
 
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .barriers.rows import support_fn
+from .capability import batch_bounds
 from .edges import EdgeIndex
 from .lookahead import horizon_cross_g, with_horizon
 from .importance import Importance
@@ -186,7 +187,7 @@ class HamiltonFilter:
             qrows.p.reshape(B * n, m),
             qrows.s.reshape(B * n),
             target.reshape(B * n, m),
-            bounds=self.bounds,
+            bounds=batch_bounds(self.bounds, B, n),
             solver=self.solver,
         )
         v = res.u.reshape(B, n, m)
