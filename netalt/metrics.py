@@ -78,7 +78,8 @@ def compute_metrics(traj: Trajectory, *, scenario: int = 0, arrive_tol: float = 
     path, motion = _path_metrics(v, arrive_tol=arrive_tol)
     out = {"steps": v.T, "duration": float(v.t[-1] - v.t[0]), "cut": bool(v.cut) or flagged,
            "cut_reason": health["reason"] or v.cut_reason, "health": health, "arrive_tol": arrive_tol, **path}
-    out["all_arrived"] = out["all_arrived"] and not flagged
+    if out["all_arrived"] is not None:
+        out["all_arrived"] = out["all_arrived"] and not flagged
     if v.T > 0:
         out.update(_step_metrics(v.fields))
         out["deadlocked"] = _deadlocked(v, *motion)
@@ -89,6 +90,8 @@ def _path_metrics(v, *, arrive_tol: float) -> tuple[dict, tuple]:
     """Arrival, path length, detour and distances of one scenario's outputs ``y: (T+1, n, p)``;
     also ``(arrival, seg)`` (per-agent arrival times, ``(T, n)`` segment lengths) for the deadlock test."""
     goals, y, t = v.goals, v.y, v.t
+    if goals is None:  # a goal-free certificate: nothing to arrive at, no goal distances
+        return _goal_free_path(y)
     dist = np.linalg.norm(y - goals[None], axis=-1)  # (T+1, n)
     arrived = dist <= arrive_tol
     first = np.where(arrived.any(0), arrived.argmax(0), -1)
@@ -109,8 +112,23 @@ def _path_metrics(v, *, arrive_tol: float) -> tuple[dict, tuple]:
     return out, (arrival, seg)
 
 
-def _deadlocked(v, arrival: list, seg: np.ndarray) -> list:
-    """Per agent: not arrived at the end and (nearly) still over the last 10% of the run."""
+def _goal_free_path(y: np.ndarray) -> tuple[dict, tuple]:
+    """Path metrics without goals: lengths and detours; arrival, goal distances and
+    ``all_arrived`` are None (undefined, not False)."""
+    n = y.shape[1]
+    seg = np.linalg.norm(np.diff(y, axis=0), axis=-1)
+    path, straight = seg.sum(0), np.linalg.norm(y[0] - y[-1], axis=-1)
+    none = [None] * n
+    out = {"arrival_time": none, "all_arrived": None, "path_length": path.tolist(), "straight_distance": straight.tolist(),
+           "goal_distance_start": none, "detour": (path - straight).tolist(), "final_distance": none}
+    return out, (None, seg)
+
+
+def _deadlocked(v, arrival: list | None, seg: np.ndarray) -> list:
+    """Per agent: not arrived at the end and (nearly) still over the last 10% of the run
+    (None for every agent without goals)."""
+    if arrival is None:
+        return [None] * seg.shape[1]
     T, t = v.T, v.t
     tail = max(1, T // 10)
     speed_tail = seg[-tail:].mean(0) / (t[1] - t[0]) if T > 1 else np.zeros(seg.shape[1])

@@ -113,7 +113,8 @@ class Trajectory(RunRecord):
             edges.append((np.zeros(m, dtype=np.int64), z["edges_src"][sel], z["edges_dst"][sel]))
         meta = dict(z["meta"])
         y = z["y"][:, None] if "y" in z else None
-        return Trajectory(t=z["t"], x=z["x"][:, None], y=y, steps=steps, goals=z["goals"][None], meta=meta,
+        goals = z["goals"][None] if "goals" in z else None  # a goal-free certificate saves none
+        return Trajectory(t=z["t"], x=z["x"][:, None], y=y, steps=steps, goals=goals, meta=meta,
                           edges=edges, cut=z["cut"], cut_reason=meta.get("cut_reason", ""))
 
 

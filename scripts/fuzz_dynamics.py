@@ -7,8 +7,8 @@
 A *family* (one seed) draws agent type (single integrators, unicycles, double integrators,
 a mix), bounds (none / box / norm, on the command or the input, shared or per agent),
 solver (exact, auto, qpth), rule options (order, quadratic, rate, accounting, team rule,
-damping, disabled), pairwise barriers on or off, repulsion, nominal, dt, 6-20 steps, and a
-batch of ``B`` scenarios (one *case* each) with their own initial states and goals, run in
+damping, disabled), pairwise barriers on or off, repulsion, nominal, dt, 4-12 steps, and a
+batch of ``B = 8 .. 32`` scenarios (one *case* each) with their own initial states and goals, run in
 one :func:`netalt.simulate` call. Invariants, per scenario (``check_scenario``):
 
 * ``simulate`` raises nothing; every recorded state and input is finite;
@@ -80,11 +80,11 @@ def draw_family(seed: int) -> dict:
                        alpha2=float(rng.uniform(1, 6)))
     repulsion = None if rng.random() < 0.5 else dict(gamma=float(10 ** rng.uniform(-2, -0.5)),
                                                      delta=scale * float(rng.uniform(0.1, 0.5)))
-    return dict(seed=seed, team=team, n=n, n_si=int(rng.integers(1, n)), B=int(rng.integers(4, 13)), bounds=bounds,
+    return dict(seed=seed, team=team, n=n, n_si=int(rng.integers(1, n)), B=int(rng.integers(8, 33)), bounds=bounds,
                 solver=ch(["exact", "auto", "qpth"]), rule=rule, barrier=barrier, repulsion=repulsion,
                 nominal=ch(["clf", "goto"]), objective=ch(["track", "track", "min_norm"]),
                 weights=[float(10 ** rng.uniform(-3, 3)) for _ in range(n)], sigma=float(rng.uniform(0.2, 3)),
-                dt=float(ch([0.01, 0.02, 0.05])), steps=int(rng.integers(6, 21)), integrator=ch(["rk4", "rk4", "euler"]),
+                dt=float(ch([0.01, 0.02, 0.05])), steps=int(rng.integers(4, 13)), integrator=ch(["rk4", "rk4", "euler"]),
                 scale=scale, near=bool(barrier is None and rng.random() < 0.25), lookahead=float(rng.uniform(0.05, 0.3)))
 
 
