@@ -1,0 +1,105 @@
+"""The second campaign's dynamics fuzz (scripts/fuzz_dynamics.py), bounded for CI: a few small
+families pass every invariant, and each invariant can fail (it is not an identity)."""
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, SingleIntegrator, simulate
+from netalt.barriers import PairwiseDistance
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(_ROOT / "scripts"))
+_spec = importlib.util.spec_from_file_location("netalt_fuzz_dynamics", _ROOT / "scripts" / "fuzz_dynamics.py")
+fd = importlib.util.module_from_spec(_spec)
+sys.modules["netalt_fuzz_dynamics"] = fd
+_spec.loader.exec_module(fd)
+
+F64 = torch.float64
+
+
+def _small(seed, **over):
+    fam = fd.draw_family(seed)
+    fam.update(B=min(fam["B"], 4), steps=min(fam["steps"], 4), **over)
+    return fam
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 5])
+def test_small_families_pass(seed):
+    """Bounded replay of campaign families (4 scenarios, at most 4 steps each)."""
+    rows = fd.run_family(_small(seed))
+    bad = [r for r in rows if r["status"] != "pass"]
+    assert not bad, bad[:2]
+    assert sum(r["qp_checked"] for r in rows) > 0 or not fd.draw_family(seed)["rule"]["enabled"]
+
+
+def test_every_axis_is_drawn():
+    """The families cover every agent type, bounds kind and placement, solver, rule mode and
+    barriers on/off (the categories of the campaign's counts)."""
+    seen = {}
+    for s in range(120):
+        for axis, val in fd._category(fd.draw_family(s)).items():
+            seen.setdefault(axis, set()).add(val)
+    assert seen["team"] == {"si", "uni", "di", "mixed"}
+    assert seen["solver"] == {"exact", "auto", "qpth"}
+    assert seen["rule"] == {"off", "paper", "options", "team"}
+    assert seen["barriers"] == {"on", "off"}
+    assert {b.split("/")[0] for b in seen["bounds"]} == {"none", "box", "norm"}
+
+
+def test_per_agent_bounds_in_a_batch_equal_single_runs():
+    """Per-agent box bounds (n, m) on a batch of 3 scenarios: each scenario's inputs equal its
+    own single run (the batch failed at step 0: bounds not broadcastable to (B n, m))."""
+    n = 3
+    goals = torch.tensor([[[2.0, 0.0], [0.0, 2.0], [-2.0, -1.0]]], dtype=F64).repeat(3, 1, 1) * torch.tensor([1.0, 0.5, -1.0], dtype=F64)[:, None, None]
+    x0 = torch.zeros(3, n, 2, dtype=F64) + torch.tensor([0.0, 0.3, -0.2], dtype=F64)[:, None, None]
+    lo = -torch.tensor([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]], dtype=F64)
+    bounds = InputBounds("box", lower=lo, upper=-lo)
+
+    def run(g, x):
+        net = Network(SingleIntegrator(), n=n, certificate=QuadraticGoal(g))
+        return simulate(HamiltonFilter(net, weights=[1.0, 2.0, 3.0], dt=0.05, bounds=bounds), x, steps=4, progress=False)
+
+    batch = run(goals, x0)
+    assert not batch.cut
+    for b in range(3):
+        single = run(goals[b : b + 1], x0[b : b + 1])
+        np.testing.assert_allclose(batch.steps["u"][:, b], single.steps["u"][:, 0], rtol=0, atol=1e-12)
+    assert (np.abs(batch.steps["u"]) <= np.abs(lo.numpy()) + 1e-12).all()
+
+
+def _family_of(filt, n, B, steps, barrier=None):
+    return dict(seed=0, n=n, B=B, steps=steps, barrier=barrier, bounds=dict(kind=filt.bounds.kind),
+                rule=dict(enabled=True))
+
+
+def test_invariants_can_fail():
+    """An unmonitored blow-up (x' = 20 x + u) is an unbounded state; inputs outside U are
+    caught; a barrier distance that the run never kept is caught."""
+    from test_health import UNSTABLE, _run
+
+    traj = _run({**UNSTABLE, "steps": 100}, health=False)
+
+    class F:  # what check_scenario reads of the filter
+        bounds_on, rule, scales = "input", type("R", (), {"enabled": False})(), []
+
+    errs, _ = fd.check_scenario(dict(barrier=None), F(), traj, 0, dict(kind="none"))
+    assert any("unbounded state" in e or "finite divergence" in e for e in errs), errs
+    errs, _ = fd.check_scenario(dict(barrier=None), F(), traj, 0, dict(kind="norm", radius=[1e-9]))
+    assert any("outside U" in e for e in errs), errs
+
+    net = Network(SingleIntegrator(), n=2, certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)))
+    x0 = torch.tensor([[-1.0, 0.0], [1.0, 0.0]], dtype=F64)
+    swap = simulate(HamiltonFilter(net, weights=[1.0, 1.0], dt=0.05), x0, steps=30, progress=False)
+    swap.steps["barrier_violated"] = np.zeros((swap.T, 1, 2), dtype=bool)
+    F.net = net
+    errs = fd._check_barrier(dict(barrier=dict(distance=0.5)), F(), swap, 0, swap.T, {})
+    assert errs and "closest approach" in errs[0]
+    held = simulate(HamiltonFilter(net, weights=[1.0, 1.0], dt=0.05, barriers=[PairwiseDistance(0.5, alpha1=5.0)]),
+                    x0, steps=30, progress=False)
+    assert fd._check_barrier(dict(barrier=dict(distance=0.5)), F(), held, 0, held.T, {}) == []
