@@ -3,14 +3,16 @@
 ``rk4`` guards its step against singular fields: where an agent's four stage slopes disagree
 by more than half their size *and* that disagreement moves it, over the step, by more than a
 tenth of its distance to the nearest agent it interacts with (two agents 1e-9 apart in the
-``1/r`` repelling field), the step of that scenario is redone by error-controlled
-Dormand-Prince 5(4) substeps (:func:`dopri5`). Where those cannot cover the step within
-:data:`GUARD_SUBSTEPS` (a stiff step: bounds on the command ``u + u_N`` hold the input
-``u = v - u_N(x_k)`` that cancels the field at ``x_k``, so the pair sits in an equilibrium
-with eigenvalue ``-2 gamma / r^2``), the rest of the step is taken by error-controlled
-linearly implicit Euler substeps (:func:`implicit_euler`). Bounded jumps of the field (the
-hard cutoff of ``Repulsion`` at ``Delta``) do not trigger the guard. Elsewhere, and for every
-scenario of a batch that is not in trouble, it is the classical Runge-Kutta step, bit for bit.
+``1/r`` repelling field), the step of those agents and of every agent they interact with is
+redone by error-controlled Dormand-Prince 5(4) substeps while the rest of the team moves along
+its own classical step at constant velocity (so a close pair in a team of thousands costs the
+substeps of that pair, and the others keep the classical result bit for bit). Where the
+substeps cannot cover the step (a stiff step: bounds on the command ``u + u_N`` hold the input
+``u = v - u_N(x_k)`` that cancels the field at ``x_k``, so the pair sits in an equilibrium with
+eigenvalue ``-2 gamma / r^2``; detected when 50 substeps do not triple the time covered, or
+after :data:`GUARD_SUBSTEPS`), the rest of the step is taken by error-controlled linearly
+implicit Euler substeps on the same agents (:func:`implicit_euler`). Bounded jumps of the
+field (the hard cutoff of ``Repulsion`` at ``Delta``) do not trigger the guard.
 """
 from __future__ import annotations
 
@@ -40,9 +42,10 @@ def euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Te
 
 def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
     """One classical Runge-Kutta step, ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``; the
-    interaction graph is re-evaluated at every stage. The scenarios whose stage slopes
-    disagree (see :data:`RK4_AGREEMENT`) are redone by :func:`dopri5` substeps, then, if
-    the step is stiff, :func:`implicit_euler` substeps."""
+    interaction graph is re-evaluated at every stage. The agents whose stage slopes disagree
+    (see :data:`RK4_AGREEMENT`) and their neighbours are redone by Dormand-Prince substeps,
+    then, if the step is stiff, linearly implicit Euler substeps, while the rest of the team
+    moves along its classical step at constant velocity."""
     k1 = net.xdot(x, u)
     k2 = net.xdot(x + 0.5 * dt * k1, u)
     k3 = net.xdot(x + 0.5 * dt * k2, u)
@@ -51,13 +54,30 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     bad = _troubled(net, (k1, k2, k3, k4), x, dt)
     if bad is None:
         return x_new
-    # Only the scenarios in trouble are redone (a scenario's result never depends on its batch).
-    idx = torch.nonzero(bad).reshape(-1)
-    return x_new.index_copy(0, idx, _guarded_step(net, x[idx], u[idx], dt))
+    active = _with_neighbours(net, x.detach(), bad)
+    field = _Field(net, u, active, (x_new - x).detach() / dt)
+    return torch.where(active.unsqueeze(-1), _guarded_step(field, x, dt), x_new)
+
+
+class _Field:
+    """``xdot`` for the agents in ``active: (B, n)``, a constant velocity ``vel`` for the rest."""
+
+    def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None):
+        self.net, self.u, self.active, self.vel = net, u, active, vel
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.net.xdot(x, self.u)
+        return f if self.active is None else torch.where(self.active.unsqueeze(-1), f, self.vel)
+
+    def entries(self, x: torch.Tensor) -> torch.Tensor:
+        """Flat indices of the state entries that follow ``xdot``."""
+        B, n, d = x.shape
+        act = torch.ones(B, n, dtype=torch.bool, device=x.device) if self.active is None else self.active
+        return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
 
 
 def _troubled(net: Network, ks, x: torch.Tensor, dt: float) -> torch.Tensor | None:
-    """(B,) bool of the scenarios whose step is not trusted, or None if every one is."""
+    """(B, n) bool of the agents whose step is not trusted, or None if every one is."""
     k = torch.stack([kk.detach() for kk in ks])  # (4, B, n, d)
     spread = (k.amax(0) - k.amin(0)).abs().amax(-1)  # (B, n)
     size = k.abs().amax(0).amax(-1)
@@ -66,14 +86,26 @@ def _troubled(net: Network, ks, x: torch.Tensor, dt: float) -> torch.Tensor | No
         return None
     # Only now (rare): is the disagreement large against the distance to the nearest neighbour?
     near = _nearest_neighbour(net, x.detach())
-    bad = ~(ok | (dt * spread <= 0.1 * near)).all(-1)
+    bad = ~(ok | (dt * spread <= 0.1 * near))
     return bad if bool(bad.any()) else None
 
 
-def _guarded_step(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
-    x, t = _dopri5_advance(net, x, u, dt, max_substeps=GUARD_SUBSTEPS, stall=True)
+def _with_neighbours(net: Network, x: torch.Tensor, bad: torch.Tensor) -> torch.Tensor:
+    """``bad: (B, n)`` grown by every agent that interacts with one of them (either way)."""
+    B, n = bad.shape
+    flat = bad.reshape(-1).clone()
+    for e in net.edges(x):
+        if e.num_edges:
+            src, dst = e.batch * n + e.src, e.batch * n + e.dst
+            flat[src[bad.reshape(-1)[dst]]] = True
+            flat[dst[bad.reshape(-1)[src]]] = True
+    return flat.reshape(B, n)
+
+
+def _guarded_step(field: "_Field", x: torch.Tensor, dt: float) -> torch.Tensor:
+    x, t = _dopri5_advance(field, x, dt, max_substeps=GUARD_SUBSTEPS, stall=True)
     if dt - t > 1e-12 * dt:  # stiff: the explicit substeps stalled
-        x = implicit_euler(net, x, u, dt - t)
+        x = _implicit_advance(field, x, dt - t)
     return x
 
 
@@ -112,13 +144,13 @@ def dopri5(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *, rtol: f
     do not reach ``dt`` (a stiff step; :func:`implicit_euler` takes those). For fields that are
     singular somewhere (``1/r``), where a fixed step jumps across the singularity.
     """
-    x, t = _dopri5_advance(net, x, u, dt, rtol=rtol, atol=atol, max_substeps=max_substeps)
+    x, t = _dopri5_advance(_Field(net, u), x, dt, rtol=rtol, atol=atol, max_substeps=max_substeps)
     if dt - t > 1e-12 * dt:
         raise RuntimeError(f"dopri5: {max_substeps} substeps did not cover dt = {dt} (reached {t:.3g})")
     return x
 
 
-def _dopri5_advance(net, x, u, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=False):
+def _dopri5_advance(field, x, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=False):
     """``(x(t), t)``: as far as ``max_substeps`` error-controlled substeps get towards ``dt``
     (with ``stall``: stop where 50 substeps did not triple ``t``)."""
     t, h, t_mark = 0.0, dt, 0.0
@@ -133,9 +165,9 @@ def _dopri5_advance(net, x, u, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall
         ks = []
         for a in _A[:6]:
             xs = x + h * sum(c * kk for c, kk in zip(a, ks)) if a else x
-            ks.append(net.xdot(xs, u))
+            ks.append(field(xs))
         x5 = x + h * sum(c * kk for c, kk in zip(_B5, ks))
-        ks.append(net.xdot(x5, u))
+        ks.append(field(x5))
         err = h * sum((b5 - b4) * kk for b5, b4, kk in zip(_B5, _B4, ks))
         tol = atol + rtol * torch.maximum(x.detach().abs(), x5.detach().abs())
         ratio = float((err.detach().abs() / tol).amax()) if err.numel() else 0.0
@@ -150,20 +182,25 @@ def implicit_euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
                    rtol: float = IMPLICIT_RTOL, max_substeps: int = 2_000) -> torch.Tensor:
     """One step of ``dt`` by linearly implicit (Rosenbrock) Euler substeps, ``x: (B, n, d)``.
 
-    A substep of ``h`` is ``x + h (I - h J)^{-1} xdot(x)`` with ``J = d xdot / dx`` (per
-    scenario, by autograd, no gradient through ``J``): L-stable, so a stiff equilibrium
-    (eigenvalues ``-1e17``) is held at any ``h``. Error by step doubling, accepted when every
-    entry is within ``1e-15 + rtol * min(1 + |x|, distance to the nearest agent)``;
-    ``RuntimeError`` if ``max_substeps`` do not reach ``dt``.
+    A substep of ``h`` is ``x + h (I - h J)^{-1} xdot(x)`` with ``J = d xdot / dx`` (by
+    autograd, no gradient through ``J``): L-stable, so a stiff equilibrium (eigenvalues
+    ``-1e17``) is held at any ``h``. Error by step doubling, accepted when every entry is within
+    ``1e-15 + rtol * min(1 + |x|, distance to the nearest agent)``; ``RuntimeError`` if
+    ``max_substeps`` do not reach ``dt``.
     """
+    return _implicit_advance(_Field(net, u), x, dt, rtol=rtol, max_substeps=max_substeps)
+
+
+def _implicit_advance(field: "_Field", x, dt, *, rtol=IMPLICIT_RTOL, max_substeps=2_000):
     t, h = 0.0, dt
+    idx = field.entries(x)
     for _ in range(max_substeps):
         if dt - t <= 1e-12 * dt:
             return x
         h = min(h, dt - t)
-        full = _rosenbrock(net, x, u, h)
-        half = _rosenbrock(net, _rosenbrock(net, x, u, 0.5 * h), u, 0.5 * h)
-        scale = torch.minimum(1 + x.detach().abs(), _nearest_neighbour(net, x.detach()).unsqueeze(-1))
+        full = _rosenbrock(field, x, h, idx)
+        half = _rosenbrock(field, _rosenbrock(field, x, 0.5 * h, idx), 0.5 * h, idx)
+        scale = torch.minimum(1 + x.detach().abs(), _nearest_neighbour(field.net, x.detach()).unsqueeze(-1))
         ratio = float(((full - half).detach().abs() / (1e-15 + rtol * scale)).amax())
         if ratio <= 1.0:
             t, x = t + h, half
@@ -172,26 +209,27 @@ def implicit_euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
     raise RuntimeError(f"implicit_euler: {max_substeps} substeps did not cover dt = {dt} (reached {t:.3g})")
 
 
-def _rosenbrock(net: Network, x: torch.Tensor, u: torch.Tensor, h: float) -> torch.Tensor:
-    B, n, d = x.shape
-    f = net.xdot(x, u)
-    J = _jacobian(net, x, u)  # (B, N, N), N = n d
-    eye = torch.eye(n * d, dtype=x.dtype, device=x.device)
-    dx = torch.linalg.solve(eye - h * J, f.reshape(B, n * d, 1))
-    return x + h * dx.reshape(B, n, d)
+def _rosenbrock(field: "_Field", x: torch.Tensor, h: float, idx: torch.Tensor) -> torch.Tensor:
+    """``x + h (I - h J)^{-1} f`` on the entries ``idx`` (``J`` their block), ``x + h f`` elsewhere."""
+    f = field(x).reshape(-1)
+    J = _jacobian(field, x, idx)  # (K, K)
+    eye = torch.eye(idx.numel(), dtype=x.dtype, device=x.device)
+    step = h * f
+    step = step.index_copy(0, idx, h * torch.linalg.solve(eye - h * J, f[idx]))
+    return x + step.reshape(x.shape)
 
 
-def _jacobian(net: Network, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """``d xdot / dx`` per scenario, ``(B, n d, n d)`` (scenarios do not interact: one
-    backward pass per state entry gives that row for every scenario at once)."""
-    B, n, d = x.shape
+def _jacobian(field: "_Field", x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``d f[idx] / d x[idx]``, ``(K, K)`` (one backward pass per entry; scenarios do not
+    interact, so the block of two scenarios is zero)."""
     with torch.enable_grad():
         xl = x.detach().requires_grad_(True)
-        f = net.xdot(xl, u.detach()).reshape(B, n * d)
-        rows = [torch.autograd.grad(f[:, k].sum(), xl, retain_graph=k + 1 < n * d, allow_unused=True)[0]
-                for k in range(n * d)]
-    rows = [torch.zeros_like(x) if r is None else r for r in rows]
-    return torch.stack([r.reshape(B, n * d) for r in rows], 1).detach()
+        f = field(xl).reshape(-1)
+        rows = []
+        for r, k in enumerate(idx.tolist()):
+            g = torch.autograd.grad(f[k], xl, retain_graph=r + 1 < idx.numel(), allow_unused=True)[0]
+            rows.append(torch.zeros(idx.numel(), dtype=x.dtype, device=x.device) if g is None else g.reshape(-1)[idx])
+    return torch.stack(rows).detach()
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4, "dopri5": dopri5}

@@ -139,3 +139,28 @@ def test_near_coincident_agents_with_command_bounds():
     gap = traj.x[:, 0, 1, 0] - traj.x[:, 0, 0, 0]
     assert (gap > 0).all() and np.abs(traj.x).max() < 1e-6
     assert np.linalg.norm(traj.steps["command"], axis=-1).max() <= 1 + 1e-9
+
+
+def test_guard_redoes_only_the_agents_in_trouble():
+    """A near-coincident pair inside a team of 40: only the pair (and whoever interacts with it)
+    takes the substeps; every other agent keeps its classical RK4 step bit for bit, and the pair
+    separates by the field's exact amount, give or take what the held inputs add."""
+    n, r0, dt = 40, 1e-9, 0.01
+    g = torch.Generator().manual_seed(3)
+    far = torch.rand(n - 2, 2, generator=g, dtype=f64) * 20 + 5  # far from the pair (Delta = 0.5)
+    e = torch.tensor([0.6, 0.8], dtype=f64)
+    x = torch.cat([torch.stack([0.5 * r0 * e, -0.5 * r0 * e]), far])[None]
+    net = Network(SingleIntegrator(), n=n, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.zeros(n, 2, dtype=f64)))
+    u = torch.randn(1, n, 2, generator=g, dtype=f64) * 0.1
+    k1 = net.xdot(x, u)
+    k2 = net.xdot(x + 0.5 * dt * k1, u)
+    k3 = net.xdot(x + 0.5 * dt * k2, u)
+    k4 = net.xdot(x + dt * k3, u)
+    classical = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn = rk4(net, x, u, dt)
+    lonely = [i for i in range(2, n) if float((far[i - 2:i - 1] - far).norm(dim=-1).sort().values[1]) > 0.5]
+    assert len(lonely) > 20
+    assert torch.equal(xn[0, lonely], classical[0, lonely])
+    r = float((xn[0, 0] - xn[0, 1]).norm())  # the field's separation, give or take the held inputs
+    assert abs(r - math.sqrt(r0 ** 2 + 4 * GAMMA * dt)) <= dt * float((u[0, 0] - u[0, 1]).norm()) + 1e-9
