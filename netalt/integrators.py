@@ -225,6 +225,8 @@ def _jacobian(field: "_Field", x: torch.Tensor, idx: torch.Tensor) -> torch.Tens
     with torch.enable_grad():
         xl = x.detach().requires_grad_(True)
         f = field(xl).reshape(-1)
+        if not f.requires_grad:  # the field does not depend on x here (no neighbour in range)
+            return torch.zeros(idx.numel(), idx.numel(), dtype=x.dtype, device=x.device)
         rows = []
         for r, k in enumerate(idx.tolist()):
             g = torch.autograd.grad(f[k], xl, retain_graph=r + 1 < idx.numel(), allow_unused=True)[0]

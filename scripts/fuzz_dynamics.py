@@ -38,7 +38,7 @@ import traceback
 import numpy as np
 import torch
 
-from netalt import (DoubleIntegrator, GoToGoal, HamiltonFilter, InputBounds, MinNormCLF, Network, QuadraticGoal,
+from netalt import (DoubleIntegrator, GoToGoal, HamiltonFilter, InputBounds, LookaheadGoal, MinNormCLF, Network, QuadraticGoal,
                     Repulsion, RuleOptions, SingleIntegrator, Unicycle, simulate)
 from netalt.barriers import PairwiseDistance
 
@@ -67,12 +67,14 @@ def draw_family(seed: int) -> dict:
         bounds["upper"] = [size * float(rng.uniform(0.2, 1.0)) for _ in range(2)]
     elif kind == "norm":
         bounds["radius"] = size
+    # The team rule needs L_g^2 V = h I (single integrators); elsewhere it is refused at step 0.
+    teams = ["off", "off", "global", "connected"] if team == "si" else ["off"]
     if rng.random() < 0.2:
         rule = dict(enabled=False)
     else:
         rule = dict(enabled=True, order=ch(["second", "second", "first"]), quadratic=bool(rng.random() < 0.7),
                     rate=ch(["backward", "backward", "nominal"]), accounting=ch(["out", "in_out", "in"]),
-                    team=ch(["off", "off", "global", "connected"]), damping=ch([0.0, 0.0, float(rng.uniform(0, 2))]))
+                    team=ch(teams), damping=ch([0.0, 0.0, float(rng.uniform(0, 2))]))
     scale = float(10 ** rng.uniform(-0.5, 0.5))
     barrier = None
     if rng.random() < 1 / 3:
@@ -151,8 +153,10 @@ def build(fam):
         x0[..., 2] = np.where(uni, th, 0.0)
         x0[..., :2] -= uni[None, :, None] * fam["lookahead"] * np.stack([np.cos(th), np.sin(th)], -1)
     cpl = [Repulsion(fam["repulsion"]["gamma"], fam["repulsion"]["delta"])] if fam["repulsion"] else []
+    # Double integrators: the position goal has L_g V = 0 (refused at build); the look-ahead goal.
+    goal_cls = LookaheadGoal if fam["team"] == "di" else QuadraticGoal
     net = Network(agents, n=None if isinstance(agents, list) else n, couplings=cpl,
-                  certificate=QuadraticGoal(torch.as_tensor(goals), sigma1=fam["sigma"], sigma2=fam["sigma"]))
+                  certificate=goal_cls(torch.as_tensor(goals), sigma1=fam["sigma"], sigma2=fam["sigma"]))
     bar = [PairwiseDistance(**fam["barrier"])] if fam["barrier"] else []
     rule = RuleOptions(**fam["rule"])
     nominal = MinNormCLF() if fam["nominal"] == "clf" else GoToGoal(gain=1.0, vmax=2.0 * S)

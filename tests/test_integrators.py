@@ -164,3 +164,12 @@ def test_guard_redoes_only_the_agents_in_trouble():
     assert torch.equal(xn[0, lonely], classical[0, lonely])
     r = float((xn[0, 0] - xn[0, 1]).norm())  # the field's separation, give or take the held inputs
     assert abs(r - math.sqrt(r0 ** 2 + 4 * GAMMA * dt)) <= dt * float((u[0, 0] - u[0, 1]).norm()) + 1e-9
+
+
+def test_implicit_path_where_the_field_does_not_depend_on_x():
+    """Campaign finding (fuzz_dynamics family 601): an implicit substep on agents with no
+    neighbour in range asked autograd for the derivative of a field with no graph
+    (RuntimeError: element 0 of tensors does not require grad). Now J = 0: the step is x + dt u."""
+    net, x, u, e, c = _pair(2.0)  # 2 apart, Delta = 0.5: no interaction
+    u = torch.tensor([[[0.1, 0.0], [0.0, -0.2]]], dtype=f64)
+    np.testing.assert_allclose(integrators.implicit_euler(net, x, u, 0.01), x + 0.01 * u, rtol=0, atol=1e-15)
