@@ -89,12 +89,15 @@ def _max_step(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
     return ratio.amin(-1).clamp(max=1.0)
 
 
-def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 10):
+def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 3):
     """Step length per agent with the primal residual ``c(e) + w`` not growing: a curved row's
     residual after a step is ``(1 - a) rp + a^2 de^T Q de``, not the linear model's
     ``(1 - a) rp``, and a full step from far outside a small ball can multiply it (the iterates
     then wander by 1e3 for 150 iterations). Halve ``a`` until the residual is at most
-    ``(1 - a / 2)`` times the old one, or at the rounding level of the row."""
+    ``(1 - a / 2)`` times the old one, or at the rounding level of the row, at most
+    ``halvings`` times (3: the campaign's failures are fixed as with 10, and an infeasible
+    agent's multipliers still reach the divergence cut as fast as without the safeguard; with
+    10 the general-H benchmark took twice as long)."""
     r0 = rp.abs().amax(-1)
     floor = 1e-14 * (1 + w.abs().amax(-1))
     for _ in range(halvings):
