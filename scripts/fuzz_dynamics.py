@@ -53,8 +53,9 @@ RULE_RTOL = 1e-9
 BARRIER_TOL = 0.02
 
 
-def draw_family(seed: int) -> dict:
-    """A random family of ``B`` scenarios as a JSON-ready dict."""
+def draw_family(seed: int, *, stress: bool = False) -> dict:
+    """A random family of ``B`` scenarios as a JSON-ready dict. ``stress``: barriers always on,
+    every agent's goal is the next agent's start (paths cross), 20-40 steps of 0.05 s."""
     rng = np.random.default_rng(seed)
     ch = lambda xs: xs[int(rng.integers(len(xs)))]  # noqa: E731
     team = ch(["si", "si", "uni", "di", "mixed"])
@@ -82,12 +83,19 @@ def draw_family(seed: int) -> dict:
                        alpha2=float(rng.uniform(1, 6)))
     repulsion = None if rng.random() < 0.5 else dict(gamma=float(10 ** rng.uniform(-2, -0.5)),
                                                      delta=scale * float(rng.uniform(0.1, 0.5)))
-    return dict(seed=seed, team=team, n=n, n_si=int(rng.integers(1, n)), B=int(rng.integers(8, 33)), bounds=bounds,
+    fam = dict(seed=seed, team=team, n=n, n_si=int(rng.integers(1, n)), B=int(rng.integers(8, 33)), bounds=bounds,
                 solver=ch(["exact", "auto", "qpth"]), rule=rule, barrier=barrier, repulsion=repulsion,
                 nominal=ch(["clf", "goto"]), objective=ch(["track", "track", "min_norm"]),
                 weights=[float(10 ** rng.uniform(-3, 3)) for _ in range(n)], sigma=float(rng.uniform(0.2, 3)),
                 dt=float(ch([0.01, 0.02, 0.05])), steps=int(rng.integers(4, 13)), integrator=ch(["rk4", "rk4", "euler"]),
                 scale=scale, near=bool(barrier is None and rng.random() < 0.25), lookahead=float(rng.uniform(0.05, 0.3)))
+    return {**fam, **_stress(rng, scale)} if stress else fam
+
+
+def _stress(rng, scale) -> dict:
+    return dict(stress=True, steps=int(rng.integers(20, 41)), dt=0.05, near=False,
+                barrier=dict(distance=scale * float(rng.uniform(0.05, 0.2)), alpha1=float(rng.uniform(1, 6)),
+                             alpha2=float(rng.uniform(1, 6))))
 
 
 def _agents(fam):
@@ -140,6 +148,8 @@ def build(fam):
     B, n, S = fam["B"], fam["n"], fam["scale"]
     dmin = 1.3 * fam["barrier"]["distance"] if fam["barrier"] else 0.0
     pos, goals = _positions(rng, B, n, S, dmin), _positions(rng, B, n, S, dmin)
+    if fam.get("stress"):  # agent i heads for agent i+1's start: the paths cross
+        goals = np.roll(pos, -1, axis=1)
     agents = _agents(fam)
     if fam["near"]:  # agent 1 of every scenario next to agent 0
         pos[:, 1] = pos[:, 0] + np.array([rng.choice([0.0, 1e-12, 1e-9, 1e-6, 1e-3]), 0.0])
@@ -358,6 +368,7 @@ def main(argv=None) -> int:
     ap.add_argument("--family", type=int, default=None, help="run only this family (seed)")
     ap.add_argument("--out", default=None, help="JSON lines, one per scenario, appended as families finish; "
                     "families already in it are skipped (resume)")
+    ap.add_argument("--stress", action="store_true", help="barrier stress families (draw_family(stress=True))")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     seeds = [args.family] if args.family is not None else list(range(args.start, args.start + args.families))
@@ -366,7 +377,7 @@ def main(argv=None) -> int:
         with open(args.out) as fh:
             rows = [json.loads(line) for line in fh if line.strip()]
         done = {r["family"] for r in rows}
-    fams = {s: draw_family(s) for s in seeds}
+    fams = {s: draw_family(s, stress=args.stress) for s in seeds}
     rows = [r for r in rows if r["family"] in fams]
     t0 = time.time()
     for s in seeds:
