@@ -16,6 +16,8 @@ field (the hard cutoff of ``Repulsion`` at ``Delta``) do not trigger the guard.
 """
 from __future__ import annotations
 
+import warnings
+
 import torch
 
 from .network import Network
@@ -56,7 +58,15 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
         return x_new
     active = _with_neighbours(net, x.detach(), bad)
     field = _Field(net, u, active, (x_new - x).detach() / dt)
-    return torch.where(active.unsqueeze(-1), _guarded_step(field, x, dt), x_new)
+    try:
+        guarded = _guarded_step(field, x, dt)
+    except RuntimeError as err:
+        # The substeps could not cover the step (a hard cutoff inside a stiff pair defeats both
+        # error controls): keep the classical step, say so, and leave it to the run-health
+        # monitor, which measures the step's jump against the scenario's scales.
+        warnings.warn(f"rk4 guard: {err}; the classical step is kept for {int(active.sum())} agents", RuntimeWarning)
+        return x_new
+    return torch.where(active.unsqueeze(-1), guarded, x_new)
 
 
 class _Field:

@@ -27,7 +27,12 @@ def check_divergence(case, traj) -> list[str]:
     x0 = np.asarray(traj.x[0])
     scale = 1.0 + max(float(np.abs(x0).max()), float(np.abs(traj.goals).max()) if traj.goals is not None else 0.0)
     t = float(traj.t[-1] - traj.t[0])
-    big = float(np.abs(traj.x).max()) if traj.x.size else 0.0
+    # A scenario the health monitor ended in a batch is reported (meta["scenario_cuts"]) and keeps
+    # its flagged step as evidence: only the scenarios still running can diverge silently.
+    ended = {int(b) for b in (traj.meta or {}).get("scenario_cuts", {})}
+    live = [b for b in range(traj.x.shape[1]) if b not in ended]
+    xs = np.asarray(traj.x)[:, live]
+    big = float(np.abs(xs).max()) if xs.size else 0.0
     if not traj.cut and big > 1e6 * scale * (1 + t) ** 2:
         errs.append(f"finite divergence reported as success: |x| = {big:.3g} with scale {scale:.3g}")
     h = traj.steps.get("health")
