@@ -173,3 +173,25 @@ def test_implicit_path_where_the_field_does_not_depend_on_x():
     net, x, u, e, c = _pair(2.0)  # 2 apart, Delta = 0.5: no interaction
     u = torch.tensor([[[0.1, 0.0], [0.0, -0.2]]], dtype=f64)
     np.testing.assert_allclose(integrators.implicit_euler(net, x, u, 0.01), x + 0.01 * u, rtol=0, atol=1e-15)
+
+
+def test_guard_that_cannot_finish_keeps_the_classical_step_and_the_monitor_judges_it(monkeypatch):
+    """06c721f: where the guard's substeps cannot cover the step, rk4 warns and keeps the
+    classical step; that fallback is not trusted blindly: the run-health monitor sees the
+    absurd jump over the 1/r field (the plain step's 1e3 separation) and cuts the run."""
+    def stalled(field, x, dt):
+        raise RuntimeError("implicit_euler: 2000 substeps did not cover dt")
+
+    monkeypatch.setattr(integrators, "_guarded_step", stalled)
+    net, x, u, e, c = _pair(1e-9)
+    with pytest.warns(RuntimeWarning, match="rk4 guard: implicit_euler"):
+        xn = rk4(net, x, u, 0.01)
+    assert float((xn[0, 0] - xn[0, 1]).norm()) > 1e3  # the classical step, as the plain test shows
+    x0 = torch.tensor([[0.0, 0.0], [1e-9, 0.0]], dtype=f64)
+    net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)))
+    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0),
+                          bounds_on="input")
+    with pytest.warns(RuntimeWarning):
+        traj = simulate(filt, x0, steps=20, progress=False)
+    assert traj.cut and traj.health.any()
