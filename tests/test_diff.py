@@ -209,11 +209,46 @@ def test_importance_keeps_graph_and_values_match_simulate():
     assert torch.equal(run["x"].detach()[:, 0], torch.as_tensor(traj.x[:, 0]))
 
 
-def test_qpth_path_warns_and_carries_no_gradient():
-    p = _t(1.0, -0.5)[None].requires_grad_(True)
-    H = torch.tensor([[[1.0, 0.3], [0.3, 2.0]]], dtype=DT)  # not h I ('auto' is exact and differentiable)
-    with warnings.catch_warnings(record=True) as rec:
-        warnings.simplefilter("always")
-        res = solve(H, p, _t(-0.2), _t(1.0, 0.8)[None], solver="qpth")
-    assert any("not differentiable" in str(r.message) for r in rec)
-    assert not res.u.requires_grad
+def test_qpth_path_carries_the_exact_solvers_gradient():
+    """The qpth path's answers carry the implicit derivative of the optimum: equal to the exact
+    solver's (checked against finite differences in tests/test_qp_general.py) and to central
+    differences of the qpth path itself, on agents away from an active-set switch."""
+    import numpy as np
+    from netalt.qp import InputBounds as QB
+
+    rng = np.random.default_rng(4)
+    N, m = 10, 2
+    M = rng.normal(size=(N, m, m))
+    H = torch.tensor(M @ M.transpose(0, 2, 1) / m + 0.1 * np.eye(m))  # not h I
+    p0 = torch.tensor(rng.normal(size=(N, m)))
+    s = torch.tensor(rng.uniform(-0.5, 0.5, size=N))
+    u0 = torch.tensor(rng.normal(size=(N, m)) * 2)
+    c = torch.tensor(rng.normal(size=(N, m)))
+    bounds = QB("box", lower=-1.5, upper=1.5)
+    grads, vals = {}, {}
+    for solver in ("qpth", "exact"):
+        p = p0.clone().requires_grad_(True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no "not differentiable" warning any more
+            res = solve(H, p, s, u0, bounds=bounds, solver=solver)
+        assert res.u.requires_grad
+        ok = res.feasible & (res.fallback == 0)
+        (grads[solver],) = torch.autograd.grad((c * res.u)[ok].sum(), p)
+        vals[solver] = (res.u.detach(), ok)
+    both = vals["qpth"][1] & vals["exact"][1]
+    assert both.sum() >= N // 2
+    assert torch.allclose(vals["qpth"][0][both], vals["exact"][0][both], atol=1e-7)
+    assert torch.allclose(grads["qpth"][both], grads["exact"][both], rtol=1e-5, atol=1e-7)
+    assert bool((grads["qpth"][both] != 0).any())
+    h = 1e-4
+    for j in range(m):
+        e = torch.zeros_like(p0)
+        e[:, j] = h
+        up = solve(H, p0 + e, s, u0, bounds=bounds, solver="qpth").u
+        um = solve(H, p0 - e, s, u0, bounds=bounds, solver="qpth").u
+        u_c = vals["qpth"][0]
+        fd = (c * (up - um)).sum(-1) / (2 * h)
+        smooth = (c * (up + um - 2 * u_c)).sum(-1).abs() < 1e-6
+        sel = both & smooth
+        assert sel.sum() >= 3
+        assert torch.allclose(grads["qpth"][sel, j], fd[sel], rtol=1e-4, atol=1e-6), (j, grads["qpth"][sel, j], fd[sel])

@@ -6,8 +6,6 @@ relative tolerance ``CERT_TOL``) or marked by its ``fallback`` code.
 """
 from __future__ import annotations
 
-import warnings
-
 import torch
 
 from . import _certify, _exact
@@ -198,13 +196,17 @@ class QpthSolver(QPSolver):
         from ._exact import detached, wants_grad
         from . import _qpth
 
-        if wants_grad(P):
-            warnings.warn("netalt.qp: the qpth path is not differentiable; its answers carry no gradient "
-                          "(use solver='exact' or 'auto' for gradients)", RuntimeWarning, stacklevel=4)
-            P = detached(P)
+        grad = wants_grad(P)
+        Pd = detached(P) if grad else P
         acc = _Acc(P)
         with torch.no_grad():
-            _qpth.run(P, acc, tol, max_iter)
+            _qpth.run(Pd, acc, tol, max_iter)
+        if grad:
+            # the derivative belongs to the optimum, not to the method that found it: a
+            # certified qpth answer (or the exact answer that replaced it) gets the same
+            # implicit derivative as the exact solver's
+            fb = torch.where(acc.fallback == int(Fallback.EXACT), int(Fallback.NONE), acc.fallback)
+            acc.u = _with_gradients(P, acc.u, acc.feasible, fb.to(acc.fallback.dtype))
         acc.solver[:] = int(Solver.QPTH)
         return acc.finish(P)
 
