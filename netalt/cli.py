@@ -124,6 +124,8 @@ def _check_sweep_resume(args, cfg) -> None:
             saved = json.load(fh)
     except (OSError, ValueError) as exc:
         raise ScenarioError(f"--resume: {saved_path!r} is not readable ({exc}); remove it or drop --resume") from None
+    if not isinstance(saved, dict):
+        raise ScenarioError(f"--resume: {saved_path!r} is not a sweep description (a JSON table); remove it or drop --resume")
     asked = json.loads(json.dumps(json_safe({k: cfg[k] for k in ("base", "grid", "seeds")}), default=str))
     bad = [k for k in ("base", "grid", "seeds") if saved.get(k) != asked[k]]
     if bad:

@@ -57,16 +57,24 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     if bad is None:
         return x_new
     active = _with_neighbours(net, x.detach(), bad)
-    field = _Field(net, u, active, (x_new - x).detach() / dt)
-    try:
-        guarded = _guarded_step(field, x, dt)
-    except RuntimeError as err:
-        # The substeps could not cover the step (a hard cutoff inside a stiff pair defeats both
-        # error controls): keep the classical step, say so, and leave it to the run-health
-        # monitor, which measures the step's jump against the scenario's scales.
-        warnings.warn(f"rk4 guard: {err}; the classical step is kept for {int(active.sum())} agents", RuntimeWarning)
-        return x_new
-    return torch.where(active.unsqueeze(-1), guarded, x_new)
+    vel = (x_new - x).detach() / dt
+    rows = [x_new[b : b + 1] for b in range(x.shape[0])]
+    # One scenario at a time: the substep sizes and the stall test are then its own, so a
+    # scenario of a batch (a sweep) gets the step it gets alone, whatever its batch mates do.
+    for b in torch.nonzero(active.any(-1)).reshape(-1).tolist():
+        sl = slice(b, b + 1)
+        field = _Field(net, u[sl], active[sl], vel[sl])
+        try:
+            guarded = _guarded_step(field, x[sl], dt)
+        except RuntimeError as err:
+            # The substeps could not cover the step (a hard cutoff inside a stiff pair defeats
+            # both error controls): keep the classical step, say so, and leave it to the
+            # run-health monitor, which measures the step's jump against the scenario's scales.
+            warnings.warn(f"rk4 guard: {err}; the classical step is kept for {int(active[sl].sum())} agents "
+                          f"of scenario {b}", RuntimeWarning)
+            continue
+        rows[b] = torch.where(active[sl].unsqueeze(-1), guarded, x_new[sl])
+    return torch.cat(rows, 0)
 
 
 class _Field:

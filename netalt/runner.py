@@ -122,8 +122,9 @@ def _resume_from(d: str, asked: dict):
         raise ScenarioError(f"--resume: {path!r} is not a readable trajectory ({type(exc).__name__}: {exc}); "
                             "remove it or run without --resume") from None
     saved = prev.meta.get("spec")
-    if saved is None:
-        return prev
+    if not isinstance(saved, dict):  # e.g. Trajectory.save from the Python API: nothing to compare
+        raise ScenarioError(f"--resume: {path!r} holds no scenario spec (it was not written by netalt run), so it "
+                            "cannot be checked against this request; use another --out or drop --resume")
     try:
         saved_full = _normal(validate_spec(saved))
     except ScenarioError as exc:
@@ -185,6 +186,11 @@ def run_scenario(spec: dict, out_dir: str | None = None, *, baseline: bool = Fal
             if d is not None:
                 write_outputs(exc.trajectory, b.spec, d, figures=False)
             raise
+        except ValueError as exc:  # the spec was built: only the saved run can be at fault
+            if prev is None:
+                raise
+            raise ScenarioError(f"--resume: {os.path.join(d, 'trajectory.npz')!r} cannot be continued ({exc}); "
+                                "remove it or run without --resume") from None
         metrics = write_outputs(traj, b.spec, d, figures=figures, label="" if label == "rule" else "(no rule)") if d else compute_metrics(traj, arrive_tol=b.spec["arrive_tol"])
         result[label] = {"trajectory": traj, "metrics": metrics, "spec": b.spec, "built": b}
     if baseline and out_dir is not None and figures:

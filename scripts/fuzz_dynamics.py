@@ -51,6 +51,8 @@ BOUNDS_RTOL = 1e-9
 RULE_RTOL = 1e-9
 #: allowed shortfall of the closest approach below the barrier distance D, in units of D
 BARRIER_TOL = 0.02
+#: a scenario alone against the same scenario in its batch, relative to its scale
+BATCH_RTOL = 1e-9
 
 
 def draw_family(seed: int, *, stress: bool = False) -> dict:
@@ -142,8 +144,8 @@ def _positions(rng, B, n, scale, dmin):
     return out
 
 
-def build(fam):
-    """(filter, x0 (B, n, d), goals (B, n, 2)) for a family."""
+def build(fam, *, only: int | None = None):
+    """(filter, x0 (B, n, d), goals (B, n, 2)) for a family; ``only``: scenario ``only`` alone (B = 1)."""
     rng = np.random.default_rng(fam["seed"] + 1_000_003)
     B, n, S = fam["B"], fam["n"], fam["scale"]
     dmin = 1.3 * fam["barrier"]["distance"] if fam["barrier"] else 0.0
@@ -153,12 +155,16 @@ def build(fam):
     agents = _agents(fam)
     if fam["near"]:  # agent 1 of every scenario next to agent 0
         pos[:, 1] = pos[:, 0] + np.array([rng.choice([0.0, 1e-12, 1e-9, 1e-6, 1e-3]), 0.0])
+    if only is not None:
+        pos, goals = pos[only : only + 1], goals[only : only + 1]
+        B = 1
     probe = Network(agents, n=None if isinstance(agents, list) else n, certificate=QuadraticGoal(goals))
     d = probe.d
     x0 = np.zeros((B, n, d))
     x0[..., :2] = pos
     if fam["team"] in ("uni", "mixed"):  # headings; place the look-ahead point where drawn
-        th = rng.uniform(-math.pi, math.pi, (B, n))
+        th = rng.uniform(-math.pi, math.pi, (fam["B"], n))
+        th = th[only : only + 1] if only is not None else th
         uni = np.arange(n) >= (fam["n_si"] if fam["team"] == "mixed" else 0)
         x0[..., 2] = np.where(uni, th, 0.0)
         x0[..., :2] -= uni[None, :, None] * fam["lookahead"] * np.stack([np.cos(th), np.sin(th)], -1)
@@ -325,8 +331,35 @@ def run_family(fam) -> list[dict]:
         qerr, qn = check_qps(fam, filt, b, bd) if not seen["ended"] else ([], 0)
         out.append(dict(family=fam["seed"], b=b, status="fail" if errs + qerr else "pass", errors=errs + qerr,
                         qp_checked=qn, **seen))
+    b = int(np.random.default_rng(fam["seed"] + 77).integers(fam["B"]))
+    berr, out[b]["batch_gap"] = check_batch_independence(fam, traj, b)
+    if berr:
+        out[b].update(status="fail", errors=out[b]["errors"] + berr)
     out[0]["seconds"] = time.perf_counter() - t0
     return out
+
+
+def check_batch_independence(fam, traj, b) -> tuple[list[str], float]:
+    """Scenario ``b`` run alone must give the states it had in the batch (``BATCH_RTOL`` of its
+    scale), up to the step where the run-health monitor ended it; and be ended at the same step."""
+    filt, x0, _ = build(fam, only=b)
+    try:
+        one = simulate(filt, x0, steps=fam["steps"], integrator=fam["integrator"], progress=False)
+    except Exception as exc:  # noqa: BLE001
+        return [f"scenario {b} alone: simulate raised {type(exc).__name__}: {exc}"], math.inf
+    hb = traj.steps["health"][:, b] if "health" in traj.steps else np.zeros(traj.T, dtype=np.int8)
+    ended_b = bool(hb.any())
+    T = int(np.argmax(hb != 0)) + 1 if ended_b else traj.T
+    errs = []
+    if ended_b != bool(one.cut) or (ended_b and one.T != T):
+        errs.append(f"scenario {b}: ended at step {T if ended_b else None} in the batch, alone "
+                    f"{one.T if one.cut else None} ({one.cut_reason})")
+    k = min(T, one.T) + 1
+    L = 1 + max(float(np.abs(traj.x[0, b]).max()), float(np.abs(traj.goals[b]).max()))
+    gap = float(np.abs(one.x[:k, 0] - traj.x[:k, b]).max()) / L if k else 0.0
+    if gap > BATCH_RTOL:
+        errs.append(f"scenario {b}: alone its states differ from the batch's by {gap:.3g} of its scale")
+    return errs, gap
 
 
 def _category(fam) -> dict:

@@ -140,7 +140,9 @@ def c_j(last, j, m):
 def _row(a, n: int, j: int, width: int):
     """Agent ``j``'s row of a bound (``j`` indexes ``B * n``; per-agent bounds are ``(n, width)``)."""
     a = np.asarray(a, dtype=float)
-    return a.reshape(-1, width)[j % n] if a.size == n * width and a.size != width else np.broadcast_to(a, (width,))
+    if a.size == width:  # shared, or the one kept agent's own row ((1, width): per agent, n = 1)
+        return a.reshape(width)
+    return a.reshape(-1, width)[j % n] if a.size == n * width else np.broadcast_to(a, (width,))
 
 
 def _bounds(case, v, j) -> list:

@@ -103,3 +103,27 @@ def test_invariants_can_fail():
     held = simulate(HamiltonFilter(net, weights=[1.0, 1.0], dt=0.05, barriers=[PairwiseDistance(0.5, alpha1=5.0)]),
                     x0, steps=30, progress=False)
     assert fd._check_barrier(dict(barrier=dict(distance=0.5)), F(), held, 0, held.T, {}) == []
+
+
+def test_guarded_step_of_a_scenario_does_not_depend_on_its_batch():
+    """Two scenarios of a batch whose pairs need the rk4 guard at different substep sizes (1e-6
+    and 1e-2 apart, bounds on the command): each scenario equals its own single run. The guard
+    shared one substep size and one stall test across the batch, and the healthy 1e-2 pair
+    ended 7e-5 away from its single run (found by the dynamics fuzz's batch check, family 30002)."""
+    from netalt import Repulsion
+
+    goals = torch.tensor([[[1.0, 0.3], [-1.0, 0.2]]], dtype=F64).repeat(2, 1, 1)
+    x0 = torch.tensor([[[0.0, 0.0], [1e-6, 0.0]], [[0.0, 0.0], [1e-2, 0.0]]], dtype=F64)
+
+    def run(g, x):
+        net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(0.1, 0.5)], certificate=QuadraticGoal(g))
+        filt = HamiltonFilter(net, weights=[1.0, 2.0], dt=0.01, bounds=InputBounds("norm", radius=1.0))
+        return simulate(filt, x, steps=3, progress=False)
+
+    batch = run(goals, x0)
+    healthy = run(goals[1:], x0[1:])
+    assert not healthy.cut
+    np.testing.assert_allclose(batch.x[:, 1], healthy.x[:, 0], rtol=0, atol=1e-12)
+    alone = run(goals[:1], x0[:1])  # the 1e-6 pair is a saddle of the held input: cut by run health
+    assert alone.cut and "0" in batch.meta["scenario_cuts"]
+    np.testing.assert_allclose(batch.x[: alone.T + 1, 0], alone.x[:, 0], rtol=0, atol=1e-12)
