@@ -16,6 +16,7 @@ helpers' arrivals and how often the barrier changed an input or relaxed the rule
     python examples/platoon_wheel.py                  # 1000 m, the same four runs
     python examples/platoon_wheel.py --study --out results/platoon_wheel   # w_L/w_h sweep, figure
     python examples/platoon_wheel.py --ratios 1e3 1e4 --brake 20   # baseline + rule at these ratios
+    python examples/platoon_wheel.py --study --rule cross_drift=receiver   # the sweep with a rule option
 """
 from __future__ import annotations
 
@@ -48,10 +49,11 @@ def leader_goal() -> float:
 
 
 def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int,
-             brake: float = 0.0, leader_speed: float | None = None) -> dict:
+             brake: float = 0.0, leader_speed: float | None = None, rule_opts: dict | None = None) -> dict:
     """The platoon scenario of this study; ``brake > 0`` [W/kg] lets every rider brake down to
     ``u = -brake`` (docs/platoon.md, "Riders that can brake"); ``leader_speed`` replaces the
-    leader's target (default :func:`leader_goal`)."""
+    leader's target (default :func:`leader_goal`); ``rule_opts`` are further ``[rule]`` keys
+    (e.g. ``{"cross_drift": "receiver"}``, docs/platoon.md), applied with the rule only."""
     spec = get_builtin("platoon")
     n = len(spec["agents"]["initial"])
     spec["agents"]["goals"] = [[finish]] * n
@@ -59,7 +61,7 @@ def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float 
     spec["couplings"][0]["r_max"] = R_MAX
     spec["certificate"]["speeds"] = [leader_speed or leader_goal()] + [10.5] * (n - 1)
     spec["agents"]["weights"] = [float(ratio)] + [1.0] * (n - 1)
-    spec["rule"] = {"enabled": rule}
+    spec["rule"] = {"enabled": rule, **((rule_opts or {}) if rule else {})}
     if max_gap:
         spec["barriers"] = [{"type": "wheel_gap", "agents": 0, "max_gap": max_gap, "alpha1": 0.5, "alpha2": 0.5}]
     if horizon:
@@ -70,11 +72,12 @@ def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float 
 
 
 def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100, brake=0.0, leader_speed=None,
-            recorders=()) -> dict:
+            rule_opts=None, horizon_policy=None, horizon_substeps=4, recorders=()) -> dict:
     """One run: the leader's arrival and final wheel gap, the helpers' arrivals, the barrier's
     counts; ``_traj`` (t, x, u) for the figures and ``_trajectory`` the whole run."""
     b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps, brake=brake,
-                       leader_speed=leader_speed))
+                       leader_speed=leader_speed, rule_opts=rule_opts))
+    b.filter.horizon_policy, b.filter.horizon_substeps = horizon_policy, horizon_substeps  # Python-only options
     tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator, recorders=recorders)
     t, x = tr.t, tr.x[:, 0]
     k = np.nonzero(x[:, 0, 0] >= finish)[0]
@@ -102,13 +105,18 @@ CONFIGS = [  # (ratio, rule, max_gap, horizon)
 RATIOS = (1.0, 10.0, 100.0, 1e3, 1e6)
 
 
-def study(out: str, *, finish: float, steps: int) -> list[dict]:
-    """w_L/w_h in RATIOS with and without the rule (same model, nominal and barrier); a table
-    and a figure of the leader's speed, the helpers' power, the leader's gap and the time gained."""
+def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None, ratios=RATIOS) -> list[dict]:
+    """w_L/w_h in ``ratios`` with and without the rule (same model, nominal and barrier; the rule
+    built with ``rule_opts``); a table and a figure of the leader's speed, the helpers' power, the
+    leader's gap and the time gained."""
     import os
 
     os.makedirs(out, exist_ok=True)
-    rows = [run_one(r, rule=rule, finish=finish, steps=steps) for r in RATIOS for rule in (False, True)]
+    base = run_one(1.0, rule=False, finish=finish, steps=steps)  # without the rule the weights only split the barrier
+    rows = []
+    for r in ratios:
+        off = base if r == 1.0 else run_one(r, rule=False, finish=finish, steps=steps)
+        rows += [off, run_one(r, rule=True, finish=finish, steps=steps, rule_opts=rule_opts)]
     lines = ["| w_L/w_h | rule | leader arrival [s] | gain vs same w without rule [%] | gap at finish [m] | re-solved | rule relaxed |",
              "|---|---|---|---|---|---|---|"]
     for i in range(0, len(rows), 2):
@@ -171,6 +179,17 @@ def row(ratio, rule, gap, hz, **kw) -> str:
             f"{r['resolved_frac']:.3f} | {r['rule_relaxed_frac']:.3f} | {r['barrier_violated_steps']} |  ({time.time() - t0:.0f} s)")
 
 
+def _rule_opt(kv: str) -> tuple[str, object]:
+    """``"KEY=VALUE"`` -> ``(KEY, VALUE)``, the value a float where it reads as one."""
+    if "=" not in kv:
+        raise SystemExit(f"--rule expects KEY=VALUE, got {kv!r}")
+    key, val = kv.split("=", 1)
+    try:
+        return key, float(val)
+    except ValueError:
+        return key, val
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="300 m course")
@@ -182,15 +201,20 @@ def main(argv=None):
     ap.add_argument("--brake", type=float, default=0.0, help="riders can brake down to u = -BRAKE [W/kg]")
     ap.add_argument("--max-gap", type=float, default=1.0, help="the WheelGap barrier's max_gap [m] (0: no barrier)")
     ap.add_argument("--leader-speed", type=float, default=None, help="the leader's target [m/s] (default: one wheel's draft)")
+    ap.add_argument("--rule", action="append", default=[], metavar="KEY=VALUE",
+                    help="a [rule] option for the runs with the rule, e.g. cross_drift=receiver, team=global, rate=nominal")
     args = ap.parse_args(argv)
+    rule_opts = dict(_rule_opt(kv) for kv in args.rule) or None
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
     if args.study:
-        return study(args.out, finish=finish, steps=steps)
+        return study(args.out, finish=finish, steps=steps, rule_opts=rule_opts,
+                     ratios=tuple(args.ratios) if args.ratios else RATIOS)
     kw = dict(finish=finish, steps=steps, brake=args.brake, leader_speed=args.leader_speed)
     gap = args.max_gap or None
     if args.ratios:
         configs = [(1.0, False, gap, None)] + [(r, True, gap, args.horizon) for r in args.ratios]
+        kw["rule_opts"] = rule_opts
     else:
         configs = CONFIGS + ([(1e3, True, 1.0, args.horizon)] if args.horizon else [])
     print(f"leader goal {args.leader_speed or leader_goal():.2f} m/s, course {finish:g} m")

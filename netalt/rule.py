@@ -27,6 +27,7 @@ _CHOICES = {
     "rate": ("backward", "nominal"),
     "accounting": ("out", "in_out", "in"),
     "team": ("off", "global", "connected"),
+    "cross_drift": ("source", "receiver"),
 }
 
 
@@ -71,6 +72,14 @@ class RuleOptions:
         Beyond the paper: the filter minimises ``|u - u_nom|^2 + damping |u - u_prev|^2``
         (default 0, the paper's objective).  Damps the period-2 input zig-zag that the ``1/dt``
         rate term invites; equivalent to tracking ``(u_nom + damping u_prev) / (1 + damping)``.
+    cross_drift : {"source", "receiver"}
+        Who carries an edge's drift-only cross term ``L_fj L_fi V_i`` (edge ``j -> i``, the part of
+        ``a_ij`` no input of ``j`` changes).  ``"source"``: agent ``j``, as ``r_ji L_fj L_fi V_i``
+        inside ``r_ji a_ij(u_j)`` (the paper, default).  ``"receiver"``: agent ``i`` adds
+        ``L_fj L_fi V_i`` to its own rule and ``j`` keeps only ``r_ji L_gj L_fi V_i u_j``.
+        Since ``w_j r_ji = w_i``, ``sum_i w_i l_i(u_i)`` is the same for every ``u`` (so is
+        Theorem 1's ``sum_i w_i phi2_i <= 0`` when every rule holds); only who is responsible
+        changes (docs/platoon.md, "Drift to the receiver").  Needs ``accounting="out"``.
     sigma2_range : (lo, hi) or None
         Beyond the paper: adaptive ``sigma2_i`` (:mod:`netalt.sigma2`).  ``phi2_i`` is affine in
         ``sigma2_i`` with slope ``phi1_i``; on each step every agent whose rule is infeasible at
@@ -88,6 +97,7 @@ class RuleOptions:
     team: Literal["off", "global", "connected"] = "off"
     damping: float = 0.0
     sigma2_range: tuple[float, float] | None = None
+    cross_drift: Literal["source", "receiver"] = "source"
 
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
@@ -101,6 +111,8 @@ class RuleOptions:
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < float("inf")):
             raise ValueError(f"rule.damping must be a finite number >= 0, got {d!r}")
         self._check_sigma2_range()
+        if self.cross_drift != "source" and self.accounting != "out":
+            raise ValueError(f"rule.cross_drift={self.cross_drift!r} needs rule.accounting='out', got {self.accounting!r}")
         if self.team != "off" and not self.enabled:
             raise ValueError(f"rule.team={self.team!r} needs rule.enabled=true (the baseline has no rule to share)")
 
@@ -189,9 +201,14 @@ def rule_rows(
         r = r * e.has_reverse().to(r.dtype)
     # Out-neighbour effects, collected at the source: sum_{j in N_i^-} r_ij a_ji(u_i).
     # One scatter of [r cross_g, r cross_f] (the same additions, in the same order, as two).
+    receiver = options.cross_drift == "receiver"
     both = torch.cat([terms.cross_g * r.unsqueeze(-1), (r * terms.cross_f).unsqueeze(-1)], -1)
+    if receiver:  # the drift-only part goes to the destination's own row below
+        both = both[..., :m]
     agg = scatter_nodes(both, e.src_flat, B, n)
-    p_out, s_out = agg[..., :m], agg[..., m]
+    p_out = agg[..., :m]
+    # w_src r = w_dst: the receiver's own L_fs L_fd V_d weighs the same in sum_i w_i l_i.
+    s_out = scatter_nodes(terms.cross_f, e.dst_flat, B, n) if receiver else agg[..., m]
     if options.accounting == "in_out":
         # In-neighbour effects on i, a_ij(u_j^prev), weighted like the out-terms by w_j / w_i.
         a_in = terms.cross_f + (terms.cross_g * u_prev[e.batch, e.src]).sum(-1)

@@ -24,7 +24,8 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
     [[barriers]]  type = "pairwise" (distance, sensing) | "obstacles" (centers, radii, margin)
                        | "walls" (lower, upper, margin) | "package.module:ClassName"
                   and alpha1, alpha2, relative_degree (split for pairwise)   (docs/barriers.md)
-    [rule]     enabled, order, quadratic, rate, accounting, team, damping, sigma2_range (netalt.RuleOptions)
+    [rule]     enabled, order, quadratic, rate, accounting, team, damping, sigma2_range, cross_drift
+               (netalt.RuleOptions)
     [nominal]  type = "clf" (eps) | "goto" (gain, vmax) | "package.module:ClassName"
     [bounds]   kind = "none" | "box" (lower, upper) | "norm" (radius),
                on = "command" (u + u_N, what the robot receives) | "input" (u alone, the paper)
@@ -67,7 +68,7 @@ DEFAULTS = {
     "couplings": [],
     "barriers": [],
     "rule": {"enabled": True, "order": "second", "quadratic": True, "rate": "backward", "accounting": "out", "team": "off", "damping": 0.0,
-             "sigma2_range": None},
+             "sigma2_range": None, "cross_drift": "source"},
     "nominal": {"type": "clf"},
     "bounds": {"kind": "none", "radius": None, "lower": None, "upper": None, "on": "command"},
 }
