@@ -104,6 +104,12 @@ class HamiltonFilter:
         Look-ahead benefit terms (:mod:`netalt.lookahead`): the rule weighs a neighbour's input
         by its effect on the neighbour's ``V`` after ``horizon`` seconds of an open-loop rollout
         instead of its effect on ``V''`` now. Default None: the paper's one-step terms.
+    horizon_policy : callable, optional
+        The others' inputs in that rollout: None holds every input at its previous value;
+        a policy ``policy(net, z, x, u_hold) -> (B, n, m)`` gives the inputs with feedback, e.g.
+        :class:`~netalt.lookahead.LineFollowing` (docs/platoon.md).
+    horizon_substeps : int >= 1
+        RK4 steps of the rollout (default 4).
     """
 
     def __init__(
@@ -120,6 +126,8 @@ class HamiltonFilter:
         barriers=(),
         bounds_on: str = "command",
         horizon: float | None = None,
+        horizon_policy=None,
+        horizon_substeps: int = 4,
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
@@ -144,6 +152,11 @@ class HamiltonFilter:
         if horizon is not None and not (isinstance(horizon, (int, float)) and 0 < horizon < float("inf")):
             raise ValueError(f"horizon must be a finite number > 0 or None, got {horizon!r}")
         self.horizon = None if horizon is None else float(horizon)
+        if horizon_policy is not None and not callable(horizon_policy):
+            raise ValueError(f"horizon_policy must be callable or None, got {horizon_policy!r}")
+        if isinstance(horizon_substeps, bool) or not isinstance(horizon_substeps, int) or horizon_substeps < 1:
+            raise ValueError(f"horizon_substeps must be an integer >= 1, got {horizon_substeps!r}")
+        self.horizon_policy, self.horizon_substeps = horizon_policy, horizon_substeps
 
     def __call__(self, x: torch.Tensor, u_prev: torch.Tensor, t: float = 0.0, *, create_graph: bool = False) -> FilterOutput:
         """Filtered inputs at state ``x: (B, n, d)`` given the previous inputs ``u_prev: (B, n, m)``."""
@@ -160,7 +173,8 @@ class HamiltonFilter:
         # The rows are built for the baseline too, to record what the rule would have said.
         rterms = terms
         if self.horizon is not None:  # look-ahead benefit terms (the recorded phi keep the true ones)
-            rterms = with_horizon(terms, horizon_cross_g(net, x, u_prev, edges, terms, horizon=self.horizon))
+            rterms = with_horizon(terms, horizon_cross_g(net, x, u_prev, edges, terms, horizon=self.horizon,
+                                                        substeps=self.horizon_substeps, policy=self.horizon_policy))
         rows = rule_rows(rterms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
         u_n = net.induced_input(x, edges)
         u_n = None if u_n is None else u_n * mask
