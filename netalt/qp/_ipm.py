@@ -26,6 +26,8 @@ _EPS = 1e-13  # relative residuals at which the interior point stops
 _DIVERGED = 1e10
 _STALL = 5  # iterations without a tenfold gain in the worst relative residual ...
 _STALL_RES = 1e-6  # ... at which an agent below this residual stops
+_DUAL_ITERS = 40  # Newton steps on the multiplier of a one-row problem
+_GROW = 8.0  # least growth of that multiplier while its root is not bracketed
 
 
 @dataclass
@@ -56,37 +58,52 @@ class Conic:
         return torch.zeros_like(self.phi[:, 0]) if self.f0 is None else self.f0.abs()
 
 
+def _mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Batched matrix-vector product ``A (N, ..., r, m) @ x (N, m) -> (N, ..., r)`` (one
+    ``matmul``: einsum's per-call planning costs more than these small products)."""
+    xs = x.reshape(x.shape[0], *([1] * (A.dim() - 3)), x.shape[1], 1)
+    return torch.matmul(A, xs).squeeze(-1)
+
+
+def _values_jacobian(K: Conic, e: torch.Tensor):
+    """Constraint values ``(N, C)`` and gradients ``(N, C, m)`` at ``e: (N, m)`` from one
+    product ``Q_j e``."""
+    Qe = _mv(K.Q, e)  # (N, Cq, m)
+    cq = _mv(Qe, e) + _mv(K.a, e) + K.d
+    cl = _mv(K.G, e) - K.h
+    return torch.cat([cq, cl], 1), torch.cat([2 * Qe + K.a, K.G], 1)
+
+
 def values(K: Conic, e: torch.Tensor) -> torch.Tensor:
     """Constraint values ``(N, C)`` at ``e: (N, m)`` (quadratic rows first)."""
-    cq = torch.einsum("ncij,ni,nj->nc", K.Q, e, e) + torch.einsum("nci,ni->nc", K.a, e) + K.d
-    cl = torch.einsum("nli,ni->nl", K.G, e) - K.h
-    return torch.cat([cq, cl], 1)
+    cq = _mv(_mv(K.Q, e), e) + _mv(K.a, e) + K.d
+    return torch.cat([cq, _mv(K.G, e) - K.h], 1)
 
 
 def jacobian(K: Conic, e: torch.Tensor) -> torch.Tensor:
     """Constraint gradients ``(N, C, m)``."""
-    return torch.cat([2 * torch.einsum("ncij,nj->nci", K.Q, e) + K.a, K.G], 1)
+    return torch.cat([2 * _mv(K.Q, e) + K.a, K.G], 1)
 
 
 def _lagrangian_hessian(K: Conic, z: torch.Tensor) -> torch.Tensor:
-    Cq = K.Q.shape[1]
-    return 2 * K.F + 2 * torch.einsum("nc,ncij->nij", z[:, :Cq], K.Q)
+    N, Cq, m = K.a.shape
+    zQ = torch.matmul(z[:, None, :Cq], K.Q.reshape(N, Cq, m * m)).reshape(N, m, m)
+    return 2 * (K.F + zQ)
 
 
 def _objective_grad(K: Conic, e: torch.Tensor) -> torch.Tensor:
-    return 2 * torch.einsum("nij,nj->ni", K.F, e) + K.phi
+    return 2 * _mv(K.F, e) + K.phi
 
 
 def _grad_terms(K: Conic, e: torch.Tensor) -> torch.Tensor:
     """Size of the terms of the objective's gradient (its value can vanish at an interior
     minimiser: relative tests need the size of what cancelled)."""
-    return (2 * torch.einsum("nij,nj->ni", K.F.abs(), e.abs()) + K.phi.abs()).amax(-1)
+    return (2 * _mv(K.F.abs(), e.abs()) + K.phi.abs()).amax(-1)
 
 
 def _max_step(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
-    """Largest ``a`` in (0, 1] with ``x + a dx >= 0`` (per agent)."""
-    ratio = torch.where(dx < 0, -x / torch.where(dx < 0, dx, -torch.ones_like(dx)), torch.full_like(x, 2.0))
-    return ratio.amin(-1).clamp(max=1.0)
+    """Largest ``a`` in (0, 1] with ``x + a dx >= 0`` (per agent; ``x > 0``)."""
+    return torch.where(dx < 0, -x / dx, 2.0).amin(-1).clamp(max=1.0)
 
 
 def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 3):
@@ -101,7 +118,8 @@ def _backtrack(K: Conic, e, w, de, dw, rp, alpha, *, halvings: int = 3):
     r0 = rp.abs().amax(-1)
     floor = 1e-14 * (1 + w.abs().amax(-1))
     for _ in range(halvings):
-        r1 = (values(K, e + alpha[:, None] * de) + w + alpha[:, None] * dw).abs().amax(-1)
+        a = alpha[:, None]
+        r1 = (values(K, e + a * de) + w + a * dw).abs().amax(-1)
         bad = (r1 > (1 - 0.5 * alpha) * r0) & (r1 > floor) & (alpha > 0)
         if not bool(bad.any()):
             break
@@ -114,24 +132,27 @@ def _residuals(K: Conic, e, w, z):
     ``mu (N,)`` and the worst relative residual ``(N,)``; the scales are those of the terms
     summed."""
     C = w.shape[1]
-    c, J = values(K, e), jacobian(K, e)
-    rd = _objective_grad(K, e) + torch.einsum("ncm,nc->nm", J, z)
+    c, J = _values_jacobian(K, e)
+    Fe = _mv(K.F, e)
+    zJ = z.unsqueeze(-1) * J
+    rd = 2 * Fe + K.phi + zJ.sum(1)
     rp = c + w
-    mu = (w * z).sum(-1) / C
-    sd = _grad_terms(K, e) + (z.unsqueeze(-1) * J).abs().amax((-1, -2)) + 1e-300
+    wz = w * z
+    mu = wz.sum(-1) / C
+    sd = _grad_terms(K, e) + zJ.abs().amax((-1, -2)) + 1e-300
     sp = 1 + w.abs().amax(-1)
-    fscale = (torch.einsum("nij,ni,nj->n", K.F, e, e).abs() + (K.phi * e).sum(-1).abs()
+    fscale = ((Fe * e).sum(-1).abs() + (K.phi * e).sum(-1).abs()
               + (z * (c.abs() + w)).sum(-1) + K.const() + 1e-300)
-    res = torch.maximum(torch.maximum(rd.abs().amax(-1) / sd, rp.abs().amax(-1) / sp), mu * C / fscale)
+    res = torch.maximum(torch.maximum(rd.abs().amax(-1) / sd, rp.abs().amax(-1) / sp), wz.sum(-1) / fscale)
     return J, rd, rp, mu, res
 
 
-def _direction(J, L, rd, rp, w, z, rc):
+def _direction(J, Jt, L, rd, rp, w, z, rc):
     """Newton direction ``(de, dw, dz)`` for the complementarity target ``rc`` (Cholesky
-    factor ``L`` of the reduced system)."""
-    rhs = -rd - torch.einsum("ncm,nc->nm", J, (rc + z * rp) / w)
+    factor ``L`` of the reduced system; ``Jt`` the transpose of ``J``)."""
+    rhs = -rd - _mv(Jt, (rc + z * rp) / w)
     de = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-    dw = -rp - torch.einsum("ncm,nm->nc", J, de)
+    dw = -rp - _mv(J, de)
     dz = (rc - z * dw) / w
     return de, dw, dz
 
@@ -141,7 +162,8 @@ def _step(K: Conic, e, w, z, J, rd, rp, mu):
     0 where a direction is not finite)."""
     N, m = e.shape
     C = w.shape[1]
-    M = _lagrangian_hessian(K, z) + torch.einsum("ncm,nc,nck->nmk", J, z / w, J)
+    Jt = J.transpose(-1, -2)
+    M = _lagrangian_hessian(K, z) + torch.matmul(Jt * (z / w).unsqueeze(1), J)
     L, info = torch.linalg.cholesky_ex(M)
     bad = info != 0
     if bool(bad.any()):  # rounding made M indefinite: regularise those agents only
@@ -149,26 +171,110 @@ def _step(K: Conic, e, w, z, J, rd, rp, mu):
         reg = 1e-14 * M.diagonal(dim1=-2, dim2=-1).abs().amax(-1) + 1e-300
         L2, _ = torch.linalg.cholesky_ex(M + reg[:, None, None] * eye)
         L = torch.where(bad[:, None, None], L2, L)
-    de, dw, dz = _direction(J, L, rd, rp, w, z, -w * z)
-    a_aff = torch.minimum(_max_step(w, dw), _max_step(z, dz))
+    wz = torch.cat([w, z], 1)
+    de, dw, dz = _direction(J, Jt, L, rd, rp, w, z, -w * z)
+    a_aff = _max_step(wz, torch.cat([dw, dz], 1))
     mu_aff = ((w + a_aff[:, None] * dw) * (z + a_aff[:, None] * dz)).sum(-1) / C
     sigma = (mu_aff / torch.clamp(mu, min=1e-300)).clamp(0, 1) ** 3
-    de, dw, dz = _direction(J, L, rd, rp, w, z, sigma[:, None] * mu[:, None] - w * z - dw * dz)
-    alpha = (_STEP * torch.minimum(_max_step(w, dw), _max_step(z, dz))).clamp(max=1.0)
-    fin = torch.isfinite(de).all(-1) & torch.isfinite(dw).all(-1) & torch.isfinite(dz).all(-1)
-    alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
-    de, dw, dz = torch.nan_to_num(de), torch.nan_to_num(dw), torch.nan_to_num(dz)
+    de, dw, dz = _direction(J, Jt, L, rd, rp, w, z, sigma[:, None] * mu[:, None] - w * z - dw * dz)
+    alpha = (_STEP * _max_step(wz, torch.cat([dw, dz], 1))).clamp(max=1.0)
+    # a sum is finite only if each part is (an overflow of the sum itself only stops the agent)
+    fin = torch.isfinite(de.sum(-1) + dw.sum(-1) + dz.sum(-1))
+    if not bool(fin.all()):
+        alpha = torch.where(fin, alpha, torch.zeros_like(alpha))
+        de, dw, dz = torch.nan_to_num(de), torch.nan_to_num(dw), torch.nan_to_num(dz)
     return de, dw, dz, _backtrack(K, e, w, de, dw, rp, alpha)
 
 
-def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
+def _one_row_dual(K: Conic, *, iters: int = _DUAL_ITERS):
+    """Exact solve of the agents of ``K`` with one constraint, a curved row (``C = Cq = 1``:
+    the rule without bounds), by Newton on its multiplier.
+
+    With ``M(lam) = 2 (F + lam Q)`` positive definite, stationarity gives
+    ``e(lam) = -M^{-1} (phi + lam a)``, and ``phi(lam) = c(e(lam))`` decreases
+    (``phi' = -grad c^T M^{-1} grad c``, the derivative of the concave dual function):
+    ``lam = 0`` where ``c(e(0)) <= 0``, else the root of ``phi``, bracketed (Newton steps that
+    leave the bracket are replaced by bisection, geometric once the lower end is positive;
+    while no upper end is known and a step does not halve the row's value, the multiplier
+    grows at least ``_GROW`` times).
+    An agent whose multiplier passes ``_DIVERGED`` is stopped (most likely infeasible: the
+    violation problem decides, as for the interior point). The polish and the certificate
+    judge every answer as they judge the interior point's.
+
+    Returns ``(e (N, m), z (N, 1), w (N, 1), done (N,), stopped (N,), iters (N,))``; agents
+    neither done nor stopped (``M(0)`` not positive definite, or no convergence in ``iters``
+    Newton steps) are left to the interior point.
+    """
+    N, m = K.phi.shape
+    dt, dev = K.phi.dtype, K.phi.device
+    Q, a, d = K.Q[:, 0], K.a[:, 0], K.d[:, 0]
+    aQ, aa, ad = Q.abs(), a.abs(), d.abs()
+    lam = torch.zeros(N, dtype=dt, device=dev)
+    lo = torch.zeros_like(lam)
+    hi = torch.full_like(lam, float("inf"))
+    done = torch.zeros(N, dtype=torch.bool, device=dev)
+    stopped = torch.zeros_like(done)
+    skip = torch.zeros_like(done)  # left to the interior point
+    e = torch.zeros(N, m, dtype=dt, device=dev)
+    c = torch.zeros_like(lam)
+    n_it = torch.full((N,), iters, dtype=torch.long, device=dev)
+    c_prev = torch.full_like(lam, float("inf"))
+    for k in range(iters + 1):
+        L, info = torch.linalg.cholesky_ex(2 * (K.F + lam[:, None, None] * Q))
+        ek = -torch.cholesky_solve((K.phi + lam[:, None] * a).unsqueeze(-1), L).squeeze(-1)
+        Qe = _mv(Q, ek)
+        ck = ((Qe + a) * ek).sum(-1) + d
+        ea = ek.abs()
+        size = ((_mv(aQ, ea) + aa) * ea).sum(-1) + ad + 1e-300
+        live = ~done & ~stopped & ~skip
+        skip = skip | (live & ((info != 0) | ~torch.isfinite(ck) | ~torch.isfinite(ek).all(-1)))
+        live = live & ~skip
+        e = torch.where(live[:, None], ek, e)
+        c = torch.where(live, ck, c)
+        fin = live & ((ck.abs() <= _EPS * size) | ((lam == 0) & (ck <= 0)))
+        done = done | fin
+        n_it = torch.where(fin, torch.full_like(n_it, k), n_it)
+        run = live & ~fin
+        if k == iters or not bool(run.any()):
+            break
+        g = 2 * Qe + a
+        dphi = -(g * torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)).sum(-1)
+        lo = torch.where(run & (ck > 0), lam, lo)
+        hi = torch.where(run & (ck < 0), lam, hi)
+        newton = lam - ck / dphi
+        # no upper end known and the row's value not halved by the last step (an infeasible
+        # agent: the value levels off at the row's least value > 0): at least _GROW times
+        # further, so that its multiplier passes _DIVERGED in about 12 steps (a root
+        # overshot is bracketed)
+        slow = ~torch.isfinite(hi) & (lo > 0) & (ck > 0.5 * c_prev)
+        newton = torch.where(slow, torch.maximum(newton, _GROW * lam), newton)
+        c_prev = torch.where(run, ck, c_prev)
+        inside = torch.isfinite(newton) & (newton > lo) & (newton < hi)
+        bisect = torch.where(torch.isfinite(hi), torch.where(lo > 0, torch.sqrt(lo * hi), 0.5 * hi),
+                             _GROW * lo + 1)
+        lam = torch.where(run, torch.where(inside, newton, bisect), lam)
+        # a multiplier beyond 1e10 (the row is normalised): stopped at the last point reached
+        div = run & (lam > _DIVERGED)
+        stopped = stopped | div
+        n_it = torch.where(div, torch.full_like(n_it, k + 1), n_it)
+    skip = skip | ~(done | stopped)
+    z = torch.where(skip, torch.zeros_like(lam), lam).clamp(min=1e-300).unsqueeze(-1)
+    w = torch.where(lam > 0, c.abs(), -c).clamp(min=1e-300).unsqueeze(-1)
+    return e, z, w, done, stopped, n_it
+
+
+def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS, one_row: bool = True):
     """Mehrotra predictor-corrector from ``e0: (N, m)`` (infeasible start through slacks
-    ``w``); only the agents still running are computed at each iteration.
+    ``w``); only the agents still running are computed at each iteration (the working set
+    is compacted when an agent stops, and only then). Problems with one constraint, a
+    curved row (the rule without bounds), are first solved by Newton on its multiplier
+    (:func:`_one_row_dual`, 3-7 steps where the interior point takes 8-14; ``one_row=False``
+    skips it); the agents it leaves go through the interior point from ``e0``.
 
     Returns
     -------
     e : (N, m); z : (N, C) multipliers; w : (N, C) slacks; done : (N,) bool (residuals met);
-    iters : (N,) int (iterations each agent ran)
+    iters : (N,) int (iterations, or Newton steps, each agent ran)
     """
     N, m = e0.shape
     dt, dev = e0.dtype, e0.device
@@ -176,41 +282,55 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS):
     w = torch.clamp(-values(K, e), min=1.0)
     z = torch.ones_like(w)
     done = torch.zeros(N, dtype=torch.bool, device=dev)
-    iters = torch.zeros(N, dtype=torch.long, device=dev)
-    stopped = torch.zeros(N, dtype=torch.bool, device=dev)
-    best = torch.full((N,), float("inf"), dtype=dt, device=dev)
-    since = torch.zeros(N, dtype=torch.long, device=dev)
-    for _ in range(max_iters):
-        act = (~done & ~stopped).nonzero().squeeze(-1)
+    iters = torch.full((N,), max_iters, dtype=torch.long, device=dev)
+    # the working set: the agents still running, and their iterates
+    act = torch.arange(N, device=dev)
+    Ka, ea, wa, za = K, e, w, z
+    if one_row and K.Q.shape[1] == 1 and K.G.shape[1] == 0 and N:  # one curved row: Newton on its multiplier
+        ed, zd, wd, dd, sd, itd = _one_row_dual(K)
+        fin = dd | sd
+        e, z, w = torch.where(fin[:, None], ed, e), torch.where(fin[:, None], zd, z), torch.where(fin[:, None], wd, w)
+        done, iters = dd, torch.where(fin, itd, iters)
+        act = (~fin).nonzero().squeeze(-1)
+        if act.numel() < N:
+            Ka, ea, wa, za = K.subset(act), e[act], w[act], z[act]
+    n = act.numel()
+    best = torch.full((n,), float("inf"), dtype=dt, device=dev)
+    since = torch.zeros(n, dtype=torch.long, device=dev)
+    for k in range(max_iters):
         if act.numel() == 0:
             break
-        Ka = K.subset(act)
-        ea, wa, za = e[act], w[act], z[act]
         Ja, rd, rp, mu, res = _residuals(Ka, ea, wa, za)
         # stalled at the rounding floor (the stationarity of a row with a large multiplier
         # stops near 1e-9): no tenfold gain in _STALL iterations; the polish and the
         # certificate decide on the point reached
-        gain = res < 0.1 * best[act]
-        best[act] = torch.where(gain, res, best[act])
-        since[act] = torch.where(gain, torch.zeros_like(since[act]), since[act] + 1)
-        conv = (res <= _EPS) | ((since[act] >= _STALL) & (res <= _STALL_RES))
-        done[act] = conv
+        gain = res < 0.1 * best
+        best = torch.where(gain, res, best)
+        since = torch.where(gain, torch.zeros_like(since), since + 1)
+        conv = (res <= _EPS) | ((since >= _STALL) & (res <= _STALL_RES))
         # multipliers beyond 1e10 (rows are normalised): most likely infeasible, stop it (the
         # violation problem decides; a feasible one is solved there too)
-        diverged = za.amax(-1) > _DIVERGED
-        stopped[act] = diverged & ~conv
-        keep = ~conv & ~diverged
-        if not bool(keep.any()):
-            break
-        sel = keep.nonzero().squeeze(-1)
-        act = act[sel]
-        Ka = Ka.subset(sel)
-        ea, wa, za = ea[sel], wa[sel], za[sel]
-        de, dw, dz, alpha = _step(Ka, ea, wa, za, Ja[sel], rd[sel], rp[sel], mu[sel])
-        e[act] = ea + alpha[:, None] * de
-        w[act] = torch.clamp(wa + alpha[:, None] * dw, min=1e-300)
-        z[act] = torch.clamp(za + alpha[:, None] * dz, min=1e-300)
-        iters[act] += 1
+        stop = conv | (za.amax(-1) > _DIVERGED)
+        if bool(stop.any()):
+            fi = stop.nonzero().squeeze(-1)
+            ids = act[fi]
+            e[ids], w[ids], z[ids] = ea[fi], wa[fi], za[fi]
+            done[ids] = conv[fi]
+            iters[ids] = k
+            keep = (~stop).nonzero().squeeze(-1)
+            act = act[keep]
+            if act.numel() == 0:
+                break
+            Ka = Ka.subset(keep)
+            ea, wa, za, Ja, rd, rp, mu = ea[keep], wa[keep], za[keep], Ja[keep], rd[keep], rp[keep], mu[keep]
+            best, since = best[keep], since[keep]
+        de, dw, dz, alpha = _step(Ka, ea, wa, za, Ja, rd, rp, mu)
+        a = alpha[:, None]
+        ea = ea + a * de
+        wa = torch.clamp(wa + a * dw, min=1e-300)
+        za = torch.clamp(za + a * dz, min=1e-300)
+    if act.numel():  # out of iterations: the last iterates, not converged
+        e[act], w[act], z[act] = ea, wa, za
     return e, z, w, done, iters
 
 
@@ -227,9 +347,9 @@ def polish(K: Conic, e: torch.Tensor, z: torch.Tensor, active: torch.Tensor, *, 
     z = z * S
     eye_c = torch.diag_embed(1 - S)
     for _ in range(iters):
-        c, J = values(K, e), jacobian(K, e)
+        c, J = _values_jacobian(K, e)
         Hl = _lagrangian_hessian(K, z)
-        rd = _objective_grad(K, e) + torch.einsum("ncm,nc->nm", J, z)
+        rd = _objective_grad(K, e) + (z.unsqueeze(-1) * J).sum(1)
         top = torch.cat([Hl, (J * S[..., None]).transpose(-1, -2)], -1)
         bot = torch.cat([S[..., None] * J, eye_c], -1)
         Km = torch.cat([top, bot], 1)
@@ -254,20 +374,18 @@ def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10, p
     Returns ``(ok (N,), stationarity (N,), complementarity (N,), primal (N,))`` (relative).
     """
     zp = z.clamp(min=0)
-    c, J = values(K, e), jacobian(K, e)
+    c, J = _values_jacobian(K, e)
     gobj = _objective_grad(K, e)
-    rd = gobj + torch.einsum("ncm,nc->nm", J, zp)
+    rd = gobj + (zp.unsqueeze(-1) * J).sum(1)
     sd = _grad_terms(K, e) + (zp[..., None] * J).abs().amax((-1, -2)) + 1e-300
     stat = rd.abs().amax(-1) / sd
-    Cq = K.Q.shape[1]
-    cterms = torch.cat([
-        torch.einsum("ncij,ni,nj->nc", K.Q.abs(), e.abs(), e.abs()) + torch.einsum(
-            "nci,ni->nc", K.a.abs(), e.abs()) + K.d.abs(),
-        torch.einsum("nli,ni->nl", K.G.abs(), e.abs()) + K.h.abs()], 1) + 1e-300
+    ea = e.abs()
+    cterms = torch.cat([_mv(_mv(K.Q.abs(), ea), ea) + _mv(K.a.abs(), ea) + K.d.abs(),
+                        _mv(K.G.abs(), ea) + K.h.abs()], 1) + 1e-300
     if K.size is not None:
         cterms = cterms + K.size
     prim = (c / cterms).amax(-1).clamp(min=0)
-    fterms = (torch.einsum("nij,ni,nj->n", K.F.abs(), e.abs(), e.abs()) + (K.phi * e).abs().sum(-1)
+    fterms = ((_mv(K.F.abs(), ea) * ea).sum(-1) + (K.phi * e).abs().sum(-1)
               + K.const() + 1e-300)
     comp = (zp * c.abs()).sum(-1) / fterms
     dual_ok = (z >= -tol * (1 + zp.amax(-1, keepdim=True))).all(-1)
@@ -275,5 +393,4 @@ def certify(K: Conic, e: torch.Tensor, z: torch.Tensor, *, tol: float = 1e-10, p
     ok = finite & dual_ok & (stat <= tol) & (comp <= tol)
     if primal:
         ok &= prim <= tol
-    del Cq
     return ok, stat, comp, prim
