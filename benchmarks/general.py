@@ -1,7 +1,7 @@
 """Any dynamics at the single integrators' speed? One step for four agent types at three team sizes.
 
 Run:  .venv/bin/python benchmarks/general.py [--sizes 8 512 4096] [--threads 1] [--steps 5]
-      [--readme] [--stages] [--reps 5] [--solver qpth] [--terms]
+      [--readme] [--stages] [--reps 5] [--solver qpth] [--terms] [--kinds single_integrator unicycle ...]
 
 Teams of ``n`` agents spread uniformly at about three neighbours each (``Repulsion(0.1, 0.5)``),
 random goals, the paper's rule (default ``RuleOptions``), the solver ``--solver`` (default ``auto``), no
@@ -230,7 +230,7 @@ def readme_block_seconds() -> float:
 KINDS = ("single_integrator", "unicycle", "double_integrator", "slow_in_the_mud")
 
 
-def step_table(sizes, steps: int, solver: str = "auto") -> list[str]:
+def step_table(sizes, steps: int, solver: str = "auto", kinds=KINDS) -> list[str]:
     """Print the ms-per-step table; return the cut reasons of the runs that were cut."""
     print("| agents | n | ms / step | CPU ms / step | solver (agent-steps) | qpth calls / step | IP iterations (max) "
           "| ratio to single integrators (wall) | ratio (CPU) |")
@@ -238,12 +238,13 @@ def step_table(sizes, steps: int, solver: str = "auto") -> list[str]:
     cuts = []
     for n in sizes:
         base = None
-        for kind in KINDS:
+        for kind in kinds:
             r = measure(kind, n, steps, solver)
             base = (r["ms"], r["cpu"]) if kind == "single_integrator" else base
             used = ", ".join(f"{k} {v}" for k, v in r["solver"].items() if v)
+            ratio = (f"{r['ms'] / base[0]:.2f} | {r['cpu'] / base[1]:.2f}" if base else "- | -")
             print(f"| {kind} | {n} | {r['ms']:.1f} | {r['cpu']:.1f} | {used} | {r['qpth_calls']} | {r['iters']} "
-                  f"| {r['ms'] / base[0]:.2f} | {r['cpu'] / base[1]:.2f} |"
+                  f"| {ratio} |"
                   + (" (run cut)" if r["cut"] else ""), flush=True)
             if r["cut"]:
                 cuts.append(f"{kind} n={n}: {r['reason']}")
@@ -281,6 +282,8 @@ def main(argv=None) -> None:
     ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages and --terms")
     ap.add_argument("--solver", default="auto", help="the filter's QP solver (a key of netalt.qp.SOLVERS)")
     ap.add_argument("--terms", action="store_true", help="only the lie_terms / xdot table (no runs)")
+    ap.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS,
+                    help="agent types to run (ratios need single_integrator first)")
     a = ap.parse_args(argv)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
@@ -290,7 +293,7 @@ def main(argv=None) -> None:
         terms_table(a.sizes, a.reps)
         torch.set_num_threads(default_threads)
         return
-    cuts = step_table(a.sizes, a.steps, a.solver)
+    cuts = step_table(a.sizes, a.steps, a.solver, tuple(a.kinds))
     for c in cuts:
         print(f"cut: {c}")
     if a.stages:
