@@ -176,7 +176,7 @@ class HamiltonFilter:
             rterms = with_horizon(terms, horizon_cross_g(net, x, u_prev, edges, terms, horizon=self.horizon,
                                                         substeps=self.horizon_substeps, policy=self.horizon_policy))
         rows = rule_rows(rterms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-        u_n = net.induced_input(x, edges)
+        u_n = terms.induced  # net.induced_input(x, edges), evaluated with the drift in lie_terms
         u_n = None if u_n is None else u_n * mask
         # In "command" mode every QP is posed in the command v = u + u_N, whose set is U itself.
         c = u_n if self.bounds_on == "command" and self.bounds.kind != "none" else None

@@ -21,6 +21,7 @@ import warnings
 import torch
 
 from .network import Network
+from .ops import gather_rows
 
 __all__ = ["euler", "rk4", "dopri5", "implicit_euler", "INTEGRATORS", "RK4_AGREEMENT", "GUARD_SUBSTEPS",
            "IMPLICIT_RTOL"]
@@ -48,15 +49,16 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     (see :data:`RK4_AGREEMENT`) and their neighbours are redone by Dormand-Prince substeps,
     then, if the step is stiff, linearly implicit Euler substeps, while the rest of the team
     moves along its classical step at constant velocity."""
-    k1 = net.xdot(x, u)
+    edges = net.edges(x)  # the guard asks who interacts at x again: the first stage's answer
+    k1 = net.xdot(x, u, edges)
     k2 = net.xdot(x + 0.5 * dt * k1, u)
     k3 = net.xdot(x + 0.5 * dt * k2, u)
     k4 = net.xdot(x + dt * k3, u)
     x_new = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    bad = _troubled(net, (k1, k2, k3, k4), x, dt)
+    bad = _troubled(net, (k1, k2, k3, k4), x, dt, edges)
     if bad is None:
         return x_new
-    active = _with_neighbours(net, x.detach(), bad)
+    active = _with_neighbours(net, bad, edges)
     vel = (x_new - x).detach() / dt
     rows = [x_new[b : b + 1] for b in range(x.shape[0])]
     # One scenario at a time: the substep sizes and the stall test are then its own, so a
@@ -94,27 +96,32 @@ class _Field:
         return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
 
 
-def _troubled(net: Network, ks, x: torch.Tensor, dt: float) -> torch.Tensor | None:
-    """(B, n) bool of the agents whose step is not trusted, or None if every one is."""
-    k = torch.stack([kk.detach() for kk in ks])  # (4, B, n, d)
-    spread = (k.amax(0) - k.amin(0)).abs().amax(-1)  # (B, n)
-    size = k.abs().amax(0).amax(-1)
+def _troubled(net: Network, ks, x: torch.Tensor, dt: float, edges) -> torch.Tensor | None:
+    """(B, n) bool of the agents whose step is not trusted, or None if every one is (``edges``:
+    :meth:`Network.edges` at ``x``)."""
+    k1, k2, k3, k4 = (kk.detach() for kk in ks)
+    hi = torch.maximum(torch.maximum(k1, k2), torch.maximum(k3, k4))  # (B, n, d), over the stages
+    lo = torch.minimum(torch.minimum(k1, k2), torch.minimum(k3, k4))
+    spread = (hi - lo).amax(-1)  # (B, n)
+    size = torch.maximum(hi.abs(), lo.abs()).amax(-1)
     ok = (spread <= RK4_AGREEMENT * size) | (dt * spread <= 1e-9 * (1 + x.detach().abs().amax(-1)))
     if bool(ok.all()):
         return None
-    # Only now (rare): is the disagreement large against the distance to the nearest neighbour?
-    near = _nearest_neighbour(net, x.detach())
+    # Is the disagreement large against the distance to the nearest neighbour? Asked of the
+    # agents in doubt only (about 100 of 10^5 at the scale benchmark's start), not the team.
+    near = _nearest_neighbour(net, x.detach(), edges, only=~ok)
     bad = ~(ok | (dt * spread <= 0.1 * near))
     return bad if bool(bad.any()) else None
 
 
-def _with_neighbours(net: Network, x: torch.Tensor, bad: torch.Tensor) -> torch.Tensor:
-    """``bad: (B, n)`` grown by every agent that interacts with one of them (either way)."""
+def _with_neighbours(net: Network, bad: torch.Tensor, edges) -> torch.Tensor:
+    """``bad: (B, n)`` grown by every agent that interacts with one of them (either way) along
+    ``edges`` (one EdgeIndex per coupling)."""
     B, n = bad.shape
     flat = bad.reshape(-1).clone()
-    for e in net.edges(x):
+    for e in edges:
         if e.num_edges:
-            src, dst = e.batch * n + e.src, e.batch * n + e.dst
+            src, dst = e.src_flat, e.dst_flat
             flat[src[bad.reshape(-1)[dst]]] = True
             flat[dst[bad.reshape(-1)[src]]] = True
     return flat.reshape(B, n)
@@ -127,15 +134,21 @@ def _guarded_step(field: "_Field", x: torch.Tensor, dt: float) -> torch.Tensor:
     return x
 
 
-def _nearest_neighbour(net: Network, x: torch.Tensor) -> torch.Tensor:
-    """(B, n): output distance from each agent to the nearest agent it interacts with (inf if none)."""
+def _nearest_neighbour(net: Network, x: torch.Tensor, edges=None, only=None) -> torch.Tensor:
+    """(B, n): output distance from each agent to the nearest agent it interacts with (inf if
+    none); ``edges``: :meth:`Network.edges` at ``x`` if the caller has them; ``only: (B, n)``
+    bool: the agents whose distance is needed (inf for the others)."""
     B, n, _ = x.shape
-    y = net.output(x)
+    yf = net.output(x).reshape(B * n, -1)
     near = torch.full((B * n,), float("inf"), dtype=x.dtype, device=x.device)
-    for e in net.edges(x):
-        if e.num_edges:
-            d = (y[e.batch, e.src] - y[e.batch, e.dst]).norm(dim=-1)
-            near = near.scatter_reduce(0, e.batch * n + e.dst, d, reduce="amin")
+    for e in net.edges(x) if edges is None else edges:
+        src, dst = e.src_flat, e.dst_flat
+        if only is not None and e.num_edges:
+            keep = only.reshape(-1)[dst].nonzero().squeeze(-1)
+            src, dst = src[keep], dst[keep]
+        if dst.numel():
+            d = torch.linalg.vector_norm(gather_rows(yf, src) - gather_rows(yf, dst), dim=-1)
+            near = near.scatter_reduce(0, dst, d, reduce="amin")
     return near.reshape(B, n)
 
 

@@ -258,18 +258,24 @@ class Network:
         -------
         (B, n, d)
         """
+        return self.drift_and_induced(x, edges, src_states=src_states, g=g, y=y)[0]
+
+    def drift_and_induced(self, x: torch.Tensor, edges: Sequence[EdgeIndex], *, src_states=None, g=None, y=None):
+        """:meth:`drift` (the same arguments) and the induced input command it contains, from one
+        evaluation of the couplings: ``fbar: (B, n, d)`` and ``u_N: (B, n, m)``, what
+        :meth:`induced_input` returns (None when no coupling is induced)."""
         fbar, induced = self._drift_parts(x, edges, src_states, y)
         if induced is not None:
             fbar = fbar + self.g_times(x, induced, g=g)
-        return fbar
+        return fbar, self._no_edges_induced(x, induced)
 
-    def _drift_parts(self, x: torch.Tensor, edges: Sequence[EdgeIndex], src_states=None, y=None):
-        """``(f + natural couplings: (B, n, d), induced input command: (B, n, m) or None)``."""
-        fbar = self.f(x)
-        induced = None
-        yf = self._flat_outputs(x, edges, y)
+    def _drift_parts(self, x: torch.Tensor, edges: Sequence[EdgeIndex], src_states=None, y=None, *, natural=True):
+        """``(f + natural couplings: (B, n, d) or None if not natural, induced command: (B, n, m) or None)``."""
+        fbar, induced = self.f(x) if natural else None, None
+        use = [natural or c.kind == "induced" for c in self.couplings]
+        yf = self._flat_outputs(x, [e for e, ok in zip(edges, use) if ok], y)
         for k, (c, e) in enumerate(zip(self.couplings, edges)):
-            if e.num_edges == 0:
+            if e.num_edges == 0 or not use[k]:
                 continue
             agg = self._coupling_sum(c, e, x, None if src_states is None else src_states[k], yf)
             if c.kind == "induced":
@@ -280,12 +286,19 @@ class Network:
             induced = self.nodes(AgentGroup.coupling_input, x, induced)
         return fbar, induced
 
+    def _no_edges_induced(self, x: torch.Tensor, induced: torch.Tensor | None) -> torch.Tensor | None:
+        """``induced``, or zeros ``(B, n, m)`` when a coupling is induced but none has an edge."""
+        if induced is None and any(c.kind == "induced" for c in self.couplings):
+            return x.new_zeros(*x.shape[:2], self.m)
+        return induced
+
     def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
         """The input command ``u_N(x)`` the induced couplings add (``eq:induced_net_dyn``).
 
         An agent's robot receives ``u + u_N``: the filtered input plus its couplings'
         velocity mapped through the part of :meth:`Agent.velocity_to_input` linear in it
         (:meth:`AgentGroup.coupling_input`, the same input :meth:`drift` adds).
+        :func:`~netalt.terms.lie_terms` has it too (``LieTerms.induced``).
 
         Parameters
         ----------
@@ -296,17 +309,7 @@ class Network:
         -------
         (B, n, m), or None when no coupling is induced
         """
-        B, n, _ = x.shape
-        induced = None
-        yf = self._flat_outputs(x, [e for c, e in zip(self.couplings, edges) if c.kind == "induced"])
-        for c, e in zip(self.couplings, edges):
-            if c.kind != "induced":
-                continue
-            agg = x.new_zeros(B, n, self.p) if e.num_edges == 0 else self._coupling_sum(c, e, x, None, yf)
-            induced = agg if induced is None else induced + agg
-        if induced is None:
-            return None
-        return self.nodes(AgentGroup.coupling_input, x, induced)
+        return self._no_edges_induced(x, self._drift_parts(x, edges, natural=False)[1])
 
     def _flat_outputs(self, x: torch.Tensor, edges: Sequence[EdgeIndex], y: torch.Tensor | None = None):
         """The outputs at ``x`` as ``(B n, p)`` rows, computed once for every edge list; None

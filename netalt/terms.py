@@ -47,6 +47,10 @@ class LieTerms:
     edges : EdgeIndex
     fbar : (B, n, d)
     g : (B, n, d, m)
+    induced : (B, n, m) or None
+        The induced couplings' input command ``u_N`` at the state (part of ``fbar``; what
+        :meth:`Network.induced_input` returns, evaluated with ``fbar``); None when no coupling
+        is induced.
     """
 
     V: torch.Tensor
@@ -61,6 +65,7 @@ class LieTerms:
     edges: EdgeIndex
     fbar: torch.Tensor
     g: torch.Tensor
+    induced: torch.Tensor | None = None
 
     def detach(self) -> "LieTerms":
         vals = {}
@@ -126,7 +131,7 @@ def lie_terms(
         for k in live:
             leaf = gather_rows(xf, edges[k].src_flat)
             src_states[k] = leaf if keep else leaf.requires_grad_(True)
-        fbar = net.drift(X, edges, src_states=src_states, g=None if G0 is not None else G, y=Y)
+        fbar, u_N = net.drift_and_induced(X, edges, src_states=src_states, g=None if G0 is not None else G, y=Y)
         LfV = dot(gradV, fbar)
 
         grads = _vjp(LfV, torch.ones_like(LfV), [X] + [src_states[k] for k in live], create_graph=create_graph)
@@ -140,11 +145,11 @@ def lie_terms(
 
     terms = dict(
         V=V, LfV=LfV, LgV=LgV, Lf2V=Lf2V, LgLfV=LgLfV, LfLgV=LfLgV, Lg2V=Lg2V,
-        cross_f=cross_f, cross_g=cross_g, fbar=fb, g=Gd,
+        cross_f=cross_f, cross_g=cross_g, fbar=fb, g=Gd, induced=u_N,
     )
     if not create_graph:
-        # (Only V, LfV and LgV carry a graph: the other terms came out of backward passes without one.)
-        terms = {k: v.detach() for k, v in terms.items()}
+        # (Only V, LfV, LgV and u_N carry a graph: the other terms came out of backward passes without one.)
+        terms = {k: None if v is None else v.detach() for k, v in terms.items()}
     return LieTerms(**terms, edges=_join([edges[k] for k in live], B, n, x.device))
 
 

@@ -195,3 +195,22 @@ def test_guard_that_cannot_finish_keeps_the_classical_step_and_the_monitor_judge
     with pytest.warns(RuntimeWarning):
         traj = simulate(filt, x0, steps=20, progress=False)
     assert traj.cut and traj.health.any()
+
+
+def test_nearest_neighbour_of_the_agents_in_doubt_only():
+    """The guard asks the nearest-neighbour distance of the agents whose stages disagree only
+    (``only=``, the edges of the step's first stage): the same distances as over the whole
+    team for those agents, inf for the others, and a brute-force check of the whole team."""
+    g = torch.Generator().manual_seed(4)
+    n = 60
+    x = torch.rand(2, n, 2, generator=g, dtype=f64) * 3.0
+    net = Network(SingleIntegrator(), n=n, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
+                  certificate=QuadraticGoal(torch.zeros(n, 2, dtype=f64)))
+    full = integrators._nearest_neighbour(net, x)
+    dist = (x[:, :, None] - x[:, None]).norm(dim=-1) + torch.eye(n, dtype=f64) * 1e9
+    brute = torch.where(dist <= 0.5, dist, torch.full_like(dist, float("inf"))).amin(-1)
+    torch.testing.assert_close(full, brute, rtol=1e-15, atol=0)
+    only = torch.rand(2, n, generator=g) < 0.2
+    part = integrators._nearest_neighbour(net, x, net.edges(x), only=only)
+    assert torch.isfinite(full[only]).sum() > 5
+    assert torch.equal(part[only], full[only]) and bool(torch.isinf(part[~only]).all())

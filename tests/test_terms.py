@@ -360,3 +360,57 @@ def test_two_couplings_on_the_same_pair_add_up():
         assert_close_scaled(tot, want, name, rel=1e-6)
     for name in ("Lf2V", "LgLfV", "LfLgV", "Lg2V"):
         assert_close_scaled(getattr(terms, name), ref[name], name, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------- u_N from the drift
+def _induced_cases():
+    from netalt import CruiseGoal, DoubleIntegrator, LookaheadGoal, Rider
+    from netalt.couplings import Drafting
+
+    gen = torch.Generator().manual_seed(5)
+    g2 = torch.randn(6, 2, generator=gen, dtype=DT)
+    hetero = Network([(SingleIntegrator(2), 3), (Unicycle(0.2), 3)],
+                     couplings=[Repulsion(0.2, 0.8), Formation(nx.path_graph(6), torch.zeros(6, 2, dtype=DT),
+                                                               nodelist=list(range(6)), gain=0.3)],
+                     certificate=QuadraticGoal(g2))
+    x_h = torch.cat([torch.rand(2, 6, 2, generator=gen, dtype=DT) * 1.5, torch.randn(2, 6, 1, generator=gen, dtype=DT)], -1)
+    x_h[:, :3, 2] = 0.0  # single integrators' padding slot
+    dbl = Network(DoubleIntegrator(2), n=5, couplings=[Repulsion(0.1, 0.6)], certificate=LookaheadGoal(g2[:5]))
+    x_d = torch.randn(1, 5, 4, generator=gen, dtype=DT) * 0.3
+    si = Network(SingleIntegrator(2), n=4, couplings=[Repulsion(0.1, 0.5)], certificate=QuadraticGoal(g2[:4]))
+    far = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0]]], dtype=DT)  # no edge in range
+    riders = Network(Rider(), n=3, couplings=[Drafting(0.3, 3.0, mode="all")], certificate=CruiseGoal([11.0, 10.5, 10.0]))
+    x_r = torch.tensor([[[0.0, 10.0], [3.0, 10.5], [6.5, 11.0]]], dtype=DT)
+    return {"hetero, two induced couplings": (hetero, x_h), "double integrators": (dbl, x_d),
+            "induced, no edge now": (si, far), "natural only": (riders, x_r)}
+
+
+@pytest.mark.parametrize("case", list(_induced_cases()))
+def test_terms_induced_is_the_induced_input(case):
+    """``LieTerms.induced`` (the filter's ``u_N``, taken from the drift lie_terms evaluates) is
+    ``Network.induced_input`` at the same state: the same values, None without an induced
+    coupling, zeros when no induced coupling has an edge; and under ``create_graph`` the same
+    derivative with respect to the state."""
+    net, x = _induced_cases()[case]
+    edges = net.edges(x)
+    want = net.induced_input(x, edges)
+    got = lie_terms(net, x, edges=edges).induced
+    if case == "natural only":
+        assert want is None and got is None
+        return
+    if case == "induced, no edge now":
+        assert all(e.num_edges == 0 for e in edges) and float(want.abs().max()) == 0.0
+    else:
+        assert sum(e.num_edges for e in edges) >= 4 and float(want.abs().max()) > 1e-3
+    assert got.shape == (x.shape[0], net.n, net.m) and not got.requires_grad
+    torch.testing.assert_close(got, want, rtol=1e-14, atol=0.0)
+    xg = x.clone().requires_grad_(True)
+    gx = lie_terms(net, xg, edges=edges, create_graph=True).induced
+    probe = torch.randn(gx.shape, generator=torch.Generator().manual_seed(1), dtype=DT)
+    if gx.requires_grad:
+        (d_got,) = torch.autograd.grad((gx * probe).sum(), xg)
+        (d_want,) = torch.autograd.grad((net.induced_input(xg, edges) * probe).sum(), xg)
+        assert float(d_want.abs().max()) > 1e-3
+        torch.testing.assert_close(d_got, d_want, rtol=1e-12, atol=1e-14)
+    else:
+        assert case == "induced, no edge now"
