@@ -49,7 +49,8 @@ def leader_goal() -> float:
 
 
 def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int,
-             brake: float = 0.0, leader_speed: float | None = None, rule_opts: dict | None = None) -> dict:
+             brake: float = 0.0, leader_speed: float | None = None, rule_opts: dict | None = None,
+             objective: str = "track") -> dict:
     """The platoon scenario of this study; ``brake > 0`` [W/kg] lets every rider brake down to
     ``u = -brake`` (docs/platoon.md, "Riders that can brake"); ``leader_speed`` replaces the
     leader's target (default :func:`leader_goal`); ``rule_opts`` are further ``[rule]`` keys
@@ -62,6 +63,7 @@ def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float 
     spec["certificate"]["speeds"] = [leader_speed or leader_goal()] + [10.5] * (n - 1)
     spec["agents"]["weights"] = [float(ratio)] + [1.0] * (n - 1)
     spec["rule"] = {"enabled": rule, **((rule_opts or {}) if rule else {})}
+    spec["objective"] = objective
     if max_gap:
         spec["barriers"] = [{"type": "wheel_gap", "agents": 0, "max_gap": max_gap, "alpha1": 0.5, "alpha2": 0.5}]
     if horizon:
@@ -72,11 +74,11 @@ def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float 
 
 
 def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100, brake=0.0, leader_speed=None,
-            rule_opts=None, horizon_policy=None, horizon_substeps=4, recorders=()) -> dict:
+            rule_opts=None, objective="track", horizon_policy=None, horizon_substeps=4, recorders=()) -> dict:
     """One run: the leader's arrival and final wheel gap, the helpers' arrivals, the barrier's
     counts; ``_traj`` (t, x, u) for the figures and ``_trajectory`` the whole run."""
     b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps, brake=brake,
-                       leader_speed=leader_speed, rule_opts=rule_opts))
+                       leader_speed=leader_speed, rule_opts=rule_opts, objective=objective))
     b.filter.horizon_policy, b.filter.horizon_substeps = horizon_policy, horizon_substeps  # Python-only options
     tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator, recorders=recorders)
     t, x = tr.t, tr.x[:, 0]
@@ -105,10 +107,12 @@ CONFIGS = [  # (ratio, rule, max_gap, horizon)
 RATIOS = (1.0, 10.0, 100.0, 1e3, 1e6)
 
 
-def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None, ratios=RATIOS) -> list[dict]:
+def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None, ratios=RATIOS,
+          rule_kw: dict | None = None) -> list[dict]:
     """w_L/w_h in ``ratios`` with and without the rule (same model, nominal and barrier; the rule
-    built with ``rule_opts``); a table and a figure of the leader's speed, the helpers' power, the
-    leader's gap and the time gained."""
+    built with ``rule_opts`` and run with ``rule_kw``, further :func:`run_one` keywords such as
+    ``objective`` or ``horizon``); a table and a figure of the leader's speed, the helpers' power,
+    the leader's gap and the time gained."""
     import os
 
     os.makedirs(out, exist_ok=True)
@@ -116,7 +120,7 @@ def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None,
     rows = []
     for r in ratios:
         off = base if r == 1.0 else run_one(r, rule=False, finish=finish, steps=steps)
-        rows += [off, run_one(r, rule=True, finish=finish, steps=steps, rule_opts=rule_opts)]
+        rows += [off, run_one(r, rule=True, finish=finish, steps=steps, rule_opts=rule_opts, **(rule_kw or {}))]
     lines = ["| w_L/w_h | rule | leader arrival [s] | gain vs same w without rule [%] | gap at finish [m] | re-solved | rule relaxed |",
              "|---|---|---|---|---|---|---|"]
     for i in range(0, len(rows), 2):
@@ -179,6 +183,14 @@ def row(ratio, rule, gap, hz, **kw) -> str:
             f"{r['resolved_frac']:.3f} | {r['rule_relaxed_frac']:.3f} | {r['barrier_violated_steps']} |  ({time.time() - t0:.0f} s)")
 
 
+def line_policy(brake: float = 0.0):
+    """The look-ahead rollout's riders keep their gaps within their power limits (0 or ``-brake`` to
+    3 W/kg for the leader, 4.5 for the domestiques)."""
+    from netalt.lookahead import LineFollowing
+
+    return LineFollowing(kp=1.0, kd=2.0, lower=-float(brake), upper=[[3.0], [4.5], [4.5], [4.5]])
+
+
 def _rule_opt(kv: str) -> tuple[str, object]:
     """``"KEY=VALUE"`` -> ``(KEY, VALUE)``, the value a float where it reads as one."""
     if "=" not in kv:
@@ -203,17 +215,30 @@ def main(argv=None):
     ap.add_argument("--leader-speed", type=float, default=None, help="the leader's target [m/s] (default: one wheel's draft)")
     ap.add_argument("--rule", action="append", default=[], metavar="KEY=VALUE",
                     help="a [rule] option for the runs with the rule, e.g. cross_drift=receiver, team=global, rate=nominal")
+    ap.add_argument("--skip-baseline", action="store_true", help="with --ratios: do not rerun the no-rule baseline")
+    ap.add_argument("--objective", default="track", choices=("track", "min_norm", "inclusive"),
+                    help="the filter's objective (inclusive: each rider applies the minimiser of its rule)")
+    ap.add_argument("--line-following", action="store_true",
+                    help="with --horizon: the look-ahead rollout's riders keep their gaps (netalt.lookahead.LineFollowing)")
     args = ap.parse_args(argv)
     rule_opts = dict(_rule_opt(kv) for kv in args.rule) or None
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
+    rule_kw = dict(objective=args.objective)
+    if args.line_following:
+        if not args.horizon:
+            raise SystemExit("--line-following needs --horizon T")
+        rule_kw.update(horizon_policy=line_policy(args.brake), horizon_substeps=max(4, round(args.horizon / 0.2)))
     if args.study:
+        if args.horizon:
+            rule_kw["horizon"] = args.horizon
         return study(args.out, finish=finish, steps=steps, rule_opts=rule_opts,
-                     ratios=tuple(args.ratios) if args.ratios else RATIOS)
-    kw = dict(finish=finish, steps=steps, brake=args.brake, leader_speed=args.leader_speed)
+                     ratios=tuple(args.ratios) if args.ratios else RATIOS, rule_kw=rule_kw)
+    kw = dict(finish=finish, steps=steps, brake=args.brake, leader_speed=args.leader_speed, **rule_kw)
     gap = args.max_gap or None
     if args.ratios:
-        configs = [(1.0, False, gap, None)] + [(r, True, gap, args.horizon) for r in args.ratios]
+        configs = [] if args.skip_baseline else [(1.0, False, gap, None)]
+        configs += [(r, True, gap, args.horizon) for r in args.ratios]
         kw["rule_opts"] = rule_opts
     else:
         configs = CONFIGS + ([(1e3, True, 1.0, args.horizon)] if args.horizon else [])

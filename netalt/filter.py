@@ -11,7 +11,7 @@ import torch
 
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .barriers.rows import support_fn
-from .capability import batch_bounds
+from .capability import batch_bounds, capability
 from .edges import EdgeIndex
 from .lookahead import horizon_cross_g, with_horizon
 from .importance import Importance
@@ -24,6 +24,9 @@ from .sigma2 import adapt_sigma2
 from .team import TeamResult, team_inputs
 from .terms import LieTerms, lie_terms
 from .suggest import suggest
+
+#: ``HamiltonFilter(objective=...)``: track the nominal input, least norm, or the rule's minimiser.
+OBJECTIVES = ("track", "min_norm", "inclusive")
 
 __all__ = ["HamiltonFilter", "FilterOutput", "BOUNDS_ON"]
 
@@ -88,8 +91,13 @@ class HamiltonFilter:
         The input set ``U`` (default none).
     solver : {"auto", "exact", "qpth"}
         A name in :data:`netalt.qp.SOLVERS`; checked here (``ValueError`` with a suggestion).
-    objective : {"track", "min_norm"}
-        ``min |u - u_nom|^2`` (default) or the problem statement's ``min |u|^2``.
+    objective : {"track", "min_norm", "inclusive"}
+        ``min |u - u_nom|^2`` (default) or the problem statement's ``min |u|^2``, both subject to
+        the rule; ``"inclusive"`` (beyond the paper): every agent applies ``argmin_{u in U_i} l_i(u)``,
+        the input that makes its rule's left side (its own ``b_i`` plus its weighted effect on
+        the others) least, closest to ``u_nom`` where that is not unique; the paper's filter
+        applies it only where the rule is infeasible.  With exact accounting this minimises
+        ``sum_i w_i phi2_i`` over ``U`` (docs/platoon.md, "Inclusive-fitness inputs").
     barriers : sequence of Barrier
         Safety constraints (:mod:`netalt.barriers`), hard rows ``A u <= b`` of every QP, the
         baseline's too; where a barrier and the rule cannot both hold the rule is relaxed
@@ -131,8 +139,8 @@ class HamiltonFilter:
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
-        if objective not in ("track", "min_norm"):
-            raise ValueError(f"objective must be 'track' or 'min_norm', got {objective!r}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}{suggest(objective, OBJECTIVES)}")
         if bounds_on not in BOUNDS_ON:
             raise ValueError(f"Invalid value for bounds_on: got {bounds_on!r}, expected one of {BOUNDS_ON}")
         _check_solver(solver)
@@ -191,7 +199,7 @@ class HamiltonFilter:
             u = _shift(v, c, -1.0)
             udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
             return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout, _shift(u, u_n))
-        target = _shift(u_nom if self.objective == "track" else torch.zeros_like(u_nom), c)
+        target = _shift(u_nom if self.objective != "min_norm" else torch.zeros_like(u_nom), c)
         if self.rule.damping:
             # |v - target|^2 + d |u - u_prev|^2 = (1 + d) |v - (target + d (u_prev + c)) / (1 + d)|^2 + const
             target = (target + self.rule.damping * _shift(u_prev, c)) / (1 + self.rule.damping)
@@ -205,6 +213,8 @@ class HamiltonFilter:
             solver=self.solver,
         )
         v = res.u.reshape(B, n, m)
+        if self.objective == "inclusive":  # the rule's minimiser over U (res keeps the QP's verdict)
+            v = capability(qrows, target, bounds=self.bounds)[1].to(v.dtype)
         team = None
         if self.rule.team != "off":
             team = team_inputs(qrows, w, target, v, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)

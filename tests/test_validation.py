@@ -323,7 +323,7 @@ def test_solver_name_without_close_match_rejected(solver):
 
 
 def test_objective_name_rejected():
-    with pytest.raises(ValueError, match=r"objective must be 'track' or 'min_norm', got 'trak'"):
+    with pytest.raises(ValueError, match=r"objective must be one of \('track', 'min_norm', 'inclusive'\), got 'trak'"):
         _filt(objective="trak")
 
 

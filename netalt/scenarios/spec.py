@@ -4,7 +4,7 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
 
     name, description, dt (> 0), steps (>= 1), integrator (a name in netalt.integrators.INTEGRATORS:
     "rk4" | "euler"), arrive_tol (> 0), seed (>= 0), colors = [...]  # one matplotlib colour per agent
-    solver (a name in netalt.qp.SOLVERS: "auto" | "exact" | "qpth");  objective = "track" | "min_norm"
+    solver (a name in netalt.qp.SOLVERS: "auto" | "exact" | "qpth");  objective = "track" | "min_norm" | "inclusive"
     horizon (> 0 [s], optional: look-ahead benefit terms, netalt.lookahead)
     [agents]   type = "single_integrator" | "unicycle" | "double_integrator" | "rider"
                       | "package.module:ClassName",  params = {...} (constructor arguments),
@@ -141,8 +141,9 @@ def _check_top(full: dict) -> None:
         raise ScenarioError(f"steps must be <= {STEPS_MAX} (every step is kept in memory), got {st!r}")
     resolve("integrator", full["integrator"], "integrator")
     resolve("solver", full["solver"], "solver")
-    if full["objective"] not in ("track", "min_norm"):
-        raise ScenarioError(f"objective must be 'track' or 'min_norm', got {full['objective']!r}{suggest(full['objective'], ('track', 'min_norm'))}")
+    if full["objective"] not in ("track", "min_norm", "inclusive"):
+        raise ScenarioError(f"objective must be 'track', 'min_norm' or 'inclusive', got {full['objective']!r}"
+                            f"{suggest(full['objective'], ('track', 'min_norm', 'inclusive'))}")
     hz = full["horizon"]
     if hz is not None and not (isinstance(hz, (int, float)) and not isinstance(hz, bool) and 0 < hz < float("inf")):
         raise ScenarioError(f"horizon must be a finite number > 0 [s] (look-ahead benefit terms) or absent, got {hz!r}")
