@@ -5,8 +5,13 @@ Run:  OMP_NUM_THREADS=1 .venv/bin/python scripts/qp_campaign.py --problems 10000
 
 Every problem: m in 1..6, H PSD / rank-deficient / indefinite / h I / 0 / negative, bounds
 none / box / norm, 0-3 extra rows, |p| and |s| from 1e-6 to 1e12, |u_t| from 1e-3 to 1e3; each
-batch mixes all of them. The reference is cvxpy + Clarabel on the convexified problem (the
-problem docs/solvers.md says is solved), refined by SLSQP from Clarabel's point; infeasible
+batch mixes all of them. An agent with an indefinite H that the solver answers on the ORIGINAL
+rule (``convexified`` False) is judged against the original problem: the S-lemma SDP of the
+rule alone (cvxpy + Clarabel; its value bounds the whole problem's optimum from below, so an
+answer in U ∩ rows at that value is optimal) and multistart SLSQP on the whole original
+problem (an upper bound: no feasible point of it may beat the answer); its feasibility with H
+as given. Every other agent: the reference is cvxpy + Clarabel on the convexified problem (the
+problem docs/solvers.md says is solved there), refined by SLSQP from Clarabel's point; infeasible
 verdicts are checked against Clarabel's, and infeasible answers against the reference minimum
 of the violation (Clarabel on ``min rule`` over U ∩ rows, within the documented trust ball when
 U is unbounded). Batch independence: every batch is solved again reversed and in chunks of 7.
@@ -25,6 +30,7 @@ import netalt.qp as Q
 from netalt.qp._scale import TRUST_FACTOR
 
 SUB_TOL = 1e-8  # relative suboptimality allowed
+SDP_TOL = 1e-6  # relative accuracy of Clarabel's S-lemma SDP value (a lower bound)
 FEAS_TOL = 1e-9  # relative feasibility of a reference point
 
 
@@ -124,21 +130,24 @@ def conv_rule(Hi, pi, si, x):
     return (ev @ (y * y) + pi @ x + si), terms
 
 
-def mat_rule(Hi, pi, si, x):
+def mat_rule(Hi, pi, si, x, original=False):
     """The convexified rule in the matrix form ``x^T H+ x + p.x + s`` and the size of its
     terms ``|x|^T |H+| |x| + |p|.|x| + |s|``: the rounding scale of the rule as given (a
     float64 matrix). The eigenbasis form of ``conv_rule`` leaves the ``eps |H| |x|^2`` of
     the matrix out of its terms: at |x| = 6e5 along a null direction the two forms differ by
     1e-5 on a rule whose eigenbasis terms are 752 (both of the solver's and the reference's
     points: ``docs/solvers.md``)."""
-    V, ev, _ = _psd(Hi)
-    Hc = (V * ev) @ V.T
+    if original:
+        Hc = Hi
+    else:
+        V, ev, _ = _psd(Hi)
+        Hc = (V * ev) @ V.T
     g = x @ Hc @ x + pi @ x + si
     t = np.abs(x) @ np.abs(Hc) @ np.abs(x) + np.abs(pi) @ np.abs(x) + abs(si)
     return g, t, Hc
 
 
-def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4):
+def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4, original=False):
     """``x`` moved along the rule's gradient (projected onto the extra rows active at ``x``,
     so that they stay active) until the matrix-form rule is <= 0: Clarabel's points meet the
     rule to its own 1e-12 slack, which can put them 1e-2 beyond the boundary as the float64
@@ -147,7 +156,7 @@ def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4):
     if Ai is not None:
         act = Ai[np.abs(Ai @ x - bi) <= 1e-8 * (np.abs(bi) + np.abs(Ai) @ np.abs(x) + 1e-300)]
     for _ in range(iters):
-        g, _, Hc = mat_rule(Hi, pi, si, x)
+        g, _, Hc = mat_rule(Hi, pi, si, x, original)
         if g <= 0:
             break
         d = 2 * Hc @ x + pi
@@ -160,12 +169,12 @@ def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4):
     return x
 
 
-def rounding_floor(Hi, pi, si, ui, x, fr):
+def rounding_floor(Hi, pi, si, ui, x, fr, original=False):
     """Relative change of the optimal distance that the rounding of the rule as given allows:
     the rule is evaluated to ``m eps`` times its matrix-form terms, and the optimum moves by
     the rule's multiplier (``|2 (x - u_t)| / |grad g|``, the rule alone active) per unit of
     rule value. At |x| ~ 7e5 on a null direction of H+ this is 2e-8 (``docs/solvers.md``)."""
-    g, t, Hc = mat_rule(Hi, pi, si, x)
+    g, t, Hc = mat_rule(Hi, pi, si, x, original)
     gn = np.linalg.norm(2 * Hc @ x + pi)
     if not gn > 0:
         return 0.0
@@ -173,8 +182,8 @@ def rounding_floor(Hi, pi, si, ui, x, fr):
     return x.size * np.finfo(float).eps * t * z / max(fr, 1e-300)
 
 
-def feasible_rel(Hi, pi, si, x, b, i, Ai, bi, tol=FEAS_TOL):
-    g, t, _ = mat_rule(Hi, pi, si, x)
+def feasible_rel(Hi, pi, si, x, b, i, Ai, bi, tol=FEAS_TOL, original=False):
+    g, t, _ = mat_rule(Hi, pi, si, x, original)
     ok = g <= tol * t
     if b["kind"] == "box":
         sc = np.abs(b["lower"][i]).max() + np.abs(b["upper"][i]).max()
@@ -186,13 +195,14 @@ def feasible_rel(Hi, pi, si, x, b, i, Ai, bi, tol=FEAS_TOL):
     return bool(ok)
 
 
-def refine(Hi, pi, si, ui, b, i, Ai, bi, x0):
-    """SLSQP from Clarabel's point (an independent second opinion, kept if better and feasible)."""
+def refine(Hi, pi, si, ui, b, i, Ai, bi, x0, original=False):
+    """SLSQP from Clarabel's point (an independent second opinion, kept if better and feasible);
+    ``original``: on the rule with H as given."""
     from scipy.optimize import minimize
 
     V, ev, _ = _psd(Hi)
     c = max(np.abs(Hi).max(), np.abs(pi).max(), abs(si), 1e-300)
-    Hc = (V * ev) @ V.T / c
+    Hc = (Hi if original else (V * ev) @ V.T) / c
     sc = max(1.0, float(ui @ ui))
     cons = [{"type": "ineq", "fun": lambda u: -(u @ Hc @ u + pi / c @ u + si / c), "jac": lambda u: -(2 * Hc @ u + pi / c)}]
     if b["kind"] == "box":
@@ -209,12 +219,101 @@ def refine(Hi, pi, si, ui, b, i, Ai, bi, x0):
         return None
 
 
+def sdp_bound(Hi, pi, si, ui, x):
+    """The optimal value of ``min |u - u_t|^2`` s.t. the rule with H as given (no U, no rows)
+    by the S-lemma SDP (the Lagrangian dual, exact for one quadratic constraint): ``max gamma``
+    s.t. ``[[I + lam Q, lam c/2], [lam c^T/2, lam d - gamma]] >= 0``, ``lam >= 0``, in
+    coordinates ``u = u_t + delta z`` (``delta ~ |x - u_t|``, x the answer judged: a scale
+    only) and the rule divided by its largest coefficient. ``None`` if Clarabel fails."""
+    import cvxpy as cp
+
+    m = ui.size
+    delta = max(float(np.linalg.norm(x - ui)), 1e-300)
+    Qm = Hi * delta ** 2
+    cv = (2 * Hi @ ui + pi) * delta
+    d = float(ui @ Hi @ ui + pi @ ui + si)
+    k = max(np.abs(Qm).max(), np.abs(cv).max(), abs(d), 1e-300)
+    Qm, cv, d = Qm / k, cv / k, d / k
+    lam, gam = cp.Variable(nonneg=True), cp.Variable()
+    M = cp.bmat([[np.eye(m) + lam * Qm, cp.reshape(lam * cv / 2, (m, 1), order="C")],
+                 [cp.reshape(lam * cv / 2, (1, m), order="C"), cp.reshape(lam * d - gam, (1, 1), order="C")]])
+    pr = cp.Problem(cp.Maximize(gam), [(M + M.T) / 2 >> 0])
+    try:
+        pr.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    except Exception:  # noqa: BLE001 - counted as a reference failure
+        return None
+    if gam.value is None or pr.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    return float(gam.value) * delta ** 2
+
+
+def original_upper(Hi, pi, si, ui, b, i, Ai, bi, rng, starts):
+    """Feasible points of the whole original problem (U, rows, rule with H as given) from
+    SLSQP started at ``starts`` and 6 random points around u_t, each pulled back onto the
+    rule; the best distance (``inf`` if none)."""
+    best = np.inf
+    scale = max(float(np.linalg.norm(ui)), max((float(np.linalg.norm(c - ui)) for c in starts), default=1.0), 1e-3)
+    pts = list(starts) + [ui + rng.normal(size=ui.size) * scale * 10.0 ** rng.uniform(-1, 1) for _ in range(6)]
+    for x0 in pts:
+        y = refine(Hi, pi, si, ui, b, i, Ai, bi, x0, original=True)
+        if y is None or not np.isfinite(y).all():
+            continue
+        y = pull_back(Hi, pi, si, y, Ai, bi, original=True)
+        if feasible_rel(Hi, pi, si, y, b, i, Ai, bi, original=True):
+            best = min(best, float((y - ui) @ (y - ui)))
+    return best
+
+
+def judge_original(counts, record, H, p, s, u0, u, b, i, Ai, bi, m, kind, k, rng):
+    """An indefinite agent answered on the original rule: feasible with H as given, not above
+    the SDP bound (its lower bound) beyond the SDP's accuracy, not beaten by any feasible SLSQP
+    point (1e-8 relative, beyond the rule's rounding floor)."""
+    counts["original"] += 1
+    counts["feasible"] += 1
+    if not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9, original=True):
+        g, _, _ = mat_rule(H[i], p[i], s[i], u[i], original=True)
+        if g > 1e-9:
+            counts["false_feasible"] += 1
+            record(i, ("false_feasible_original", m, kind, k, i))
+            return
+    f = float((u[i] - u0[i]) @ (u[i] - u0[i]))
+    # Proj_U(u_t) where it meets the rule is optimal by construction, and with U active the
+    # rule alone has a smaller optimum: the SDP bound judges the other answers only
+    pu = u0[i].copy()
+    if kind == "box":
+        pu = np.clip(pu, b["lower"][i], b["upper"][i])
+    elif kind == "norm":
+        pu = pu * min(1.0, b["radius"][i] / max(np.linalg.norm(pu), 1e-300))
+    projected = np.linalg.norm(pu - u0[i]) > 0 and np.linalg.norm(u[i] - pu) <= 1e-12 * (1 + np.linalg.norm(pu))
+    lb = None if projected else sdp_bound(H[i], p[i], s[i], u0[i], u[i])
+    if projected:
+        counts["original_projected"] += 1
+    elif lb is None:
+        counts["reference_failed"] += 1
+    elif f > lb * (1 + SDP_TOL) + 1e-300:
+        counts["original_above_sdp"] += 1
+        record(i, ("original_above_sdp", (f - lb) / max(lb, 1e-300), m, kind, k, i))
+    elif f < lb * (1 - SDP_TOL):
+        counts["original_below_sdp"] += 1
+        record(i, ("original_below_sdp", (f - lb) / max(lb, 1e-300), m, kind, k, i))
+    fr = original_upper(H[i], p[i], s[i], u0[i], b, i, Ai, bi, rng, [u[i], u0[i]])
+    if np.isfinite(fr):
+        rel = (f - fr) / max(fr, 1e-300) if fr > 0 else (0.0 if f == 0 else np.inf)
+        counts["worst_rel_sub_original"] = max(counts["worst_rel_sub_original"], rel)
+        if rel > SUB_TOL:
+            counts["suboptimal"] += 1
+            record(i, ("suboptimal_original", rel, m, kind, k, i))
+
+
 def collect(args) -> dict:
     """Run the campaign; the counts (``examples``: the first failures)."""
     rng = np.random.default_rng(args.seed)
     counts = dict(problems=0, feasible=0, infeasible=0, suboptimal=0, false_infeasible=0,
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
-                  unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0)
+                  unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0,
+                  original=0, original_projected=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
+                  indefinite_convexified=0, convexified_beaten_by_original=0)
+    rng_ref = np.random.default_rng(args.seed + 1000)
     t_solve = 0.0
     examples = []
     dumps = []
@@ -229,7 +328,7 @@ def collect(args) -> dict:
         bbt = None if bb is None else torch.tensor(bb)
         t0 = time.perf_counter()
         r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0), bounds=bt, A=At, b=bbt,
-                    solver=args.solver)
+                    solver=args.solver, nonconvex=getattr(args, "nonconvex", "exact"))
         t_solve += time.perf_counter() - t0
         u = r.u.numpy()
         # batch independence: reversed, and in chunks of 7
@@ -237,7 +336,7 @@ def collect(args) -> dict:
         bt_r = _bounds({kk: (v[rev] if kk != "kind" else v) for kk, v in b.items()}, N)
         rr = Q.solve(torch.tensor(H[rev]), torch.tensor(p[rev]), torch.tensor(s[rev]), torch.tensor(u0[rev]),
                      bounds=bt_r, A=None if A is None else torch.tensor(A[rev]),
-                     b=None if bb is None else torch.tensor(bb[rev]), solver=args.solver)
+                     b=None if bb is None else torch.tensor(bb[rev]), solver=args.solver, nonconvex=getattr(args, "nonconvex", "exact"))
         u_alt = np.empty_like(u)
         u_alt[rev] = rr.u.numpy()
         for c0 in range(0, N, 7):
@@ -245,13 +344,15 @@ def collect(args) -> dict:
             bc = _bounds({kk: (v[sl] if kk != "kind" else v) for kk, v in b.items()}, N)
             rc = Q.solve(torch.tensor(H[sl]), torch.tensor(p[sl]), torch.tensor(s[sl]), torch.tensor(u0[sl]),
                          bounds=bc, A=None if A is None else torch.tensor(A[sl]),
-                         b=None if bb is None else torch.tensor(bb[sl]), solver=args.solver)
+                         b=None if bb is None else torch.tensor(bb[sl]), solver=args.solver, nonconvex=getattr(args, "nonconvex", "exact"))
             dep = np.linalg.norm(rc.u.numpy() - u[sl], axis=1) > 1e-12 * (1 + np.linalg.norm(u[sl], axis=1))
             counts["batch_dependent"] += int(dep.sum())
         dep = np.linalg.norm(u_alt - u, axis=1) > 1e-12 * (1 + np.linalg.norm(u, axis=1))
         counts["batch_dependent"] += int(dep.sum())
         feas = r.feasible.numpy()
         fb = r.fallback.numpy()
+        conv = r.convexified.numpy()
+        indef = np.array([np.linalg.eigvalsh(H[i])[0] < -1e-13 * (1 + np.abs(H[i]).max()) for i in range(N)])
 
         def record(i, info):
             if info[0] in ("false_infeasible", "not_violation_minimiser"):
@@ -269,6 +370,16 @@ def collect(args) -> dict:
             if not np.isfinite(u[i]).all():
                 counts["unbounded_answer"] += 1
                 continue
+            if indef[i] and not conv[i]:
+                judge_original(counts, record, H, p, s, u0, u, b, i, Ai, bi, m, kind, k, rng_ref)
+                continue
+            if indef[i] and feas[i] and getattr(args, "original_check", False):
+                # informational: how often the original problem has a better point than the
+                # convexified answer where the solver could not prove the original optimum
+                counts["indefinite_convexified"] += 1
+                f = float((u[i] - u0[i]) @ (u[i] - u0[i]))
+                fo = original_upper(H[i], p[i], s[i], u0[i], b, i, Ai, bi, rng_ref, [u[i], u0[i]])
+                counts["convexified_beaten_by_original"] += int(fo < f * (1 - SUB_TOL))
             x, st = reference(H[i], p[i], s[i], u0[i], b, i, Ai, bi)
             ref_feasible = x is not None and st in ("optimal", "optimal_inaccurate")
             if ref_feasible:
@@ -352,7 +463,8 @@ def run(args) -> int:
     for ex in examples[:20]:
         print("example:", ex)
     bad = sum(counts[c] for c in ("suboptimal", "false_infeasible", "false_feasible", "not_violation_minimiser",
-                                   "batch_dependent", "unbounded_answer"))
+                                   "batch_dependent", "unbounded_answer", "original_above_sdp",
+                                   "original_below_sdp"))
     return 1 if bad else 0
 
 
@@ -364,6 +476,9 @@ def main(argv=None) -> int:
     ap.add_argument("--solver", default="auto")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--dump", default="", help="pickle the failing problems to this file")
+    ap.add_argument("--nonconvex", default="exact", help="qp.solve's nonconvex option")
+    ap.add_argument("--original-check", action="store_true",
+                    help="also count the convexified answers of indefinite agents that the original problem beats")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     return run(a)

@@ -45,7 +45,8 @@ def _solve(H, p, s, u0, b, A, bb, solver, order=None):
     bt = C._bounds({k: (v[sel] if k != "kind" else v) for k, v in b.items()}, len(s))
     r = Q.solve(torch.tensor(H[sel]), torch.tensor(p[sel]), torch.tensor(s[sel]), torch.tensor(u0[sel]),
                 bounds=bt, A=None if A is None else torch.tensor(A[sel]),
-                b=None if bb is None else torch.tensor(bb[sel]), solver=solver)
+                b=None if bb is None else torch.tensor(bb[sel]), solver=solver,
+                nonconvex="convexify")  # the SQP solves the convexified rule
     return r
 
 

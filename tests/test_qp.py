@@ -246,7 +246,7 @@ def test_nonpsd_H_is_convexified_and_original_rule_holds(seed, kind):
     H = torch.tensor((Hs + Hs.transpose(0, 2, 1)) / 2)
     _, _, s, u0, b = make_problem(seed, N, m, kind)
     p = torch.tensor(rng.normal(size=(N, m)))
-    r = Q.solve(H, p, s, u0, bounds=b)  # auto -> qpth (general H)
+    r = Q.solve(H, p, s, u0, bounds=b, nonconvex="convexify")  # H replaced by its PSD part
     neg = torch.linalg.eigvalsh(H)[:, 0] < 0
     assert torch.equal(r.convexified, neg)
     f = r.feasible
@@ -269,10 +269,14 @@ def test_negative_scalar_H_goes_exact_as_half_space():
     p = torch.tensor([[1.0, 0.0]], dtype=DT).expand(N, 2)
     s = torch.ones(N, dtype=DT)
     u0 = torch.zeros(N, 2, dtype=DT)
-    r = Q.solve(H, p, s, u0)
+    r = Q.solve(H, p, s, u0, nonconvex="convexify")
     assert r.convexified.all() and (r.solver == Q.SOLVER_EXACT).all()
     assert torch.allclose(r.u, torch.tensor([[-1.0, 0.0]], dtype=DT).expand(N, 2))
     assert (r.rule_value <= 0).all()
+    # the original rule is |u - (1/2, 0)|^2 >= 5/4: its nearest point to 0 is 1/2 - sqrt(5)/2
+    r = Q.solve(H, p, s, u0)
+    assert not r.convexified.any() and (r.fallback == Q.FALLBACK_NONE).all()
+    assert torch.allclose(r.u, torch.tensor([[0.5 - 5 ** 0.5 / 2, 0.0]], dtype=DT).expand(N, 2), atol=1e-14)
 
 
 def test_extra_rows_against_reference():
@@ -428,3 +432,25 @@ def test_convexify_is_the_psd_projection_with_and_without_the_diagonal_shortcut(
     assert neg.tolist() == (ev.min(-1) < -1e-13 * (1 + np.abs(H.numpy()).reshape(12, -1).max(-1))).tolist()
     keep = ~neg
     assert torch.equal(Hc[keep], H[keep])  # untouched agents keep H bit for bit
+
+
+def test_point_sized_rule_balls_answer_the_ball_not_the_safe_input():
+    """Agents resting at their goals (examples/directed_study.py, the rows of
+    tests/test_team.py::_degenerate_rows): H = I, rule balls of radius^2 -2.8e-12, -3.8e-10,
+    -4.6e-13 (least violation f* within tol = 1e-9). The solver answered Proj_U(u_t)
+    (fallback 3), violating the rule by up to 4; now the rule holds to tol at the answer, which
+    lies at the ball's point -p/2 (to the tolerance's radius)."""
+    p = torch.tensor([[1.5899467018520852e-06, -2.361844873011165e-06],
+                      [-1.011599472411362e-05, 1.948760507342051e-05],
+                      [3.510275244783534e-07, -9.487898404714201e-07]], dtype=DT)
+    s = torch.tensor([4.863665026277886e-12, 4.982454449020679e-10, 7.16315895488151e-13], dtype=DT)
+    t = torch.tensor([[1.8776205820731957, 1.429575809378134], [0.48012555919175504, 0.37881707571183265],
+                      [0.0313901373194862, -1.3799897671281693]], dtype=DT)
+    H = torch.eye(2, dtype=DT).expand(3, 2, 2)
+    fstar = s - (p * p).sum(-1) / 4
+    assert bool((fstar > 0).all() and (fstar <= 1e-9).all())  # empty, but within tol
+    r = Q.solve(H, p, s, t, bounds=Q.InputBounds("norm", radius=2.0), solver="exact", tol=1e-9)
+    assert bool((r.fallback != Q.FALLBACK_SAFE).all()) and bool(r.feasible.all())
+    assert bool((r.rule_value <= 1e-9).all()), r.rule_value
+    # the rule's set to tol is the ball of radius sqrt(tol - f*) <= 3.2e-5 around -p/2
+    assert bool(((r.u + p / 2).norm(dim=-1) <= (1e-9 - fstar).sqrt() * (1 + 1e-9)).all())

@@ -50,8 +50,8 @@ def general(seed, N, m, kind, k=0, h_kind="mixed"):
 def test_sqp_agrees_with_exact_and_answers_most_agents_itself(seed, m, kind, k):
     N = 48
     H, p, s, u0, b, A, bb = general(seed, N, m, kind, k)
-    re = Q.solve(H, p, s, u0, bounds=b, A=A, b=bb, solver="exact")
-    rq = Q.solve(H, p, s, u0, bounds=b, A=A, b=bb, solver="qpth")
+    re = Q.solve(H, p, s, u0, bounds=b, A=A, b=bb, solver="exact", nonconvex="convexify")
+    rq = Q.solve(H, p, s, u0, bounds=b, A=A, b=bb, solver="qpth", nonconvex="convexify")
     assert (rq.solver == Q.SOLVER_QPTH).all()
     assert torch.equal(re.feasible, rq.feasible)
     scale = 1 + re.u.norm(dim=-1)
@@ -73,12 +73,12 @@ def test_linear_rule_takes_one_call_and_a_ball_rule_a_handful():
     p = torch.tensor(rng.normal(size=(N, m)) * 2)
     u0 = torch.tensor(rng.normal(size=(N, m)) * 2)
     b = InputBounds("box", lower=-1.0, upper=1.0)
-    r = Q.solve(torch.zeros(N, m, m, dtype=DT), p, torch.full((N,), 0.5, dtype=DT), u0, bounds=b, solver="qpth")
+    r = Q.solve(torch.zeros(N, m, m, dtype=DT), p, torch.full((N,), 0.5, dtype=DT), u0, bounds=b, solver="qpth", nonconvex="convexify")
     assert r.qpth_calls == 1 and r.info["qpth_check_failed"] == int((~r.feasible).sum())
     H = torch.eye(m, dtype=DT).expand(N, m, m)
     s = (p * p).sum(-1) / 4 - 0.5  # ball of radius^2 0.5 around -p/2: feasible where it meets the box
-    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth")
-    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
+    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth", nonconvex="convexify")
+    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact", nonconvex="convexify")
     assert r.qpth_calls <= 4
     assert ((r.fallback == Q.FALLBACK_NONE) == r.feasible).all()
     assert (r.u - ex.u).norm(dim=-1).max() < 1e-9
@@ -88,15 +88,15 @@ def test_answer_does_not_depend_on_the_batch():
     """The same agents alone, reversed, and mixed with infeasible and hard agents: identical
     answers to 1e-12 (the batch-wide stopping rule of qpth's interior point must not leak)."""
     H, p, s, u0, b, A, bb = general(5, 40, 3, "box")
-    base = Q.solve(H, p, s, u0, bounds=b, solver="qpth")
+    base = Q.solve(H, p, s, u0, bounds=b, solver="qpth", nonconvex="convexify")
     Hx, px, sx, ux, bx, _, _ = general(6, 40, 3, "box")
     sx = sx.abs() + 50.0  # mostly empty rule sets
     mixed = Q.solve(torch.cat([Hx, H]), torch.cat([px, p]), torch.cat([sx, s]), torch.cat([ux, u0]),
                     bounds=InputBounds("box", lower=torch.cat([bx.lower, b.lower]),
-                                       upper=torch.cat([bx.upper, b.upper])), solver="qpth")
+                                       upper=torch.cat([bx.upper, b.upper])), solver="qpth", nonconvex="convexify")
     alone = [Q.solve(H[i:i + 1], p[i:i + 1], s[i:i + 1], u0[i:i + 1],
                      bounds=InputBounds("box", lower=b.lower[i:i + 1], upper=b.upper[i:i + 1]),
-                     solver="qpth").u[0] for i in range(0, 40, 5)]
+                     solver="qpth", nonconvex="convexify").u[0] for i in range(0, 40, 5)]
     tol = 1e-12 * (1 + base.u.norm(dim=-1))
     assert ((mixed.u[40:] - base.u).norm(dim=-1) <= tol).all()
     for j, i in enumerate(range(0, 40, 5)):
@@ -139,7 +139,7 @@ def test_wrong_point_from_qpth_is_caught_and_replaced(monkeypatch):
     accepted, but no agent whose optimum needs a row is certified on it, so the exact answer
     replaces those and the count says so."""
     H, p, s, u0, b, A, bb = general(3, 30, 2, "norm", h_kind="psd")
-    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
+    ex = Q.solve(H, p, s, u0, bounds=b, solver="exact", nonconvex="convexify")
     real = _qpth.qp_call
 
     def wrong(Qm, q, G, h, stats):
@@ -147,7 +147,7 @@ def test_wrong_point_from_qpth_is_caught_and_replaced(monkeypatch):
         return 0.5 * x
 
     monkeypatch.setattr(_qpth, "qp_call", wrong)
-    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth")
+    r = Q.solve(H, p, s, u0, bounds=b, solver="qpth", nonconvex="convexify")
     assert torch.equal(r.feasible, ex.feasible)
     assert (r.u - ex.u).norm(dim=-1).max() < 1e-9
     assert r.counts()["fallback:qpth_failed_exact"] > 0
@@ -157,9 +157,9 @@ def test_wrong_point_from_qpth_is_caught_and_replaced(monkeypatch):
 def test_max_iter_caps_the_calls():
     H, p, s, u0, b, A, bb = general(4, 30, 2, "box")
     for cap in (1, 2, 3):
-        r = Q.solve(H, p, s, u0, bounds=b, solver="qpth", max_iter=cap)
+        r = Q.solve(H, p, s, u0, bounds=b, solver="qpth", max_iter=cap, nonconvex="convexify")
         assert r.qpth_calls <= cap
-        ex = Q.solve(H, p, s, u0, bounds=b, solver="exact")
+        ex = Q.solve(H, p, s, u0, bounds=b, solver="exact", nonconvex="convexify")
         assert (r.u - ex.u).norm(dim=-1).max() < 1e-8 and torch.equal(r.feasible, ex.feasible)
 
 

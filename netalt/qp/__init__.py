@@ -3,7 +3,7 @@
 For each of ``N`` independent agents (input dimension ``m``)::
 
     minimize   |u - u_nom|^2
-    subject to u^T H u + p.u + s <= 0      (the rule; an indefinite H is replaced by its PSD part)
+    subject to u^T H u + p.u + s <= 0      (the rule; an indefinite H: exact where provable, else its PSD part)
                u in U                       (InputBounds: none, box, norm ball)
                A u <= b                     (optional extra rows)
 
@@ -19,7 +19,7 @@ from ..suggest import suggest
 from . import types as _types
 from ._common import Problem, as_float64, check_finite, validate
 from ._exact import attach_gradients, violation_minimiser  # noqa: F401  (attach_gradients kept importable)
-from .solvers import SOLVERS, AutoSolver, ExactSolver, QPSolver, QpthSolver
+from .solvers import NONCONVEX, SOLVERS, AutoSolver, ExactSolver, QPSolver, QpthSolver
 from .types import *  # noqa: F401,F403  (the data types and status codes, listed in types.__all__)
 from .types import InputBounds, QPResult
 
@@ -29,6 +29,7 @@ __all__ = [
     "solve_qpth",
     "solve_auto",
     "SOLVERS",
+    "NONCONVEX",
     "QPSolver",
     "ExactSolver",
     "QpthSolver",
@@ -44,7 +45,7 @@ DEFAULT_MAX_ITER = 50
 
 
 def solve(H, p, s, u_nom, *, bounds=InputBounds("none"), A=None, b=None, solver="auto", tol=1e-9,
-          max_iter=DEFAULT_MAX_ITER) -> QPResult:
+          max_iter=DEFAULT_MAX_ITER, nonconvex="exact") -> QPResult:
     """Solve the N per-agent rule-filter QPs in one batch.
 
     Parameters
@@ -69,6 +70,11 @@ def solve(H, p, s, u_nom, *, bounds=InputBounds("none"), A=None, b=None, solver=
         Relative feasibility tolerance of the rule and of the infeasibility verdict.
     max_iter : int, keyword-only
         Most batched qpth calls of the qpth layer's iteration.
+    nonconvex : {'exact', 'convexify'}, keyword-only
+        For an indefinite ``H``: ``'exact'`` (default) answers the original rule, globally
+        (S-lemma certificate), wherever that answer can be proven optimal (it lies in ``U`` and
+        meets the rows) and the convexified rule elsewhere (``QPResult.convexified`` marks
+        those agents); ``'convexify'`` always answers the convexified rule.
 
     Returns
     -------
@@ -77,8 +83,11 @@ def solve(H, p, s, u_nom, *, bounds=InputBounds("none"), A=None, b=None, solver=
     if not isinstance(solver, str) or solver not in SOLVERS:
         raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of "
                          f"{sorted(SOLVERS)}{suggest(solver, SOLVERS)}")
+    if not isinstance(nonconvex, str) or nonconvex not in NONCONVEX:
+        raise ValueError(f"Invalid value for nonconvex: got {nonconvex!r}, expected one of "
+                         f"{list(NONCONVEX)}{suggest(nonconvex, NONCONVEX)}")
     P = validate(H, p, s, u_nom, bounds, A, b, tol, max_iter)
-    return SOLVERS[solver].solve(P, tol=tol, max_iter=max_iter)
+    return SOLVERS[solver].solve(P, tol=tol, max_iter=max_iter, nonconvex=nonconvex)
 
 
 def solve_exact(H, p, s, u_nom, **kw) -> QPResult:

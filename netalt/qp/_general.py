@@ -189,7 +189,11 @@ def solve_general(P: Problem, tol: float):
         # (both judged in untranslated coordinates, free of the translation's cancellation)
         f_abs = Pi.rule(uv, convex=True)
         infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
-        level = torch.where(infeas, fstar, torch.zeros_like(fstar)) + _SLACK * fterms
+        # the least violation where it is positive: infeasible agents, and those whose least
+        # violation is within tol (a rule ball of radius ~1e-6, or empty by 1e-11: the rule is
+        # met to tol only at its violation minimiser; level 0 left stage 2 empty, and the
+        # answer was the safe input, violating the rule by up to 4)
+        level = fstar.clamp(min=0) + _SLACK * fterms
         e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
         n_it = max(n_it, int(it2.max()))
         ok2 = ok2 & okv

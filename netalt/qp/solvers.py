@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import torch
 
-from . import _certify, _exact
+from . import _certify, _exact, _gtrs
 from ._common import Problem
 from ._general import CERT_TOL, solve_general
 from .types import Fallback, QPResult, Solver
 
-__all__ = ["QPSolver", "ExactSolver", "QpthSolver", "AutoSolver", "SOLVERS"]
+__all__ = ["QPSolver", "ExactSolver", "QpthSolver", "AutoSolver", "SOLVERS", "NONCONVEX"]
+
+#: what an indefinite H means: ``'exact'`` solves the original rule (globally, by the S-lemma)
+#: where the answer can be proven optimal and the convexified rule elsewhere; ``'convexify'``
+#: always solves the convexified rule (H replaced by its PSD part)
+NONCONVEX = ("exact", "convexify")
 
 #: agents of the scalar closed form (H = h I, no rows) whose data lie within these magnitudes
 #: take it; the others (and any it does not certify) go to the interior point
@@ -35,16 +40,19 @@ class _Acc:
         self.qpth_calls = 0
         self.info = {}
 
-    def finish(self, P: Problem) -> QPResult:
+    def finish(self, P: Problem, original=None) -> QPResult:
         with torch.no_grad():
             rv = P.rule(self.u.detach(), convex=False)
             res = torch.maximum(P.bounds_residual(self.u.detach()), rv.clamp(min=0))
             res = torch.where(self.feasible, res, P.bounds_residual(self.u.detach()))
         rv = P.rule(self.u, convex=False) if self.u.requires_grad else rv
         self.info["interior_point_iterations"] = self.iterations
+        conv = P.convexified.clone() if original is None else P.convexified & ~original
+        self.info["indefinite"] = int(P.convexified.sum())
+        self.info["indefinite_exact"] = int(P.convexified.sum()) - int(conv.sum())
         return QPResult(
             u=self.u, feasible=self.feasible, rule_value=rv, solver=self.solver,
-            fallback=self.fallback, convexified=P.convexified.clone(), primal_residual=res,
+            fallback=self.fallback, convexified=conv, primal_residual=res,
             max_primal_residual=float(res.max()) if res.numel() else 0.0,
             cutting_plane_iterations=self.cut_iters, qpth_calls=self.qpth_calls,
             iterations=self.iterations, info=self.info,
@@ -83,18 +91,40 @@ def _scalar_certified(Q: Problem, u: torch.Tensor, cand: torch.Tensor, proj: tor
     return ok
 
 
+def _indefinite_exact(P: Problem, nonconvex: str):
+    """``(u (N, m), ok (N,))``: the proven global optima of the original rule of the agents
+    with an indefinite H (``_gtrs.exact_indefinite``; none with ``nonconvex='convexify'``)."""
+    u = torch.zeros(P.N, P.m, dtype=torch.float64, device=P.u_nom.device)
+    ok = torch.zeros(P.N, dtype=torch.bool, device=P.u_nom.device)
+    if nonconvex == "exact" and bool(P.convexified.any()):
+        idx = P.convexified.nonzero().squeeze(-1)
+        ui, oki = _gtrs.exact_indefinite(P.subset(idx))
+        u[idx], ok[idx] = ui, oki
+    return u, ok
+
+
 def exact_answers(P: Problem, tol: float):
-    """The exact solver's answers for all agents of ``P`` (no graph).
+    """The exact solver's answers for all agents of ``P`` on the convexified rule (no graph;
+    the qpth layer's fallback).
 
     Returns ``(u, feasible, fallback, iterations)``.
     """
+    return _answers(P, tol, "convexify")[:4]
+
+
+def _answers(P: Problem, tol: float, nonconvex: str):
+    """The exact solver's answers for all agents of ``P`` (no graph).
+
+    Returns ``(u, feasible, fallback, iterations, original)``; ``original`` (N,) marks the
+    agents with an indefinite H answered on the original rule.
+    """
     dev = P.u_nom.device
     N = P.N
-    u = torch.zeros(N, P.m, dtype=torch.float64, device=dev)
-    feas = torch.zeros(N, dtype=torch.bool, device=dev)
+    u, orig = _indefinite_exact(P, nonconvex)
+    feas = orig.clone()
     fb = torch.zeros(N, dtype=torch.int8, device=dev)
-    todo = torch.ones(N, dtype=torch.bool, device=dev)
-    sc = _scalar_ok(P)
+    todo = ~orig
+    sc = _scalar_ok(P) & todo
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
         Q = P if idx.numel() == N else P.subset(idx)
@@ -113,21 +143,29 @@ def exact_answers(P: Problem, tol: float):
         u[idx] = ug
         feas[idx] = fg
         fb[idx] = fbg
-    return u, feas, fb, its
+    return u, feas, fb, its, orig
 
 
-def _with_gradients(P: Problem, u: torch.Tensor, feas: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
-    """Attach implicit derivatives: the scalar closed form's own, the general KKT step else."""
+def _with_gradients(P: Problem, u: torch.Tensor, feas: torch.Tensor, fb: torch.Tensor,
+                    orig: torch.Tensor) -> torch.Tensor:
+    """Attach implicit derivatives: the scalar closed form's own, the general KKT step else
+    (on the original rule for the agents ``orig`` answered on it)."""
     from ._exact import detached
 
-    sc = _scalar_ok(P)
+    sc = _scalar_ok(P) & ~orig
     out = u.clone()
+    oi = orig.nonzero().squeeze(-1)
+    if oi.numel():
+        R = _gtrs.relaxed(P.subset(oi))
+        with torch.no_grad():
+            _, active = _certify.certificate(detached(R), u[oi], CERT_TOL)
+        out = out.index_put((oi,), _certify.attach(R, u[oi], active, torch.ones_like(orig[oi])))
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
         Q = P.subset(idx)
         infs = fb[idx] == int(Fallback.INFEASIBLE)
         out = out.index_put((idx,), _exact.attach_gradients(Q, u[idx], feas[idx], infs))
-    rest = (~sc).nonzero().squeeze(-1)
+    rest = (~sc & ~orig).nonzero().squeeze(-1)
     if rest.numel():
         Q = P.subset(rest)
         with torch.no_grad():
@@ -144,14 +182,16 @@ class QPSolver:
     name = ""
     code = Solver.EXACT
 
-    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:  # pragma: no cover
+    def solve(self, P: Problem, *, tol: float, max_iter: int, nonconvex: str = "exact") -> QPResult:  # pragma: no cover
         raise NotImplementedError
 
-    def __call__(self, H, p, s, u_nom, *, bounds=None, A=None, b=None, tol=1e-9, max_iter=50) -> QPResult:
+    def __call__(self, H, p, s, u_nom, *, bounds=None, A=None, b=None, tol=1e-9, max_iter=50,
+                 nonconvex="exact") -> QPResult:
         from . import solve
 
         kw = {} if bounds is None else {"bounds": bounds}
-        return solve(H, p, s, u_nom, A=A, b=b, solver=self.name, tol=tol, max_iter=max_iter, **kw)
+        return solve(H, p, s, u_nom, A=A, b=b, solver=self.name, tol=tol, max_iter=max_iter,
+                     nonconvex=nonconvex, **kw)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -165,18 +205,18 @@ class ExactSolver(QPSolver):
     name = "exact"
     code = Solver.EXACT
 
-    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:
+    def solve(self, P: Problem, *, tol: float, max_iter: int, nonconvex: str = "exact") -> QPResult:
         from ._exact import detached, wants_grad
 
         acc = _Acc(P)
         grad = wants_grad(P)
         Pd = detached(P) if grad else P
         with torch.no_grad():
-            u, feas, fb, its = exact_answers(Pd, tol)
-        acc.u = _with_gradients(P, u, feas, fb) if grad else u
+            u, feas, fb, its, orig = _answers(Pd, tol, nonconvex)
+        acc.u = _with_gradients(P, u, feas, fb, orig) if grad else u
         acc.feasible, acc.fallback, acc.iterations = feas, fb, its
         acc.solver[:] = int(Solver.EXACT)
-        return acc.finish(P)
+        return acc.finish(P, orig)
 
 
 class AutoSolver(ExactSolver):
@@ -192,7 +232,7 @@ class QpthSolver(QPSolver):
     name = "qpth"
     code = Solver.QPTH
 
-    def solve(self, P: Problem, *, tol: float, max_iter: int) -> QPResult:
+    def solve(self, P: Problem, *, tol: float, max_iter: int, nonconvex: str = "exact") -> QPResult:
         from ._exact import detached, wants_grad
         from . import _qpth
 
@@ -201,14 +241,21 @@ class QpthSolver(QPSolver):
         acc = _Acc(P)
         with torch.no_grad():
             _qpth.run(Pd, acc, tol, max_iter)
+            # the SQP solves the convexified rule; the agents with an indefinite H whose
+            # original problem the exact solver proves optimal get that answer (solver 0)
+            ug, orig = _indefinite_exact(Pd, nonconvex)
+            acc.u = torch.where(orig.unsqueeze(-1), ug, acc.u)
+            acc.feasible = acc.feasible | orig
+            acc.fallback = torch.where(orig, int(Fallback.NONE), acc.fallback.long()).to(torch.int8)
         if grad:
             # the derivative belongs to the optimum, not to the method that found it: a
             # certified qpth answer (or the exact answer that replaced it) gets the same
             # implicit derivative as the exact solver's
             fb = torch.where(acc.fallback == int(Fallback.EXACT), int(Fallback.NONE), acc.fallback)
-            acc.u = _with_gradients(P, acc.u, acc.feasible, fb.to(acc.fallback.dtype))
+            acc.u = _with_gradients(P, acc.u, acc.feasible, fb.to(acc.fallback.dtype), orig)
         acc.solver[:] = int(Solver.QPTH)
-        return acc.finish(P)
+        acc.solver = torch.where(orig, int(Solver.EXACT), acc.solver.long()).to(torch.int8)
+        return acc.finish(P, orig)
 
 
 #: Registry of solvers by name.

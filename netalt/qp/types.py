@@ -108,7 +108,8 @@ class QPResult:
     u : torch.Tensor, shape (N, m)
         The filtered inputs.
     feasible : torch.Tensor of bool, shape (N,)
-        Whether rule ∩ U ∩ {A u <= b} is non-empty (with the convexified rule, to ``tol``).
+        Whether rule ∩ U ∩ {A u <= b} is non-empty (to ``tol``; with the convexified rule
+        where ``convexified``).
     rule_value : torch.Tensor, shape (N,)
         ``u^T H u + p.u + s`` at ``u`` with the ORIGINAL ``H``.
     solver : torch.Tensor of int8, shape (N,)
@@ -117,7 +118,11 @@ class QPResult:
         :class:`Fallback` code (0 certified optimum, 1 infeasible: violation minimiser,
         2 qpth failed → exact answer, 3 nothing certified → safe input ``Proj_U(u_t)``).
     convexified : torch.Tensor of bool, shape (N,)
-        ``H`` had a negative eigenvalue and was replaced by its PSD part.
+        The answer is that of the convexified rule (``H`` had a negative eigenvalue and was
+        replaced by its PSD part): with ``nonconvex='convexify'``, or where the original
+        rule's optimum could not be proven (it leaves ``U`` or the rows). ``False`` for an
+        indefinite ``H`` answered on the original rule (certified globally optimal);
+        ``info['indefinite']`` / ``info['indefinite_exact']`` count both kinds.
     primal_residual : torch.Tensor, shape (N,)
         Per-agent max of the positive parts of the rule (original H), bounds and extra rows.
     max_primal_residual : float

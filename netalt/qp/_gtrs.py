@@ -1,0 +1,208 @@
+"""Exact solve of the ORIGINAL one-row rule with an indefinite ``H`` (internal).
+
+``min |u - u_t|^2  s.t.  g(u) = u^T H u + p.u + s <= 0`` with ``H`` indefinite is a
+generalised trust-region subproblem. By the S-lemma (the objective is strictly convex and
+``g`` takes negative values, since ``H`` has a negative eigenvalue) a point is its global
+minimiser iff it satisfies KKT with ``lam >= 0`` and ``I + lam H`` positive semidefinite:
+``f(v) >= f(v) + lam g(v) = L(v) >= L(u) = f(u)`` for every feasible ``v``, because the
+Lagrangian ``L`` is then a convex quadratic whose gradient vanishes at ``u``.
+
+Per agent, in the eigenbasis ``H = V diag(d) V^T`` (``d`` ascending, ``d_0 < 0``):
+``y(lam) = (a - lam q / 2) / (1 + lam d)`` with ``a = V^T u_t``, ``q = V^T p``, on
+``0 <= lam < 1/|d_0|`` (where ``I + lam H`` is PD). ``phi(lam) = g(y(lam))`` decreases
+(``phi' = -grad^T (I + lam H)^{-1} grad / 2``), so its root is found by bisection for all
+agents at once. The multiplier is parametrised by ``rho``: ``lam |d_0| = rho / (1 + rho)``,
+so that ``1 + lam d_0 = 1 / (1 + rho)`` is computed without cancellation however close the
+root is to the end of the interval (``rho`` up to 2^60); ``rho``'s binary exponent is bisected
+first, then ``rho`` within its octave. When ``phi`` stays positive up to the end (the hard case:
+``a - lam q/2`` has no component on ``d_0``'s eigenvector there) the answer is ``y`` at the end
+plus the step along that eigenvector that makes ``g = 0`` (either root is optimal; the one
+with the smaller objective is taken, which also settles the near-hard case).
+
+This solves the rule without ``U`` and the extra rows; where the answer lies in ``U`` and
+meets the rows, it is the optimum of the whole problem (it is optimal for a relaxation and
+feasible). :func:`verify` checks every answer independently of how it was found: the KKT
+certificate of the original rule (``_certify.certificate`` on the problem with ``H`` as given),
+and the second-order condition ``1 + lam d_0 >= 0`` with ``lam`` fitted from stationarity.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from ._common import Problem
+from ._scale import _exp, _ld
+
+__all__ = ["solve_unbounded", "verify", "exact_indefinite", "original_problem", "relaxed"]
+
+_EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last bit
+_EXP_HI = 60  # 1 + lam d_0 = 9e-19: beyond float64's resolution of the interval's end
+_BISECTIONS = 56  # within an octave: rho to 2^-56 relative
+_SECOND_ORDER_TOL = 1e-9
+
+
+def _sum(x: torch.Tensor) -> torch.Tensor:
+    """Sum over the last axis in a fixed order (an agent's answer must not depend on its batch:
+    torch's reductions may group the terms differently for another batch size)."""
+    acc = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        acc = acc + x[..., i]
+    return acc
+
+
+def original_problem(P: Problem) -> Problem:
+    """``P`` with its rule as given (``Hc = H``): the problem the certificates check."""
+    return dataclasses.replace(P, Hc=P.H)
+
+
+def relaxed(P: Problem) -> Problem:
+    """The original rule alone: ``P`` without ``U`` and the extra rows."""
+    return dataclasses.replace(P, Hc=P.H, kind="none", lo=None, hi=None, r=None, A=None, b=None)
+
+
+def _scaled_eig(P: Problem):
+    """Eigen-data of every agent's rule in units where every coefficient is at most 1 (powers
+    of two: exact): lengths by ``2^es ~ max(|u_t|, |p|/|H|, sqrt(|s|/|H|))``, the rule by
+    ``2^ec`` ~ its largest coefficient. Returns ``(d, V, a, q, s, es, ec)``."""
+    d, V = torch.linalg.eigh(P.H)
+    # products summed in a fixed order, not einsum (see _sum)
+    Vt = V.transpose(-1, -2)
+    a = _sum(Vt * P.u_nom.unsqueeze(-2))
+    q = _sum(Vt * P.p.unsqueeze(-2))
+    hmax = d.abs().amax(-1)
+    ell = torch.maximum(a.abs().amax(-1), q.abs().amax(-1) / hmax)
+    ell = torch.maximum(ell, torch.sqrt(P.s.abs() / hmax))
+    es = torch.where(ell > 0, _exp(ell), torch.zeros_like(ell, dtype=torch.long))
+    d1, q1, a1 = _ld(d, 2 * es), _ld(q, es), _ld(a, -es)
+    ec = torch.maximum(torch.maximum(_exp(d1.abs().amax(-1)), _exp(q1.abs().amax(-1))), _exp(P.s.abs()))
+    ec = torch.where(ec < -50000, torch.zeros_like(ec), ec)
+    return _ld(d1, -ec), V, a1, _ld(q1, -ec), _ld(P.s, -ec), es, ec
+
+
+def _y_of(rho, d, a, q):
+    """``y(lam)`` (scaled units) at ``lam |d_0| = rho / (1 + rho)``: then ``1 + lam d_0 =
+    1 / (1 + rho)`` and every ``1 + lam d_i`` come without cancellation, however close the
+    multiplier is to the end of its interval."""
+    mu, nu = rho / (1 + rho), 1 / (1 + rho)
+    dn = -d[:, 0]  # |d_0|
+    lam = mu / dn
+    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - d[:, :1]) / dn.unsqueeze(-1)  # 1 + lam d_i > 0
+    return (a - 0.5 * lam.unsqueeze(-1) * q) / den
+
+
+def _g(y, d, q, s):
+    return _sum(d * y * y) + _sum(q * y) + s
+
+
+def solve_unbounded(P: Problem):
+    """The global minimiser of ``|u - u_t|^2`` s.t. the original rule, over all of ``R^m``,
+    for agents of ``P`` whose ``H`` has a negative eigenvalue.
+
+    Returns
+    -------
+    u : torch.Tensor, shape (N, m)
+    hard : torch.Tensor of bool, shape (N,)
+        The hard case (completed along the eigenvector of the most negative eigenvalue).
+    """
+    d, V, a, q, s, es, _ = _scaled_eig(P)
+    N = d.shape[0]
+    inactive = _g(a, d, q, s) <= 0
+    # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf): its binary exponent by bisection (powers
+    # of two, exact), then rho itself within its octave; only +, *, / (correctly rounded in
+    # every code path: transcendental functions may round differently in torch's vectorised
+    # and scalar loops, i.e. for another batch size)
+    one = torch.ones(N, dtype=d.dtype, device=d.device)
+    klo = torch.full((N,), float(_EXP_LO), dtype=d.dtype, device=d.device)
+    khi = torch.full_like(klo, float(_EXP_HI))
+    while bool((khi - klo > 1).any()):
+        kmid = torch.floor(0.5 * (klo + khi))
+        ok = _g(_y_of(torch.ldexp(one, kmid), d, a, q), d, q, s) <= 0
+        khi = torch.where(ok, kmid, khi)
+        klo = torch.where(ok, klo, kmid)
+    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
+    for _ in range(_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        ok = _g(_y_of(mid, d, a, q), d, q, s) <= 0
+        hi = torch.where(ok, mid, hi)
+        lo = torch.where(ok, lo, mid)
+    y = _y_of(hi, d, a, q)
+    gy = _g(y, d, q, s)
+    hard = (gy > 0) & ~inactive
+    if bool(hard.any()):
+        # g(y + tau e_0) = gy + b tau + d_0 tau^2 = 0 with d_0 < 0 < gy: two real roots
+        d0 = d[:, 0]
+        b = 2 * d0 * y[:, 0] + q[:, 0]
+        root = torch.sqrt(b * b - 4 * d0 * gy.clamp(min=0))
+        qq = -0.5 * (b + torch.where(b >= 0, root, -root))
+        t1 = qq / d0
+        t2 = gy / torch.where(qq != 0, qq, torch.ones_like(qq))
+        cost = lambda t: t * (t + 2 * (y[:, 0] - a[:, 0]))  # noqa: E731  (objective change)
+        tau = torch.where(cost(t1) <= cost(t2), t1, t2)
+        y = y.clone()
+        y[:, 0] = torch.where(hard, y[:, 0] + tau, y[:, 0])
+    y = torch.where(inactive.unsqueeze(-1), a, y)
+    u = _ld(_sum(V * y.unsqueeze(-2)), es)
+    u = torch.where(inactive.unsqueeze(-1), P.u_nom, u)
+    return u, hard
+
+
+def verify(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(N,)`` bool: ``u`` is the certified global minimiser of the original rule over
+    ``R^m``: the KKT certificate of the rule as given (relative ``tol``: the rule's value,
+    ``lam >= 0``, stationarity, complementarity) and the second-order condition
+    ``I + lam H >= 0`` (its least eigenvalue ``1 + lam d_0 >= -1e-9 (1 + lam |d|_max)``), with
+    ``lam`` fitted from stationarity ``2 (u - u_t) + lam grad g(u) = 0`` by least squares."""
+    from ._certify import certificate
+
+    R = relaxed(P)
+    ok, _ = certificate(R, u, tol)
+    grad = 2 * torch.einsum("nij,nj->ni", P.H, u) + P.p
+    r = 2 * (u - P.u_nom)
+    gg = (grad * grad).sum(-1)
+    lam = torch.where(gg > 0, -(r * grad).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),
+                      torch.zeros_like(gg)).clamp(min=0)
+    d = torch.linalg.eigvalsh(P.H)
+    second = 1 + lam * d[:, 0] >= -_SECOND_ORDER_TOL * (1 + lam * d.abs().amax(-1))
+    return ok & second & torch.isfinite(u).all(-1)
+
+
+def _in_set(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` bool: ``u`` lies in ``U`` and meets the extra rows up to rounding (1e-12 of
+    the size of their terms)."""
+    ok = torch.isfinite(u).all(-1)
+    if P.kind == "box":
+        sc = 1e-12 * (u.abs() + P.lo.abs() + P.hi.abs())
+        ok &= ((u >= P.lo - sc) & (u <= P.hi + sc)).all(-1)
+    elif P.kind == "norm":
+        ok &= torch.linalg.vector_norm(u, dim=-1) <= P.r * (1 + 1e-12)
+    if P.k > 0:
+        Au = torch.einsum("nkm,nm->nk", P.A, u)
+        sz = torch.einsum("nkm,nm->nk", P.A.abs(), u.abs()) + P.b.abs()
+        ok &= (Au - P.b <= 1e-12 * sz).all(-1)
+    return ok
+
+
+def exact_indefinite(P: Problem):
+    """Answers of the original problem for agents of ``P`` with an indefinite ``H``, where
+    they can be proven globally optimal: ``Proj_U(u_t)`` where it meets the original rule and
+    the rows (it minimises the distance over U, hence over the smaller feasible set), else the
+    verified unbounded GTRS answer where it lies in ``U`` and meets the rows.
+
+    Returns ``(u (N, m), ok (N,))``; agents with ``ok = False`` are left to the convexified
+    problem (``QPResult.convexified``).
+    """
+    from ._general import CERT_TOL
+
+    u0 = P.project_U(P.u_nom)
+    ok0 = (P.rule(u0, convex=False) <= 0) & _in_set(P, u0)
+    u = u0.clone()
+    ok = ok0.clone()
+    idx = (~ok0).nonzero().squeeze(-1)
+    if idx.numel():
+        Pi = P.subset(idx)
+        ug, _ = solve_unbounded(Pi)
+        good = verify(Pi, ug, CERT_TOL) & _in_set(Pi, ug)
+        u[idx] = torch.where(good.unsqueeze(-1), Pi.project_U(ug), u[idx])
+        ok[idx] = good
+    return u, ok
