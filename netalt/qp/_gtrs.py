@@ -32,7 +32,8 @@ import dataclasses
 import torch
 
 from ._common import Problem
-from ._scale import _exp, _ld
+from ._scale import binary_exponent as _exp
+from ._scale import times_pow2 as _ld
 
 __all__ = ["solve_unbounded", "verify", "exact_indefinite", "original_problem", "relaxed"]
 

@@ -16,7 +16,7 @@ import torch
 from ._common import Problem
 from ._ipm import Conic
 
-__all__ = ["Scaled", "scale_problem", "TRUST_FACTOR"]
+__all__ = ["Scaled", "scale_problem", "TRUST_FACTOR", "binary_exponent", "times_pow2"]
 
 #: the violation minimiser of an infeasible rule without bounds is sought within
 #: ``|u - u_t| <= TRUST_FACTOR * max(|u_t|, d)``, ``d`` the first-order distance from ``u_t`` to
@@ -36,6 +36,11 @@ def _ld(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     while k.dim() < x.dim():
         k = k.unsqueeze(-1)
     return torch.ldexp(x, k.to(x.dtype))
+
+
+#: public names of the two power-of-two helpers (used by ``_gtrs``)
+binary_exponent = _exp
+times_pow2 = _ld
 
 
 class Scaled:
