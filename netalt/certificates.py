@@ -5,13 +5,14 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from .checks import as_float64, real
 from .ops import dot
 
 __all__ = ["Certificate", "QuadraticGoal", "LookaheadGoal"]
 
 
 def _as_gain(value, name: str) -> torch.Tensor:
-    t = torch.as_tensor(value, dtype=torch.float64)
+    t = as_float64(value, name)
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} must be finite, got {value!r}")
     if (t < 0).any():
@@ -70,7 +71,7 @@ class QuadraticGoal(Certificate):
 
     def __init__(self, goals, *, sigma1=1.0, sigma2=1.0):
         super().__init__(sigma1=sigma1, sigma2=sigma2)
-        g = torch.as_tensor(goals, dtype=torch.float64)
+        g = as_float64(goals, "goals")
         if g.ndim not in (2, 3):
             raise ValueError(f"goals must have shape (n, p) or (B, n, p), got {tuple(g.shape)}")
         if not torch.isfinite(g).all():
@@ -96,7 +97,7 @@ class LookaheadGoal(QuadraticGoal):
 
     def __init__(self, goals, *, tau: float = 0.5, sigma1=1.0, sigma2=1.0):
         super().__init__(goals, sigma1=sigma1, sigma2=sigma2)
-        if not tau > 0:
+        if not real(tau, "LookaheadGoal: tau") > 0:
             raise ValueError(f"LookaheadGoal: tau must be > 0, got {tau!r}")
         self.tau = float(tau)
 

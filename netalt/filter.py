@@ -12,6 +12,7 @@ import torch
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .barriers.rows import support_fn
 from .capability import batch_bounds, capability
+from .checks import is_choice
 from .edges import EdgeIndex
 from .lookahead import horizon_cross_g, with_horizon
 from .importance import Importance
@@ -139,9 +140,9 @@ class HamiltonFilter:
     ):
         if not (isinstance(dt, (int, float)) and dt > 0 and dt < float("inf")):
             raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
-        if objective not in OBJECTIVES:
+        if not is_choice(objective, OBJECTIVES):
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}{suggest(objective, OBJECTIVES)}")
-        if bounds_on not in BOUNDS_ON:
+        if not is_choice(bounds_on, BOUNDS_ON):
             raise ValueError(f"Invalid value for bounds_on: got {bounds_on!r}, expected one of {BOUNDS_ON}")
         _check_solver(solver)
         _check_zero_admissible(bounds, net.m)

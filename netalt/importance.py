@@ -5,6 +5,8 @@ from typing import Callable
 
 import torch
 
+from .checks import as_float64
+
 __all__ = ["Importance"]
 
 
@@ -75,7 +77,7 @@ def _is_number(v) -> bool:
 
 
 def _check(w, name) -> torch.Tensor:
-    t = torch.as_tensor(w, dtype=torch.float64)
+    t = as_float64(w, name)
     if t.ndim == 0:
         t = t.reshape(1)
     if not torch.isfinite(t).all():

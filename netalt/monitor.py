@@ -140,8 +140,9 @@ class Theorem1Monitor:
 
     def __init__(self, tol: float = 1e-9):
         # NaN would compare False everywhere and switch the check off without a word
-        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < float("inf")):
-            raise ValueError(f"theorem_tol must be a finite number >= 0, got {tol!r}")
+        # and 0 (or -0.0) failed at step 0 in the capability check, which needs a tolerance > 0
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 < tol < float("inf")):
+            raise ValueError(f"theorem_tol must be a finite number > 0, got {tol!r}")
         self.tol = tol
         self.exact = False
         self.bounds = None

@@ -8,6 +8,7 @@ import torch
 from .agents.base import Agent
 from .agents.group import AgentGroup
 from .certificates import Certificate
+from .checks import as_float64
 from .couplings.base import Coupling, coupling_pair
 from .edges import EdgeIndex, scatter_nodes
 from .ops import gather_rows
@@ -357,7 +358,7 @@ class Network:
 
     def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
         """Validate a state tensor and return it as ``(B, n, d)`` in the network's dtype."""
-        x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
+        x = as_float64(x, name).to(dtype=self.dtype, device=self.device)
         if x.ndim == 2:
             x = x.unsqueeze(0)
         if x.ndim != 3 or x.shape[1:] != (self.n, self.d):

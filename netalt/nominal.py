@@ -5,6 +5,7 @@ import math
 
 import torch
 
+from .checks import real
 from .network import Network
 from .terms import LieTerms
 
@@ -31,7 +32,7 @@ class MinNormCLF(NominalController):
     """
 
     def __init__(self, *, eps: float = 1e-12):
-        self.eps = float(eps)
+        self.eps = real(eps, "MinNormCLF: eps")
 
     def __call__(self, net, x, terms, t):
         s1, _ = net.certificate.gains(*terms.V.shape, dtype=x.dtype, device=x.device)
@@ -53,6 +54,7 @@ class GoToGoal(NominalController):
     """
 
     def __init__(self, *, gain: float = 1.0, vmax: float = 1.0):
+        gain, vmax = real(gain, "GoToGoal: gain"), real(vmax, "GoToGoal: vmax", allow_inf=True)
         if not (gain > 0 and math.isfinite(gain)):
             raise ValueError(f"GoToGoal: gain must be a finite number > 0, got {gain!r}")
         if not vmax > 0:

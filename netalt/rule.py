@@ -15,6 +15,7 @@ from typing import Literal
 import torch
 
 from .cclf import q_c
+from .checks import is_choice
 from .edges import scatter_nodes
 from .ops import dot
 from .suggest import suggest
@@ -102,7 +103,7 @@ class RuleOptions:
     def __post_init__(self):
         for key, allowed in _CHOICES.items():
             val = getattr(self, key)
-            if val not in allowed:
+            if not is_choice(val, allowed):
                 raise ValueError(f"rule.{key} must be one of {allowed}, got {val!r}{suggest(val, allowed)}")
         for key in ("enabled", "quadratic"):
             if not isinstance(getattr(self, key), bool):
@@ -121,7 +122,11 @@ class RuleOptions:
         if rng is None:
             return
         bad = f"rule.sigma2_range must be two finite numbers 0 < lo <= hi, got {rng!r}"
-        if isinstance(rng, (str, bytes)) or not hasattr(rng, "__len__") or len(rng) != 2:
+        try:  # a 0-d array has __len__ and raises on it
+            pair = not isinstance(rng, (str, bytes)) and len(rng) == 2
+        except TypeError:
+            pair = False
+        if not pair:
             raise ValueError(bad)
         if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in rng):
             raise ValueError(bad)

@@ -11,6 +11,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from .checks import real
 from .filter import HamiltonFilter
 from .recorders import Checkpoint, Progress, Run, default_recorders, theorem1_scale
 from .step import Step, check_run, initial_input, take_step
@@ -78,6 +79,7 @@ def simulate(
         the run; errors raise :class:`SimulationError` carrying the partial trajectory.
     """
     integrate = check_run(steps, integrator)
+    t0 = real(t0, "t0")
     if resume is not None and resume.T >= steps:
         return resume
     run = _new_run(filt, x0, steps=steps, integrator=integrator, u_init=u_init, t0=t0, resume=resume, meta=meta)

@@ -11,6 +11,7 @@ from functools import cached_property
 import torch
 
 from .cclf import Phi, phi as phi_fn
+from .checks import as_float64, is_choice
 from .filter import FilterOutput, HamiltonFilter
 from .integrators import INTEGRATORS
 
@@ -104,7 +105,7 @@ def check_run(steps, integrator: str):
     """Check a run's ``steps`` (int >= 1) and ``integrator`` name; return the integrator."""
     if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
         raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-    if integrator not in INTEGRATORS:
+    if not is_choice(integrator, INTEGRATORS):
         raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
     return INTEGRATORS[integrator]
 
@@ -116,7 +117,7 @@ def initial_input(net, x: torch.Tensor, u_init=None) -> torch.Tensor:
     B, n, _ = x.shape
     if u_init is None:
         return x.new_zeros(B, n, net.m)
-    u = torch.as_tensor(u_init, dtype=x.dtype, device=x.device)
+    u = as_float64(u_init, "u_init").to(dtype=x.dtype, device=x.device)
     try:
         u = u.expand(B, n, net.m).clone()
     except RuntimeError:

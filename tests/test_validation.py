@@ -672,8 +672,8 @@ def test_sweep_over_per_agent_bounds_broadcasts(tmp_path):
     assert rows[1]["detour_1"] == pytest.approx(compute_metrics(tr)["detour"][1], rel=1e-12)
 
 
-@pytest.mark.parametrize("tol", [math.nan, -1e-9, math.inf, "1e-9", None])
+@pytest.mark.parametrize("tol", [math.nan, -1e-9, math.inf, "1e-9", None, 0, -0.0])
 def test_theorem_tol_rejected(tol):
     """theorem_tol = NaN used to switch the Theorem 1 check off (every comparison False)."""
-    with pytest.raises(ValueError, match=r"theorem_tol must be a finite number >= 0, got "):
+    with pytest.raises(ValueError, match=r"theorem_tol must be a finite number > 0, got "):
         simulate(_filt(), X0, steps=1, theorem_tol=tol)

@@ -6,6 +6,7 @@ from typing import Literal
 
 import torch
 
+from ..checks import is_choice
 from ..edges import EdgeIndex
 from ..ops import dot
 from .base import Coupling
@@ -44,11 +45,15 @@ class Repulsion(Coupling):
         # gamma may be a 0-d tensor (e.g. with requires_grad, for netalt.diff): kept as is.
         g_val = gamma.item() if isinstance(gamma, torch.Tensor) and gamma.ndim == 0 and gamma.is_floating_point() else gamma
         for name, val in (("gamma", g_val), ("delta", delta)):
-            if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            if not (isinstance(val, (int, float)) and math.isfinite(val * val) and val > 0):  # r^2 <= delta^2
                 raise ValueError(f"Repulsion: {name} must be a finite number > 0, got {val!r}")
-        if cutoff not in ("hard", "smooth"):
+        if not is_choice(cutoff, ("hard", "smooth")):
             raise ValueError(f"Repulsion: cutoff must be 'hard' or 'smooth', got {cutoff!r}")
-        if not (eps >= 0 and math.isfinite(eps)):
+        try:  # the field divides by r^2 + eps^2: eps^2 must be finite too (1e308 overflowed)
+            ok = not isinstance(eps, bool) and eps >= 0 and math.isfinite(float(eps) ** 2)
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+        if not ok:
             raise ValueError(f"Repulsion: eps must be a finite number >= 0, got {eps!r}")
         self.gamma = gamma if isinstance(gamma, torch.Tensor) else float(gamma)
         self.delta, self.cutoff, self.eps = float(delta), cutoff, float(eps)
