@@ -13,6 +13,12 @@ eigenvalue ``-2 gamma / r^2``; detected when 50 substeps do not triple the time 
 after :data:`GUARD_SUBSTEPS`), the rest of the step is taken by error-controlled linearly
 implicit Euler substeps on the same agents (:func:`implicit_euler`). Bounded jumps of the
 field (the hard cutoff of ``Repulsion`` at ``Delta``) do not trigger the guard.
+
+What the guard costs: its substeps hold their error below :data:`GUARD_RTOL` of the gap to the
+nearest agent (not below ``1e-9 |x|``, which the integrator :func:`dopri5` keeps); their field
+sums the couplings over the edges into the redone agents only; the Dormand-Prince stages reuse
+the last slope of the previous substep; the implicit substeps take their Jacobian in one batched
+backward pass and share it between the full and the first half step.
 """
 from __future__ import annotations
 
@@ -20,11 +26,12 @@ import warnings
 
 import torch
 
+from .edges import EdgeIndex
 from .network import Network
 from .ops import gather_rows
 
 __all__ = ["euler", "rk4", "dopri5", "implicit_euler", "INTEGRATORS", "RK4_AGREEMENT", "GUARD_SUBSTEPS",
-           "IMPLICIT_RTOL"]
+           "GUARD_RTOL", "IMPLICIT_RTOL"]
 
 #: ``rk4`` trusts a step where, for every agent, ``max_{s,s'} |k_s - k_s'| <= RK4_AGREEMENT *
 #: max_s |k_s|`` (stage slopes ``k_s``, largest entry), or ``dt`` times that spread is below
@@ -34,6 +41,10 @@ RK4_AGREEMENT = 0.5
 #: early where 50 substeps did not triple the time covered (a stiff step advances linearly at
 #: the stability limit, a singular but non-stiff one geometrically).
 GUARD_SUBSTEPS = 400
+#: Local error of a guard's Dormand-Prince substep, relative to ``min(1 + |x|, distance to the
+#: nearest agent)``: the guard keeps a pair from jumping over each other, to well within the
+#: accuracy of the classical step it trusts elsewhere (a tenth of that distance per step).
+GUARD_RTOL = 1e-4
 #: Local error of an implicit substep, relative to ``min(1 + |x|, distance to the nearest agent)``.
 IMPLICIT_RTOL = 1e-3
 
@@ -65,7 +76,7 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     # scenario of a batch (a sweep) gets the step it gets alone, whatever its batch mates do.
     for b in torch.nonzero(active.any(-1)).reshape(-1).tolist():
         sl = slice(b, b + 1)
-        field = _Field(net, u[sl], active[sl], vel[sl])
+        field = _Field(net, u[sl], active[sl], vel[sl], [_into(e, active, b) for e in edges])
         try:
             guarded = _guarded_step(field, x[sl], dt)
         except RuntimeError as err:
@@ -80,20 +91,45 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
 
 
 class _Field:
-    """``xdot`` for the agents in ``active: (B, n)``, a constant velocity ``vel`` for the rest."""
+    """``xdot`` for the agents in ``active: (B, n)``, a constant velocity ``vel`` for the rest.
 
-    def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None):
-        self.net, self.u, self.active, self.vel = net, u, active, vel
+    ``pairs`` (one EdgeIndex per coupling, at the start of the step): the pairs into the active
+    agents whose distances :meth:`scale` measures; without them it searches afresh."""
+
+    def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None, pairs=None):
+        self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.net.xdot(x, self.u)
-        return f if self.active is None else torch.where(self.active.unsqueeze(-1), f, self.vel)
+        if self.active is None:
+            return self.net.xdot(x, self.u)
+        # The couplings summed over the edges into the active agents only (their slopes are the
+        # same, bit for bit; the others' are replaced by vel): a close pair in a team of 10^5
+        # does not pay for every edge of the team at every substep.
+        edges = [_into(e, self.active) for e in self.net.edges(x)]
+        return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, edges), self.vel)
+
+    def scale(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, n, d)``: ``min(1 + |x|, distance to the nearest agent)`` per entry, what the
+        substeps' errors are measured against (an error small against the gap a pair keeps)."""
+        near = _nearest_neighbour(self.net, x.detach(), self.pairs)
+        return torch.minimum(1 + x.detach().abs(), near.unsqueeze(-1))
 
     def entries(self, x: torch.Tensor) -> torch.Tensor:
         """Flat indices of the state entries that follow ``xdot``."""
         B, n, d = x.shape
         act = torch.ones(B, n, dtype=torch.bool, device=x.device) if self.active is None else self.active
         return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
+
+
+def _into(e: EdgeIndex, active: torch.Tensor, b: int | None = None) -> EdgeIndex:
+    """The edges of ``e`` whose destination is ``active: (B, n)``; with ``b``, those of scenario
+    ``b`` only, as the edges of a batch of that one scenario."""
+    keep = active.reshape(-1)[e.dst_flat]
+    if b is not None:
+        keep = keep & (e.batch == b)
+    keep = keep.nonzero().squeeze(-1)
+    batch = e.batch[keep] if b is None else torch.zeros_like(keep)
+    return EdgeIndex(batch, e.src[keep], e.dst[keep], e.num_batch if b is None else 1, e.num_agents)
 
 
 def _troubled(net: Network, ks, x: torch.Tensor, dt: float, edges) -> torch.Tensor | None:
@@ -128,7 +164,7 @@ def _with_neighbours(net: Network, bad: torch.Tensor, edges) -> torch.Tensor:
 
 
 def _guarded_step(field: "_Field", x: torch.Tensor, dt: float) -> torch.Tensor:
-    x, t = _dopri5_advance(field, x, dt, max_substeps=GUARD_SUBSTEPS, stall=True)
+    x, t = _dopri5_advance(field, x, dt, rtol=GUARD_RTOL, max_substeps=GUARD_SUBSTEPS, stall=True, scale=field.scale)
     if dt - t > 1e-12 * dt:  # stiff: the explicit substeps stalled
         x = _implicit_advance(field, x, dt - t)
     return x
@@ -181,10 +217,12 @@ def dopri5(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *, rtol: f
     return x
 
 
-def _dopri5_advance(field, x, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=False):
+def _dopri5_advance(field, x, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=False, scale=None):
     """``(x(t), t)``: as far as ``max_substeps`` error-controlled substeps get towards ``dt``
-    (with ``stall``: stop where 50 substeps did not triple ``t``)."""
-    t, h, t_mark = 0.0, dt, 0.0
+    (with ``stall``: stop where 50 substeps did not triple ``t``). The error of an entry is
+    held below ``atol + rtol max(|x|, |x'|)``, or ``atol + rtol min(scale(x), scale(x'))``
+    with a ``scale``: ``(B, n, d) -> (B, n, d)``."""
+    t, h, t_mark, k_last = 0.0, dt, 0.0, None
     for i in range(max_substeps):
         if dt - t <= 1e-12 * dt:
             break
@@ -193,17 +231,21 @@ def _dopri5_advance(field, x, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=
                 break
             t_mark = t
         h = min(h, dt - t)
-        ks = []
-        for a in _A[:6]:
-            xs = x + h * sum(c * kk for c, kk in zip(a, ks)) if a else x
-            ks.append(field(xs))
+        # First same as last: the slope at x is the last stage of the substep that got there.
+        ks = [field(x) if k_last is None else k_last]
+        for a in _A[1:6]:
+            ks.append(field(x + h * sum(c * kk for c, kk in zip(a, ks))))
         x5 = x + h * sum(c * kk for c, kk in zip(_B5, ks))
         ks.append(field(x5))
         err = h * sum((b5 - b4) * kk for b5, b4, kk in zip(_B5, _B4, ks))
-        tol = atol + rtol * torch.maximum(x.detach().abs(), x5.detach().abs())
+        if scale is None:
+            tol = atol + rtol * torch.maximum(x.detach().abs(), x5.detach().abs())
+        else:
+            tol = atol + rtol * torch.minimum(scale(x), scale(x5))
         ratio = float((err.detach().abs() / tol).amax()) if err.numel() else 0.0
+        k_last = ks[0]
         if ratio <= 1.0:  # False for NaN
-            t, x = t + h, x5
+            t, x, k_last = t + h, x5, ks[-1]
         # The usual controller: safety 0.9, order 5, growth between 0.2 and 5.
         h = h * (5.0 if ratio == 0.0 else min(5.0, max(0.2, 0.9 * ratio ** -0.2))) if ratio == ratio else h * 0.2
     return x, t
@@ -225,44 +267,47 @@ def implicit_euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
 def _implicit_advance(field: "_Field", x, dt, *, rtol=IMPLICIT_RTOL, max_substeps=2_000):
     t, h = 0.0, dt
     idx = field.entries(x)
+    fJ = None  # slope and Jacobian at x, shared by the full step and the first half step
     for _ in range(max_substeps):
         if dt - t <= 1e-12 * dt:
             return x
         h = min(h, dt - t)
-        full = _rosenbrock(field, x, h, idx)
-        half = _rosenbrock(field, _rosenbrock(field, x, 0.5 * h, idx), 0.5 * h, idx)
-        scale = torch.minimum(1 + x.detach().abs(), _nearest_neighbour(field.net, x.detach()).unsqueeze(-1))
-        ratio = float(((full - half).detach().abs() / (1e-15 + rtol * scale)).amax())
+        fJ = _slope_and_jacobian(field, x, idx) if fJ is None else fJ
+        full = _rosenbrock(x, h, idx, fJ)
+        mid = _rosenbrock(x, 0.5 * h, idx, fJ)
+        half = _rosenbrock(mid, 0.5 * h, idx, _slope_and_jacobian(field, mid, idx))
+        ratio = float(((full - half).detach().abs() / (1e-15 + rtol * field.scale(x))).amax())
         if ratio <= 1.0:
-            t, x = t + h, half
+            t, x, fJ = t + h, half, None
         # First-order error estimate: the local error scales as h^2.
         h = h * (4.0 if ratio == 0.0 else min(4.0, max(0.1, 0.9 * ratio ** -0.5))) if ratio == ratio else h * 0.1
     raise RuntimeError(f"implicit_euler: {max_substeps} substeps did not cover dt = {dt} (reached {t:.3g})")
 
 
-def _rosenbrock(field: "_Field", x: torch.Tensor, h: float, idx: torch.Tensor) -> torch.Tensor:
-    """``x + h (I - h J)^{-1} f`` on the entries ``idx`` (``J`` their block), ``x + h f`` elsewhere."""
-    f = field(x).reshape(-1)
-    J = _jacobian(field, x, idx)  # (K, K)
+def _rosenbrock(x: torch.Tensor, h: float, idx: torch.Tensor, fJ) -> torch.Tensor:
+    """``x + h (I - h J)^{-1} f`` on the entries ``idx`` (``J`` their block), ``x + h f``
+    elsewhere; ``fJ = (f, J)``: the slope at ``x`` flat ``(B n d,)`` and ``J: (K, K)``."""
+    f, J = fJ
     eye = torch.eye(idx.numel(), dtype=x.dtype, device=x.device)
     step = h * f
     step = step.index_copy(0, idx, h * torch.linalg.solve(eye - h * J, f[idx]))
     return x + step.reshape(x.shape)
 
 
-def _jacobian(field: "_Field", x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``d f[idx] / d x[idx]``, ``(K, K)`` (one backward pass per entry; scenarios do not
+def _slope_and_jacobian(field: "_Field", x: torch.Tensor, idx: torch.Tensor):
+    """``(f, J)``: the field at ``x`` flat ``(B n d,)`` and ``J = d f[idx] / d x[idx]: (K, K)``,
+    the ``K`` rows from one batched backward pass (``is_grads_batched``; scenarios do not
     interact, so the block of two scenarios is zero)."""
+    K = idx.numel()
     with torch.enable_grad():
         xl = x.detach().requires_grad_(True)
         f = field(xl).reshape(-1)
         if not f.requires_grad:  # the field does not depend on x here (no neighbour in range)
-            return torch.zeros(idx.numel(), idx.numel(), dtype=x.dtype, device=x.device)
-        rows = []
-        for r, k in enumerate(idx.tolist()):
-            g = torch.autograd.grad(f[k], xl, retain_graph=r + 1 < idx.numel(), allow_unused=True)[0]
-            rows.append(torch.zeros(idx.numel(), dtype=x.dtype, device=x.device) if g is None else g.reshape(-1)[idx])
-    return torch.stack(rows).detach()
+            return f.detach(), torch.zeros(K, K, dtype=x.dtype, device=x.device)
+        sel = torch.eye(K, dtype=x.dtype, device=x.device)
+        (g,) = torch.autograd.grad(f[idx], xl, sel, is_grads_batched=True, allow_unused=True)
+    J = torch.zeros(K, K, dtype=x.dtype, device=x.device) if g is None else g.reshape(K, -1)[:, idx]
+    return f.detach(), J.detach()
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4, "dopri5": dopri5}

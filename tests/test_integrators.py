@@ -35,8 +35,9 @@ def test_separation_matches_the_exact_solution(step, r0):
     xn = step(net, x, u, dt)[0]
     r = math.sqrt(r0 ** 2 + 4 * GAMMA * dt)
     # Far from the singularity rk4 is the classical step, with its truncation error (~1e-4 at
-    # r0 = 0.05, where dt gamma / r0^2 = 0.4); near it, the error-controlled substeps.
-    rtol = 1e-3 if (step is rk4 and r0 >= 0.05) else 1e-7
+    # r0 = 0.05, where dt gamma / r0^2 = 0.4); near it, the guard's substeps, whose local error
+    # is held below GUARD_RTOL of the gap (the integrator dopri5: 1e-9 of |x|).
+    rtol = 1e-3 if (step is rk4 and r0 >= 0.05) else integrators.GUARD_RTOL if step is rk4 else 1e-7
     np.testing.assert_allclose(xn[0] - xn[1], r * e, rtol=rtol, atol=1e-12)
     np.testing.assert_allclose(0.5 * (xn[0] + xn[1]), c, rtol=0, atol=1e-12)
 
@@ -124,7 +125,8 @@ def test_guard_redoes_only_the_scenarios_in_trouble():
     both = rk4(net, torch.cat([x1, x2]), torch.cat([u1, u2]), 0.01)
     alone = rk4(net, x2, u2, 0.01)
     assert torch.equal(both[1], alone[0])
-    np.testing.assert_allclose(float((both[0, 0] - both[0, 1]).norm()), math.sqrt(1e-18 + 4 * GAMMA * 0.01), rtol=1e-7)
+    np.testing.assert_allclose(float((both[0, 0] - both[0, 1]).norm()), math.sqrt(1e-18 + 4 * GAMMA * 0.01),
+                               rtol=integrators.GUARD_RTOL)
 
 
 def test_near_coincident_agents_with_command_bounds():
@@ -214,3 +216,42 @@ def test_nearest_neighbour_of_the_agents_in_doubt_only():
     part = integrators._nearest_neighbour(net, x, net.edges(x), only=only)
     assert torch.isfinite(full[only]).sum() > 5
     assert torch.equal(part[only], full[only]) and bool(torch.isinf(part[~only]).all())
+
+
+def _mixed_team():
+    """Single integrators and unicycles with repulsion and a formation, a close pair inside."""
+    import networkx as nx
+
+    from netalt import Formation, Unicycle
+
+    g = torch.Generator().manual_seed(7)
+    n = 12
+    x = torch.cat([torch.rand(1, n, 2, generator=g, dtype=f64) * 1.5, torch.randn(1, n, 1, generator=g, dtype=f64)], -1)
+    x[0, :6, 2] = 0.0
+    x[0, 1, :2] = x[0, 0, :2] + 1e-6
+    net = Network([(SingleIntegrator(), 6), (Unicycle(0.1), 6)],
+                  couplings=[Repulsion(gamma=GAMMA, delta=0.5),
+                             Formation(nx.cycle_graph(n), torch.zeros(n, 2, dtype=f64), nodelist=list(range(n)), gain=0.2)],
+                  certificate=QuadraticGoal(torch.zeros(n, 2, dtype=f64)))
+    u = torch.randn(1, n, 2, generator=g, dtype=f64) * 0.1
+    active = torch.zeros(1, n, dtype=torch.bool)
+    active[0, [0, 1, 2, 7]] = True
+    return net, x, u, active
+
+
+def test_guard_field_sums_the_edges_into_its_agents_only():
+    """The guard's field sums the couplings over the edges into the agents it redoes: their
+    slopes are those of the whole team's xdot bit for bit, the others move at their velocity;
+    its Jacobian (one batched backward pass) is autograd's dense Jacobian of that field."""
+    net, x, u, active = _mixed_team()
+    vel = torch.randn(x.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
+    field = integrators._Field(net, u, active, vel)
+    full = net.xdot(x, u)
+    assert sum(e.num_edges for e in net.edges(x)) > 2 * sum(integrators._into(e, active).num_edges for e in net.edges(x))
+    assert torch.equal(field(x), torch.where(active.unsqueeze(-1), full, vel))
+    idx = field.entries(x)
+    f, J = integrators._slope_and_jacobian(field, x, idx)
+    assert torch.equal(f, field(x).reshape(-1))
+    dense = torch.autograd.functional.jacobian(lambda z: field(z).reshape(-1), x).reshape(f.numel(), -1)
+    assert float(J.abs().max()) > 1.0  # the close pair's 1/r^2 entries
+    torch.testing.assert_close(J, dense[idx][:, idx], rtol=1e-12, atol=1e-12)
