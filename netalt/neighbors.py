@@ -202,16 +202,19 @@ class NeighborCache:
                 if not math.isfinite(rc * rc):
                     return _search(y, r, strict, method, include_self)
                 e = _search(y, rc, False, method, include_self)
-                self._cand = (e, e.dst_flat, e.src_flat)
+                self._cand = (e, *_halves(e))
                 self._y0 = y.clone()
                 self._key = key
                 self.rebuilds += 1
-            e, dst_flat, src_flat = self._cand
+            e, dst_half, src_half, of_half = self._cand
             yf = y.reshape(B * n, p)
-            ok = _keep(_sq_dist(yf.index_select(0, dst_flat), yf.index_select(0, src_flat)), r * r, strict)
+            # A distance and its reverse are the same float64 number ((a - b)^2 == (b - a)^2),
+            # so each unordered candidate pair is measured once and both directions read it.
+            ok = _keep(_sq_dist(yf.index_select(0, dst_half), yf.index_select(0, src_half)), r * r, strict)
+            ok = ok if of_half is None else ok[of_half]
             keep = ok.nonzero().squeeze(-1)
-            out = EdgeIndex(e.batch.index_select(0, keep), e.src.index_select(0, keep),
-                            e.dst.index_select(0, keep), B, n)
+            batch = e.batch.index_select(0, keep) if B > 1 else torch.zeros_like(keep)
+            out = EdgeIndex(batch, e.src.index_select(0, keep), e.dst.index_select(0, keep), B, n)
             self._last = (key, y.clone(), out)
             return out
 
@@ -222,6 +225,22 @@ class NeighborCache:
 
     def __repr__(self) -> str:
         return f"NeighborCache(skin={self.skin}, queries={self.queries}, rebuilds={self.rebuilds})"
+
+
+def _halves(e: EdgeIndex):
+    """``(dst_flat, src_flat, of)`` of the candidate pairs with ``src <= dst`` (one per unordered
+    pair of a radius search, whose pairs come both ways) and, for each pair of ``e``, the
+    position of itself or of its reverse among them: ``(E_half,), (E_half,), (E,)``; every pair
+    and ``of = None`` if some pair came one way only."""
+    n = e.num_agents
+    half = (e.src <= e.dst).nonzero().squeeze(-1)
+    # Keys in (batch, dst, src) order: the half list is sorted as e is.
+    key = (e.batch.index_select(0, half) * n + e.dst.index_select(0, half)) * n + e.src.index_select(0, half)
+    rev = (e.batch * n + torch.maximum(e.src, e.dst)) * n + torch.minimum(e.src, e.dst)
+    of = torch.searchsorted(key, rev).clamp(max=max(key.numel() - 1, 0))
+    if rev.numel() and not (key.numel() and bool(torch.equal(key.index_select(0, of), rev))):
+        return e.dst_flat, e.src_flat, None  # not both ways (never for a radius search): measure every pair
+    return e.dst_flat.index_select(0, half), e.src_flat.index_select(0, half), of
 
 
 def _within(y: torch.Tensor, y0, limit: float) -> bool:

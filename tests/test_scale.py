@@ -20,9 +20,10 @@ def same(a, b):
 @pytest.mark.parametrize("strict", [False, True])
 @pytest.mark.parametrize("include_self", [False, True])
 @pytest.mark.parametrize("n", [30, 400])
-def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n):
+@pytest.mark.parametrize("B", [1, 2])
+def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n, B):
     gen = torch.Generator().manual_seed(n)
-    y = torch.rand(2, n, 2, generator=gen, dtype=torch.float64) * math.sqrt(n) * 0.4
+    y = torch.rand(B, n, 2, generator=gen, dtype=torch.float64) * math.sqrt(n) * 0.4
     cache = NeighborCache(skin=0.25)
     for k in range(40):
         # mostly small moves (cache hits), sometimes a jump (rebuild), sometimes the same y twice
@@ -38,6 +39,29 @@ def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n):
         got = cache(y, 0.5, strict=strict, include_self=include_self)
         assert same(got, radius_edges(y, 0.5, strict=strict, include_self=include_self))
     assert 1 <= cache.rebuilds < cache.queries
+    assert cache._cand[3] is not None  # the distances were measured once per unordered pair
+
+
+def test_cache_halves_map_each_pair_to_itself_or_its_reverse():
+    """The cache measures each unordered candidate pair once (``src <= dst``); every candidate
+    reads the distance of the half-list pair with the same two agents. A list whose pairs do
+    not all come both ways is measured pair by pair (``of = None``)."""
+    from netalt.edges import EdgeIndex
+    from netalt.neighbors import _halves
+
+    gen = torch.Generator().manual_seed(2)
+    y = torch.rand(3, 50, 2, generator=gen, dtype=torch.float64) * 3
+    e = radius_edges(y, 0.6, include_self=True)
+    dst, src, of = _halves(e)
+    n = e.num_agents
+    assert of is not None and 2 * dst.numel() > e.num_edges >= dst.numel()
+    assert bool((src % n <= dst % n).all())
+    pair = torch.stack([torch.minimum(e.src_flat, e.dst_flat), torch.maximum(e.src_flat, e.dst_flat)])
+    assert torch.equal(pair, torch.stack([src[of], dst[of]]))
+    drop = int((e.src != e.dst).nonzero()[-1])  # a pair between two agents, its reverse kept
+    keep = torch.arange(e.num_edges) != drop
+    one_way = EdgeIndex(e.batch[keep], e.src[keep], e.dst[keep], 3, n)
+    assert _halves(one_way)[2] is None
 
 
 def test_cache_shape_change_errors_and_pickle():
