@@ -289,9 +289,8 @@ class Network:
 
     def _no_edges_induced(self, x: torch.Tensor, induced: torch.Tensor | None) -> torch.Tensor | None:
         """``induced``, or zeros ``(B, n, m)`` when a coupling is induced but none has an edge."""
-        if induced is None and any(c.kind == "induced" for c in self.couplings):
-            return x.new_zeros(*x.shape[:2], self.m)
-        return induced
+        none = induced is None and any(c.kind == "induced" for c in self.couplings)
+        return x.new_zeros(*x.shape[:2], self.m) if none else induced
 
     def induced_input(self, x: torch.Tensor, edges: Sequence[EdgeIndex]) -> torch.Tensor | None:
         """The input command ``u_N(x)`` the induced couplings add (``eq:induced_net_dyn``).
