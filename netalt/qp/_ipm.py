@@ -207,35 +207,43 @@ def _one_row_dual(K: Conic, *, iters: int = _DUAL_ITERS):
     """
     N, m = K.phi.shape
     dt, dev = K.phi.dtype, K.phi.device
-    Q, a, d = K.Q[:, 0], K.a[:, 0], K.d[:, 0]
-    aQ, aa, ad = Q.abs(), a.abs(), d.abs()
-    lam = torch.zeros(N, dtype=dt, device=dev)
-    lo = torch.zeros_like(lam)
-    hi = torch.full_like(lam, float("inf"))
+    e = torch.zeros(N, m, dtype=dt, device=dev)
+    c = torch.zeros(N, dtype=dt, device=dev)
+    lam_out = torch.zeros_like(c)
     done = torch.zeros(N, dtype=torch.bool, device=dev)
     stopped = torch.zeros_like(done)
-    skip = torch.zeros_like(done)  # left to the interior point
-    e = torch.zeros(N, m, dtype=dt, device=dev)
-    c = torch.zeros_like(lam)
     n_it = torch.full((N,), iters, dtype=torch.long, device=dev)
-    c_prev = torch.full_like(lam, float("inf"))
+    # the working set (compacted when it has shrunk by a quarter): agents still iterating
+    act = torch.arange(N, device=dev)
+    F, phi, Q, a, d = K.F, K.phi, K.Q[:, 0], K.a[:, 0], K.d[:, 0]
+    lam = torch.zeros_like(c)
+    lo = torch.zeros_like(c)
+    hi = torch.full_like(c, float("inf"))
+    c_prev = torch.full_like(c, float("inf"))
+    live = torch.ones_like(done)
     for k in range(iters + 1):
-        L, info = torch.linalg.cholesky_ex(2 * (K.F + lam[:, None, None] * Q))
-        ek = -torch.cholesky_solve((K.phi + lam[:, None] * a).unsqueeze(-1), L).squeeze(-1)
+        if 4 * int(live.sum()) < 3 * act.numel():
+            keep = live.nonzero().squeeze(-1)
+            act, F, phi, Q, a, d = act[keep], F[keep], phi[keep], Q[keep], a[keep], d[keep]
+            lam, lo, hi, c_prev, live = lam[keep], lo[keep], hi[keep], c_prev[keep], live[keep]
+        L, info = torch.linalg.cholesky_ex(2 * (F + lam[:, None, None] * Q))
+        ek = -torch.cholesky_solve((phi + lam[:, None] * a).unsqueeze(-1), L).squeeze(-1)
         Qe = _mv(Q, ek)
         ck = ((Qe + a) * ek).sum(-1) + d
         ea = ek.abs()
-        size = ((_mv(aQ, ea) + aa) * ea).sum(-1) + ad + 1e-300
-        live = ~done & ~stopped & ~skip
-        skip = skip | (live & ((info != 0) | ~torch.isfinite(ck) | ~torch.isfinite(ek).all(-1)))
-        live = live & ~skip
-        e = torch.where(live[:, None], ek, e)
-        c = torch.where(live, ck, c)
+        size = ((_mv(Q.abs(), ea) + a.abs()) * ea).sum(-1) + d.abs() + 1e-300
+        # M(lam) not positive definite, or a non-finite point: left to the interior point
+        live = live & (info == 0) & torch.isfinite(ck) & torch.isfinite(ek).all(-1)
         fin = live & ((ck.abs() <= _EPS * size) | ((lam == 0) & (ck <= 0)))
-        done = done | fin
-        n_it = torch.where(fin, torch.full_like(n_it, k), n_it)
         run = live & ~fin
-        if k == iters or not bool(run.any()):
+        last = k == iters or not bool(run.any())
+        if bool(fin.any()):
+            fi = fin.nonzero().squeeze(-1)
+            ids = act[fi]
+            e[ids], c[ids], lam_out[ids] = ek[fi], ck[fi], lam[fi]
+            done[ids] = True
+            n_it[ids] = k
+        if last:
             break
         g = 2 * Qe + a
         dphi = -(g * torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)).sum(-1)
@@ -248,18 +256,24 @@ def _one_row_dual(K: Conic, *, iters: int = _DUAL_ITERS):
         # overshot is bracketed)
         slow = ~torch.isfinite(hi) & (lo > 0) & (ck > 0.5 * c_prev)
         newton = torch.where(slow, torch.maximum(newton, _GROW * lam), newton)
-        c_prev = torch.where(run, ck, c_prev)
+        c_prev = ck
         inside = torch.isfinite(newton) & (newton > lo) & (newton < hi)
         bisect = torch.where(torch.isfinite(hi), torch.where(lo > 0, torch.sqrt(lo * hi), 0.5 * hi),
                              _GROW * lo + 1)
-        lam = torch.where(run, torch.where(inside, newton, bisect), lam)
+        lam_new = torch.where(inside, newton, bisect)
         # a multiplier beyond 1e10 (the row is normalised): stopped at the last point reached
-        div = run & (lam > _DIVERGED)
-        stopped = stopped | div
-        n_it = torch.where(div, torch.full_like(n_it, k + 1), n_it)
-    skip = skip | ~(done | stopped)
-    z = torch.where(skip, torch.zeros_like(lam), lam).clamp(min=1e-300).unsqueeze(-1)
-    w = torch.where(lam > 0, c.abs(), -c).clamp(min=1e-300).unsqueeze(-1)
+        div = run & (lam_new > _DIVERGED)
+        if bool(div.any()):
+            di = div.nonzero().squeeze(-1)
+            ids = act[di]
+            e[ids], c[ids], lam_out[ids] = ek[di], ck[di], lam_new[di]
+            stopped[ids] = True
+            n_it[ids] = k + 1
+        live = run & ~div
+        lam = torch.where(live, lam_new, lam)
+    skip = ~(done | stopped)
+    z = torch.where(skip, torch.zeros_like(lam_out), lam_out).clamp(min=1e-300).unsqueeze(-1)
+    w = torch.where(lam_out > 0, c.abs(), -c).clamp(min=1e-300).unsqueeze(-1)
     return e, z, w, done, stopped, n_it
 
 
