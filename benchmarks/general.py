@@ -146,7 +146,7 @@ def _cpu_ms(fn, reps: int, prep=None) -> float:
     return 1e3 * statistics.median(ts)
 
 
-def stages(kind: str, n: int, reps: int) -> dict:
+def stages(kind: str, n: int, reps: int, names=STAGES) -> dict:
     """CPU ms of each of :data:`STAGES` on the state after one step of the benchmark's team."""
     filt, x0 = team(kind, n)
     net, dt, m = filt.net, filt.dt, filt.net.m
@@ -171,8 +171,8 @@ def stages(kind: str, n: int, reps: int) -> dict:
     }
     # Every call starts from the neighbour cache at x (the RK4 stages move it to other states),
     # as the filter call of a step does: its search at x is the previous step's last one.
-    out = {}
-    for name in STAGES:
+    out = {name: math.nan for name in STAGES}
+    for name in names:
         try:
             out[name] = _cpu_ms(calls[name], reps, prep=lambda: net.edges(x))
         except RuntimeError as exc:  # a stage that fails (e.g. an integrator giving up) is reported, not fatal
@@ -251,7 +251,7 @@ def step_table(sizes, steps: int, solver: str = "auto", kinds=KINDS) -> list[str
     return cuts
 
 
-def stage_table(sizes, reps: int) -> None:
+def stage_table(sizes, reps: int, kinds=KINDS, names=STAGES) -> None:
     """Print :data:`STAGES` per agent type; ``rest`` is the step without the QP (filter - qp.solve
     + rk4) and ``rest ratio`` its ratio to the single integrators' (what the solver does not decide)."""
     print(f"\nCPU ms per stage on the state after the first step (median of {reps} calls each):")
@@ -259,9 +259,9 @@ def stage_table(sizes, reps: int) -> None:
     print("|---|---|" + "---|" * (len(STAGES) + 2))
     for n in sizes:
         base = None
-        for kind in KINDS:
+        for kind in kinds:
             try:
-                r = stages(kind, n, reps)
+                r = stages(kind, n, reps, names)
             except RuntimeError as exc:  # the first step itself failed
                 print(f"| {kind} | {n} | failed: {exc} |", flush=True)
                 continue
@@ -282,6 +282,9 @@ def main(argv=None) -> None:
     ap.add_argument("--reps", type=int, default=5, help="calls per stage for --stages and --terms")
     ap.add_argument("--solver", default="auto", help="the filter's QP solver (a key of netalt.qp.SOLVERS)")
     ap.add_argument("--terms", action="store_true", help="only the lie_terms / xdot table (no runs)")
+    ap.add_argument("--only-stages", nargs="*", default=list(STAGES), choices=STAGES,
+                    help="with --stages: time only these stages (the others print nan)")
+    ap.add_argument("--no-runs", action="store_true", help="skip the simulate table (with --stages)")
     ap.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS,
                     help="agent types to run (ratios need single_integrator first)")
     a = ap.parse_args(argv)
@@ -293,11 +296,11 @@ def main(argv=None) -> None:
         terms_table(a.sizes, a.reps)
         torch.set_num_threads(default_threads)
         return
-    cuts = step_table(a.sizes, a.steps, a.solver, tuple(a.kinds))
+    cuts = [] if a.no_runs else step_table(a.sizes, a.steps, a.solver, tuple(a.kinds))
     for c in cuts:
         print(f"cut: {c}")
     if a.stages:
-        stage_table(a.sizes, a.reps)
+        stage_table(a.sizes, a.reps, tuple(a.kinds), tuple(a.only_stages))
     torch.set_num_threads(default_threads)
     if a.readme:
         print(f"README custom block: {readme_block_seconds():.2f} s (fresh interpreter, torch's default threads)")
