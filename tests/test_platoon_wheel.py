@@ -120,3 +120,22 @@ def test_batch_of_wheel_holding_platoons_equals_the_single_builds(mod, one_threa
     other = mod.spec_for(1.0, rule=True, max_gap=2.0, horizon=None, finish=300.0, steps=8)
     with pytest.raises(ScenarioError, match="batchable"):
         build([specs[0], other], batched=True)
+
+
+def test_drift_to_the_receiver_leaves_the_nominal_in_place(mod, runs, one_thread):
+    """docs/platoon.md, "Drift to the receiver": with cross_drift = "receiver" the domestiques' rules
+    are met at their nominal inputs, so the filter applies the nominal (clipped to the power
+    limits) on almost every step and the leader arrives as without the rule, even at w = 1e3."""
+    import numpy as np
+
+    rcv = mod.run_one(1e3, rule=True, rule_opts={"cross_drift": "receiver"}, **KW)
+    base = runs["base"]
+    assert abs(rcv["leader_arrival_s"] - base["leader_arrival_s"]) <= 1e-3 * base["leader_arrival_s"]
+    st = rcv["_trajectory"].steps
+    u, un = np.asarray(st["u"])[:, 0, 1:, 0], np.asarray(st["u_nom"])[:, 0, 1:, 0]
+    kept = np.abs(u - np.clip(un, 0.0, 4.5)) < 1e-6
+    assert kept.mean() >= 0.9
+    # the paper's accounting at the same weights moves the helpers off their nominal on most steps
+    st_hi = runs["hi"]["_trajectory"].steps
+    u_hi, un_hi = np.asarray(st_hi["u"])[:, 0, 1:, 0], np.asarray(st_hi["u_nom"])[:, 0, 1:, 0]
+    assert (np.abs(u_hi - np.clip(un_hi, 0.0, 4.5)) < 1e-6).mean() < 0.5
