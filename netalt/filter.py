@@ -352,6 +352,14 @@ def _check_solver(solver) -> None:
         raise ValueError(f"Invalid value for solver: got {solver!r}, expected one of {tuple(names)}{suggest(solver, names)}")
 
 
+def _check_magnitude(name: str, t: torch.Tensor) -> None:
+    """Bounds beyond 1e100 are not limits (their squares overflow in the QP: radius 1e308 broke
+    torch.linalg.lstsq at step 0); ``inf``-like bounds are ``kind = 'none'``."""
+    if bool((t.abs() > 1e100).any()):
+        raise ValueError(f"Invalid value for {name}: entries must have magnitude <= 1e100 (use kind='none' for no "
+                         f"bound), got {t.abs().max().item():.3g}")
+
+
 def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
     """The rule needs ``u = 0`` in ``U``: an agent at its goal with no neighbours has
     ``b_i = L_g V u'`` terms that only ``u = 0`` makes zero, and the rate estimate is anchored
@@ -365,6 +373,7 @@ def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
     if bounds.kind == "norm":
         r = as_float64("bounds.radius", bounds.radius).reshape(-1)
         check_finite("bounds.radius", r)
+        _check_magnitude("bounds.radius", r)
         bad = r <= 0
         if bool(bad.any()):
             i = int(bad.nonzero()[0])
@@ -377,6 +386,8 @@ def _check_zero_admissible(bounds: InputBounds, m: int) -> None:
     hi = as_float64("bounds.upper", bounds.upper)
     check_finite("bounds.lower", lo)
     check_finite("bounds.upper", hi)
+    _check_magnitude("bounds.lower", lo)
+    _check_magnitude("bounds.upper", hi)
     if (lo > 0).any() or (hi < 0).any():
         raise ValueError(
             f"bounds exclude u = 0 (lower={lo.tolist()}, upper={hi.tolist()}); the rule needs 0 to be an "

@@ -80,6 +80,8 @@ def simulate(
     """
     integrate = check_run(steps, integrator)
     t0 = real(t0, "t0")
+    if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 0:
+        raise ValueError(f"checkpoint_every must be an int >= 0 (0: only when the run is cut), got {checkpoint_every!r}")
     if resume is not None and resume.T >= steps:
         return resume
     run = _new_run(filt, x0, steps=steps, integrator=integrator, u_init=u_init, t0=t0, resume=resume, meta=meta)
@@ -138,7 +140,12 @@ def _new_run(filt, x0, *, steps, integrator, u_init, t0, resume, meta) -> Run:
     if resume is not None:
         full_meta["u_init"] = resume.meta.get("u_init", full_meta["u_init"])
     goals = net.certificate.goal_output()
-    goals = None if goals is None else goals.expand(B, n, net.p).numpy().copy()
+    if goals is not None:
+        try:
+            goals = goals.expand(B, n, net.p).numpy().copy()
+        except RuntimeError:
+            raise ValueError(f"certificate goals of shape {tuple(goals.shape)} do not fit x0's batch (B, n, p) = "
+                             f"({B}, {n}, {net.p})") from None
     return Run(filt, x, u_prev, steps=steps, t0=t0, integrator=integrator, meta=full_meta, goals=goals, resume=resume)
 
 

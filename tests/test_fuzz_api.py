@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from netalt import (GoToGoal, HamiltonFilter, LookaheadGoal, MinNormCLF, Network, QuadraticGoal, Repulsion, RuleOptions,
+from netalt import (GoToGoal, HamiltonFilter, InputBounds, LookaheadGoal, MinNormCLF, Network, QuadraticGoal, Repulsion, RuleOptions,
                     SingleIntegrator, simulate)
+from netalt.barriers import PairwiseDistance
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("netalt_fuzz_api", _ROOT / "scripts" / "fuzz_api.py")
@@ -57,6 +58,12 @@ CASES = [
     ("Repulsion cutoff array", lambda: Repulsion(cutoff=np.ones(2)), ("cutoff",)),  # truth value ... ambiguous
     ("LookaheadGoal tau string", lambda: LookaheadGoal(GOALS, tau="x"), ("tau",)),  # '>' not supported
     ("sigma2_range 0-d array", lambda: RuleOptions(sigma2_range=np.array(1.0)), ("sigma2_range",)),  # len() of 0-d
+    ("PairwiseDistance 1e308", lambda: PairwiseDistance(1e308), ("distance",)),  # OverflowError at step 0
+    ("checkpoint_every nan", lambda: simulate(_filt(), X0, steps=2, checkpoint_every=math.nan, progress=False),
+     ("checkpoint_every",)),  # ignored without a word
+    ("radius 1e308", lambda: _filt(bounds=InputBounds("norm", radius=1e308)), ("radius",)),  # lstsq INTERNAL ASSERT
+    ("goals of another batch", lambda: simulate(HamiltonFilter(Network(SingleIntegrator(), n=2, certificate=QuadraticGoal(
+        GOALS.repeat(2, 1, 1))), weights=[1.0, 2.0], dt=0.02), X0, steps=2, progress=False), ("goals",)),  # expand
     ("theorem_tol 0", lambda: simulate(_filt(), X0, steps=2, theorem_tol=0.0, progress=False), ("theorem_tol",)),
 ]
 
@@ -87,8 +94,8 @@ def test_bounded_campaign_passes():
 def test_invariant_can_fail():
     """A NaN that a run accepts, an error that names another parameter, a bare exception type."""
     case = dict(seed=0, base=dict(team="si", n=2, repulsion=False, barrier=False, bounds="none", nominal="clf"),
-                mutations=[("simulate", "checkpoint_every", math.nan)], pos=1)
-    assert fapi.judge(case)[0] == "FAIL"  # simulate ignores checkpoint_every=nan without a checkpoint
+                mutations=[("agent", "tau", math.nan)], pos=1)
+    assert fapi.judge(case)[0] == "FAIL"  # single integrators have no tau: the NaN is accepted (unseen)
     assert not fapi._names("steps must be an int >= 1, got 0", "HamiltonFilter", "weights")
     case["mutations"] = [("RuleOptions", "damping", object())]
     out, errs = fapi.judge(case)

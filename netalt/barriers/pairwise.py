@@ -29,7 +29,9 @@ class PairwiseDistance(Barrier):
     def __init__(self, distance: float, *, sensing: float = math.inf, alpha1: float = 1.0, alpha2: float = 1.0, relative_degree: int | None = None,
                  split: str = "importance"):
         super().__init__(alpha1=alpha1, alpha2=alpha2, relative_degree=relative_degree, split=split)
-        if not (isinstance(distance, (int, float)) and math.isfinite(distance) and distance > 0):
+        # distance^2 enters h = |y_i - y_j|^2 - D^2: it must be finite too (1e308 overflowed at step 0)
+        if not (isinstance(distance, (int, float)) and math.isfinite(float(distance) ** 2 if abs(distance) < 1e154 else math.inf)
+                and distance > 0):
             raise ValueError(f"PairwiseDistance: distance must be a finite number > 0, got {distance!r}")
         if not (isinstance(sensing, (int, float)) and sensing > distance):
             raise ValueError(f"PairwiseDistance: sensing must be a number > distance = {distance}, got {sensing!r}")
