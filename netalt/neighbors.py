@@ -26,6 +26,11 @@ _METHODS = ("auto", "dense", "grid")
 _DENSE_MAX_N = 256  # "auto" uses dense up to this many agents per scenario
 _CHUNK = 1 << 21  # elements (dense) / candidate pairs (grid) handled at once
 _EPS = torch.finfo(torch.float64).eps
+# NeighborCache measures each unordered candidate pair once (see _halves) when the previous
+# candidate list measured more than this many queries: building the half list costs about 9
+# queries' savings (about 70 ms against 7-8 ms per query at 10^5 agents; an Euler run measures
+# about 4 queries per rebuild, an RK4 run about 16).
+_HALVE_QUERIES = 10
 
 
 def _check_radius(radius) -> float:
@@ -173,6 +178,7 @@ class NeighborCache:
         self.skin = float(skin)
         self.queries = 0
         self.rebuilds = 0
+        self._since = 0  # queries measured since the last rebuild
         self.clear()
 
     def clear(self) -> None:
@@ -196,13 +202,16 @@ class NeighborCache:
             last = self._last
             if last is not None and last[0] == key and torch.equal(last[1], y):
                 return last[2]  # the same positions again (the filter, then the integrator's first stage)
+            self._since += 1
             skin = self.skin * r
             if key != self._key or not _within(y, self._y0, 0.5 * skin):
                 rc = r + skin
                 if not math.isfinite(rc * rc):
                     return _search(y, r, strict, method, include_self)
                 e = _search(y, rc, False, method, include_self)
-                self._cand = (e, *_halves(e))
+                halve = self._since > _HALVE_QUERIES  # (this query included)
+                self._cand = (e, *_halves(e)) if halve else (e, e.dst_flat, e.src_flat, None)
+                self._since = 1
                 self._y0 = y.clone()
                 self._key = key
                 self.rebuilds += 1
@@ -233,13 +242,21 @@ def _halves(e: EdgeIndex):
     position of itself or of its reverse among them: ``(E_half,), (E_half,), (E,)``; every pair
     and ``of = None`` if some pair came one way only."""
     n = e.num_agents
-    half = (e.src <= e.dst).nonzero().squeeze(-1)
-    # Keys in (batch, dst, src) order: the half list is sorted as e is.
-    key = (e.batch.index_select(0, half) * n + e.dst.index_select(0, half)) * n + e.src.index_select(0, half)
-    rev = (e.batch * n + torch.maximum(e.src, e.dst)) * n + torch.minimum(e.src, e.dst)
-    of = torch.searchsorted(key, rev).clamp(max=max(key.numel() - 1, 0))
-    if rev.numel() and not (key.numel() and bool(torch.equal(key.index_select(0, of), rev))):
+    first = e.src <= e.dst
+    half = first.nonzero().squeeze(-1)
+    pos = torch.cumsum(first, 0) - 1  # position in the half list (for the pairs in it)
+    lo, up = (e.src < e.dst).nonzero().squeeze(-1), (e.src > e.dst).nonzero().squeeze(-1)
+    if lo.numel() != up.numel():
         return e.dst_flat, e.src_flat, None  # not both ways (never for a radius search): measure every pair
+    # The pairs src > dst ordered by (batch, src, dst) are, one by one, the reverses of the pairs
+    # src < dst in the list's (batch, dst, src) order.
+    key = (e.batch.index_select(0, up) * n + e.src.index_select(0, up)) * n + e.dst.index_select(0, up)
+    up = up.index_select(0, torch.sort(key, stable=True).indices)
+    if not (torch.equal(e.src.index_select(0, up), e.dst.index_select(0, lo))
+            and torch.equal(e.dst.index_select(0, up), e.src.index_select(0, lo))
+            and torch.equal(e.batch.index_select(0, up), e.batch.index_select(0, lo))):
+        return e.dst_flat, e.src_flat, None
+    of = pos.index_put((up,), pos.index_select(0, lo))
     return e.dst_flat.index_select(0, half), e.src_flat.index_select(0, half), of
 
 

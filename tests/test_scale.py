@@ -21,7 +21,12 @@ def same(a, b):
 @pytest.mark.parametrize("include_self", [False, True])
 @pytest.mark.parametrize("n", [30, 400])
 @pytest.mark.parametrize("B", [1, 2])
-def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n, B):
+@pytest.mark.parametrize("halve", [0, 10**9])
+def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n, B, halve, monkeypatch):
+    """Each unordered pair measured once (after every rebuild: halve = 0) or every pair."""
+    from netalt import neighbors
+
+    monkeypatch.setattr(neighbors, "_HALVE_QUERIES", halve)
     gen = torch.Generator().manual_seed(n)
     y = torch.rand(B, n, 2, generator=gen, dtype=torch.float64) * math.sqrt(n) * 0.4
     cache = NeighborCache(skin=0.25)
@@ -39,7 +44,7 @@ def test_cache_is_bit_identical_to_a_fresh_search(strict, include_self, n, B):
         got = cache(y, 0.5, strict=strict, include_self=include_self)
         assert same(got, radius_edges(y, 0.5, strict=strict, include_self=include_self))
     assert 1 <= cache.rebuilds < cache.queries
-    assert cache._cand[3] is not None  # the distances were measured once per unordered pair
+    assert (cache._cand[3] is not None) == (halve == 0)  # distances measured once per unordered pair
 
 
 def test_cache_halves_map_each_pair_to_itself_or_its_reverse():
