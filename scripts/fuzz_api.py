@@ -90,7 +90,8 @@ def draw(seed: int) -> dict:
                 bounds=rng.choice(["none", "box", "norm"]), nominal=rng.choice(["clf", "goto"]))
     muts = {}
     for _ in range(rng.choice([1, 1, 2])):
-        owner, name = rng.choice([s for s in SITES if s not in _UNUSED[team]])
+        unused = _UNUSED[team] | {"clf": {"GoToGoal"}, "goto": {"MinNormCLF"}}[base["nominal"]]
+        owner, name = rng.choice([s for s in SITES if s not in unused and s[0] not in unused])
         muts[(owner, name)] = _value(rng, n, _shape(name, n, team))  # one value per site
     muts = [(o, nm, v) for (o, nm), v in muts.items()]
     return dict(seed=seed, base=base, mutations=muts, pos=rng.randrange(1 << 30))

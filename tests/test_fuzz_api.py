@@ -64,6 +64,9 @@ CASES = [
     ("radius 1e308", lambda: _filt(bounds=InputBounds("norm", radius=1e308)), ("radius",)),  # lstsq INTERNAL ASSERT
     ("goals of another batch", lambda: simulate(HamiltonFilter(Network(SingleIntegrator(), n=2, certificate=QuadraticGoal(
         GOALS.repeat(2, 1, 1))), weights=[1.0, 2.0], dt=0.02), X0, steps=2, progress=False), ("goals",)),  # expand
+    ("bounds kind array", lambda: InputBounds(kind=np.ones(2)), ("bounds.kind",)),  # truth value ... ambiguous
+    ("Repulsion delta 1e-300", lambda: Repulsion(delta=1e-300), ("delta",)),  # radius**2 underflow at step 0
+    ("Repulsion eps tensor", lambda: Repulsion(eps=torch.ones(3)), ("eps",)),  # Boolean value of Tensor ... ambiguous
     ("theorem_tol 0", lambda: simulate(_filt(), X0, steps=2, theorem_tol=0.0, progress=False), ("theorem_tol",)),
 ]
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from typing import Literal
 
 import torch
@@ -45,13 +46,17 @@ class Repulsion(Coupling):
         # gamma may be a 0-d tensor (e.g. with requires_grad, for netalt.diff): kept as is.
         g_val = gamma.item() if isinstance(gamma, torch.Tensor) and gamma.ndim == 0 and gamma.is_floating_point() else gamma
         for name, val in (("gamma", g_val), ("delta", delta)):
-            if not (isinstance(val, (int, float)) and math.isfinite(val * val) and val > 0):  # r^2 <= delta^2
+            # r^2 <= delta^2 is tested: delta^2 must be a normal float (1e308 overflowed, 1e-300 underflowed)
+            ok = isinstance(val, (int, float)) and math.isfinite(val) and val > 0
+            if ok and name == "delta":
+                ok = math.isfinite(val * val) and val * val >= sys.float_info.min
+            if not ok:
                 raise ValueError(f"Repulsion: {name} must be a finite number > 0, got {val!r}")
         if not is_choice(cutoff, ("hard", "smooth")):
             raise ValueError(f"Repulsion: cutoff must be 'hard' or 'smooth', got {cutoff!r}")
         try:  # the field divides by r^2 + eps^2: eps^2 must be finite too (1e308 overflowed)
             ok = not isinstance(eps, bool) and eps >= 0 and math.isfinite(float(eps) ** 2)
-        except (TypeError, ValueError, OverflowError):
+        except (TypeError, ValueError, RuntimeError, OverflowError):  # strings, arrays, tensors
             ok = False
         if not ok:
             raise ValueError(f"Repulsion: eps must be a finite number >= 0, got {eps!r}")

@@ -80,7 +80,7 @@ class InputBounds:
     radius: Optional[Any] = None
 
     def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
+        if not (isinstance(self.kind, str) and self.kind in _KINDS):  # an array is not a kind (ambiguous truth)
             raise ValueError(
                 f"Invalid value for bounds.kind: got {self.kind!r}, expected one of {_KINDS}{suggest(self.kind, _KINDS)}"
             )
