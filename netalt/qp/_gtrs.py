@@ -35,7 +35,8 @@ from ._common import Problem
 from ._scale import binary_exponent as _exp
 from ._scale import times_pow2 as _ld
 
-__all__ = ["solve_unbounded", "verify", "exact_indefinite", "original_problem", "relaxed"]
+__all__ = ["solve_unbounded", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
+           "fixed_sum"]
 
 _EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last bit
 _EXP_HI = 60  # 1 + lam d_0 = 9e-19: beyond float64's resolution of the interval's end
@@ -52,6 +53,9 @@ def _sum(x: torch.Tensor) -> torch.Tensor:
     return acc
 
 
+fixed_sum = _sum
+
+
 def original_problem(P: Problem) -> Problem:
     """``P`` with its rule as given (``Hc = H``): the problem the certificates check."""
     return dataclasses.replace(P, Hc=P.H)
@@ -62,18 +66,21 @@ def relaxed(P: Problem) -> Problem:
     return dataclasses.replace(P, Hc=P.H, kind="none", lo=None, hi=None, r=None, A=None, b=None)
 
 
-def _scaled_eig(P: Problem):
+def scaled_eig(P: Problem, eig=None):
     """Eigen-data of every agent's rule in units where every coefficient is at most 1 (powers
     of two: exact): lengths by ``2^es ~ max(|u_t|, |p|/|H|, sqrt(|s|/|H|))``, the rule by
-    ``2^ec`` ~ its largest coefficient. Returns ``(d, V, a, q, s, es, ec)``."""
-    d, V = torch.linalg.eigh(P.H)
+    ``2^ec`` ~ its largest coefficient. ``eig``: ``(d, V)`` to use instead of ``eigh(P.H)``.
+    Returns ``(d, V, a, q, s, es, ec)``."""
+    d, V = torch.linalg.eigh(P.H) if eig is None else eig
     # products summed in a fixed order, not einsum (see _sum)
     Vt = V.transpose(-1, -2)
     a = _sum(Vt * P.u_nom.unsqueeze(-2))
     q = _sum(Vt * P.p.unsqueeze(-2))
     hmax = d.abs().amax(-1)
-    ell = torch.maximum(a.abs().amax(-1), q.abs().amax(-1) / hmax)
-    ell = torch.maximum(ell, torch.sqrt(P.s.abs() / hmax))
+    pos = hmax > 0
+    hm = torch.where(pos, hmax, torch.ones_like(hmax))
+    ell = torch.maximum(a.abs().amax(-1), torch.where(pos, q.abs().amax(-1) / hm, torch.zeros_like(hm)))
+    ell = torch.maximum(ell, torch.where(pos, torch.sqrt(P.s.abs() / hm), torch.zeros_like(hm)))
     es = torch.where(ell > 0, _exp(ell), torch.zeros_like(ell, dtype=torch.long))
     d1, q1, a1 = _ld(d, 2 * es), _ld(q, es), _ld(a, -es)
     ec = torch.maximum(torch.maximum(_exp(d1.abs().amax(-1)), _exp(q1.abs().amax(-1))), _exp(P.s.abs()))
@@ -106,7 +113,7 @@ def solve_unbounded(P: Problem):
     hard : torch.Tensor of bool, shape (N,)
         The hard case (completed along the eigenvector of the most negative eigenvalue).
     """
-    d, V, a, q, s, es, _ = _scaled_eig(P)
+    d, V, a, q, s, es, _ = scaled_eig(P)
     N = d.shape[0]
     inactive = _g(a, d, q, s) <= 0
     # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf): its binary exponent by bisection (powers

@@ -93,7 +93,7 @@ class Scaled:
             c = torch.zeros_like(y)
             dist = torch.zeros_like(y[:, 0])
         et = torch.where(dist > 0, _exp(dist), torch.zeros_like(dist, dtype=torch.long)).clamp(min=_TINY_EXP)
-        self.es, self.et, self.y, self.c = es, et, y, c
+        self.es, self.et, self.y, self.c, self.d_y = es, et, y, c, d_y
         tau = _ld(torch.ones_like(dist), et)
         Hc_ = torch.einsum("nij,nj->ni", H1, c)
         g = (c * Hc_).sum(-1) + (p1 * c).sum(-1) + s1
@@ -174,6 +174,12 @@ class Scaled:
         k = torch.where(k < -50000, torch.zeros_like(k), k)
         out = (_ld(Q, -k), _ld(a, -k), _ld(d, -k))
         return out if size is None else out + (_ld(size, -k),)
+
+    def trust_radius(self) -> torch.Tensor:
+        """``(N,)``: the radius of the trust ball around u_t in u units,
+        ``TRUST_FACTOR * max(|u_t|, first-order distance to the violated constraints)``."""
+        r = TRUST_FACTOR * torch.maximum(torch.linalg.vector_norm(self.y, dim=-1), self.d_y)
+        return _ld(r, self.es)
 
     def to_u(self, e: torch.Tensor) -> torch.Tensor:
         """``u = sigma (c + tau e)``, shape (N, m)."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _certify, _exact, _gtrs
+from . import _certify, _exact, _gtrs, _spectral
 from ._common import Problem
 from ._general import CERT_TOL, solve_general
 from .types import Fallback, QPResult, Solver
@@ -136,6 +136,16 @@ def _answers(P: Problem, tol: float, nonconvex: str):
         feas[idx] = fs & ~infs
         fb[idx] = torch.where(infs, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
         todo[idx] = ~ok
+    if P.kind == "none" and P.k == 0 and bool(todo.any()):
+        # no bounds, no rows: the convexified rule in its eigenbasis (the interior point's
+        # scaling misjudges far feasible sets of a rank-deficient H+, see _spectral)
+        idx = todo.nonzero().squeeze(-1)
+        us, fs, ins = _spectral.solve_convex_unbounded(P.subset(idx), tol)
+        done = fs | ins
+        u[idx] = torch.where(done.unsqueeze(-1), us, u[idx])
+        feas[idx] = fs
+        fb[idx] = torch.where(ins, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
+        todo[idx] = ~done
     its = 0
     if bool(todo.any()):
         idx = todo.nonzero().squeeze(-1)
