@@ -3,6 +3,11 @@
 Run:  .venv/bin/python benchmarks/qp.py [--threads 1] [--repeat 3]
 Prints a markdown table (median wall time per call, seconds). m = 2, ball rule (H = I),
 box bounds [-1, 1]^2 with ~25 % infeasible agents and many rule/box conflicts.
+
+``--nonconvex-ab``: instead, the exact solver with ``nonconvex='exact'`` against
+``'convexify'`` on the same problems, interleaved (median CPU seconds, time.process_time),
+with how many indefinite agents were answered on the original rule and how many answers got
+closer to / farther from the nominal input.
 """
 import argparse
 import statistics
@@ -48,6 +53,29 @@ def timeit(fn, repeat):
     return statistics.median(ts), r
 
 
+def nonconvex_ab(sizes, repeat, general):
+    """``nonconvex='exact'`` vs ``'convexify'``: median CPU seconds per solve, interleaved."""
+    print("| N | exact [CPU s] | convexify [CPU s] | indefinite | answered on the original rule | "
+          "feasible (exact / convexify) | closer / farther than convexify |")
+    print("|---|---|---|---|---|---|---|")
+    for N in sizes:
+        H, p, s, u0, b = problem(N, general=general)
+        ts = {"exact": [], "convexify": []}
+        for _ in range(repeat):
+            for nc in ts:
+                t0 = time.process_time()
+                r = Q.solve(H, p, s, u0, bounds=b, solver="exact", nonconvex=nc)
+                ts[nc].append(time.process_time() - t0)
+        re = Q.solve(H, p, s, u0, bounds=b, solver="exact")
+        rc = Q.solve(H, p, s, u0, bounds=b, solver="exact", nonconvex="convexify")
+        de, dc = ((re.u - u0) ** 2).sum(-1), ((rc.u - u0) ** 2).sum(-1)
+        closer, farther = int((de < dc * (1 - 1e-9)).sum()), int((de > dc * (1 + 1e-9)).sum())
+        print(f"| {N} | {statistics.median(ts['exact']):.3g} | {statistics.median(ts['convexify']):.3g} | "
+              f"{re.info['indefinite']} | {re.info['indefinite_exact']} | {int(re.feasible.sum())} / "
+              f"{int(rc.feasible.sum())} | {closer} / {farther} |")
+        del r
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
@@ -56,8 +84,12 @@ def main():
     ap.add_argument("--cvxpy-max", type=int, default=512)
     ap.add_argument("--qpth-max", type=int, default=4096)
     ap.add_argument("--general", action="store_true", help="indefinite general H instead of H = I")
+    ap.add_argument("--nonconvex-ab", action="store_true", help="nonconvex='exact' vs 'convexify' (CPU s)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.nonconvex_ab:
+        nonconvex_ab(a.sizes, a.repeat, a.general)
+        return
     what = "general indefinite H" if a.general else "H = I"
     print(f"torch threads = {a.threads}, m = 2, {what}, box [-1, 1]^2; median of {a.repeat} runs")
     print("| N | exact [s] | qpth [s] | qpth calls | qpth own / fallback 2 / infeasible | max |u_qpth - u_exact| | cvxpy loop [s] |")
