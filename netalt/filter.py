@@ -158,8 +158,11 @@ class HamiltonFilter:
         self.objective = objective
         self.bounds_on = bounds_on
         self.barriers = _check_barriers(barriers, net)
-        if horizon is not None and not (isinstance(horizon, (int, float)) and 0 < horizon < float("inf")):
-            raise ValueError(f"horizon must be a finite number > 0 or None, got {horizon!r}")
+        # the benefit terms scale by 2 / horizon^2: its square must be a normal float
+        if horizon is not None and not (isinstance(horizon, (int, float)) and not isinstance(horizon, bool)
+                                        and 1.5e-154 <= horizon < 1.3e154):
+            raise ValueError(f"horizon must be a finite number in [1.5e-154, 1.3e154] (2 / horizon^2 is "
+                             f"taken) or None, got {horizon!r}")
         self.horizon = None if horizon is None else float(horizon)
         if horizon_policy is not None and not callable(horizon_policy):
             raise ValueError(f"horizon_policy must be callable or None, got {horizon_policy!r}")

@@ -677,3 +677,15 @@ def test_theorem_tol_rejected(tol):
     """theorem_tol = NaN used to switch the Theorem 1 check off (every comparison False)."""
     with pytest.raises(ValueError, match=r"theorem_tol must be a finite number > 0, got "):
         simulate(_filt(), X0, steps=1, theorem_tol=tol)
+
+
+@pytest.mark.parametrize("bad", [1e-300, 1e-160, 1e200, 0.0, -1.0, float("nan"), float("inf"), True, "2"])
+def test_horizon_whose_square_is_not_a_normal_float_is_refused(bad):
+    """The look-ahead terms scale by 2 / horizon^2: horizon = 1e-300 used to fail at step 0
+    with a ZeroDivisionError (scripts/fuzz_api.py --case 52565); it is refused at construction."""
+    from netalt import HamiltonFilter, Network, QuadraticGoal, SingleIntegrator
+
+    net = Network(SingleIntegrator(), n=2, certificate=QuadraticGoal(torch.zeros(2, 2, dtype=torch.float64)))
+    with pytest.raises(ValueError, match="horizon must be"):
+        HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, horizon=bad)
+    HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, horizon=1.5e-154)  # the smallest accepted
