@@ -35,7 +35,7 @@ from ._common import Problem
 from ._scale import binary_exponent as _exp
 from ._scale import times_pow2 as _ld
 
-__all__ = ["solve_unbounded", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
+__all__ = ["solve_unbounded", "smallest_feasible", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
            "fixed_sum"]
 
 _EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last bit
@@ -103,6 +103,33 @@ def _g(y, d, q, s):
     return _sum(d * y * y) + _sum(q * y) + s
 
 
+def _g_at(rho, d, a, q, s):
+    """The rule's value at ``y(rho)``, ``(N,)``."""
+    return _g(_y_of(rho, d, a, q), d, q, s)
+
+
+def smallest_feasible(g_at, args, *, exp_lo: int, exp_hi: int, bisections: int) -> torch.Tensor:
+    """Per agent, the smallest ``t`` in ``[2^exp_lo, 2^exp_hi]`` with ``g_at(t, *args) <= 0``
+    (``g_at`` decreasing in ``t``; ``2^exp_hi`` where none): the binary exponent by bisection
+    (powers of two, exact), then ``t`` within its octave by ``bisections`` halvings. ``args[0]``
+    fixes the batch ``(N, ...)``, dtype and device. Only ``+, *, /`` (correctly rounded in
+    every code path), so an agent's answer does not depend on its batch. Returns ``(N,)``."""
+    ref = args[0]
+    one = torch.ones(ref.shape[0], dtype=ref.dtype, device=ref.device)
+    klo = torch.full_like(one, float(exp_lo))
+    khi = torch.full_like(one, float(exp_hi))
+    while bool((khi - klo > 1).any()):
+        kmid = torch.floor(0.5 * (klo + khi))
+        ok = g_at(torch.ldexp(one, kmid), *args) <= 0
+        khi, klo = torch.where(ok, kmid, khi), torch.where(ok, klo, kmid)
+    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        ok = g_at(mid, *args) <= 0
+        hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
+    return hi
+
+
 def solve_unbounded(P: Problem):
     """The global minimiser of ``|u - u_t|^2`` s.t. the original rule, over all of ``R^m``,
     for agents of ``P`` whose ``H`` has a negative eigenvalue.
@@ -114,26 +141,12 @@ def solve_unbounded(P: Problem):
         The hard case (completed along the eigenvector of the most negative eigenvalue).
     """
     d, V, a, q, s, es, _ = scaled_eig(P)
-    N = d.shape[0]
     inactive = _g(a, d, q, s) <= 0
     # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf): its binary exponent by bisection (powers
     # of two, exact), then rho itself within its octave; only +, *, / (correctly rounded in
     # every code path: transcendental functions may round differently in torch's vectorised
     # and scalar loops, i.e. for another batch size)
-    one = torch.ones(N, dtype=d.dtype, device=d.device)
-    klo = torch.full((N,), float(_EXP_LO), dtype=d.dtype, device=d.device)
-    khi = torch.full_like(klo, float(_EXP_HI))
-    while bool((khi - klo > 1).any()):
-        kmid = torch.floor(0.5 * (klo + khi))
-        ok = _g(_y_of(torch.ldexp(one, kmid), d, a, q), d, q, s) <= 0
-        khi = torch.where(ok, kmid, khi)
-        klo = torch.where(ok, klo, kmid)
-    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
-    for _ in range(_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        ok = _g(_y_of(mid, d, a, q), d, q, s) <= 0
-        hi = torch.where(ok, mid, hi)
-        lo = torch.where(ok, lo, mid)
+    hi = smallest_feasible(_g_at, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS)
     y = _y_of(hi, d, a, q)
     gy = _g(y, d, q, s)
     hard = (gy > 0) & ~inactive

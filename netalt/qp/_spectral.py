@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._gtrs import fixed_sum, scaled_eig
+from ._gtrs import fixed_sum, scaled_eig, smallest_feasible
 from ._scale import times_pow2 as _ld
 
 __all__ = ["solve_convex_unbounded", "kkt_ok"]
@@ -39,22 +39,14 @@ def _g(y, d, q, s):
     return fixed_sum(d * y * y) + fixed_sum(q * y) + s
 
 
+def _g_at(lam, d, a, q, s):
+    """The rule's value at ``y(lam)``, ``(N,)``."""
+    return _g(_y_of(lam, d, a, q), d, q, s)
+
+
 def _root(d, a, q, s):
     """Smallest scaled multiplier with ``g(y(lam)) <= 0`` (``2^_EXP_HI`` if none)."""
-    N = d.shape[0]
-    one = torch.ones(N, dtype=d.dtype, device=d.device)
-    klo = torch.full((N,), float(_EXP_LO), dtype=d.dtype, device=d.device)
-    khi = torch.full_like(klo, float(_EXP_HI))
-    while bool((khi - klo > 1).any()):
-        kmid = torch.floor(0.5 * (klo + khi))
-        ok = _g(_y_of(torch.ldexp(one, kmid), d, a, q), d, q, s) <= 0
-        khi, klo = torch.where(ok, kmid, khi), torch.where(ok, klo, kmid)
-    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
-    for _ in range(_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        ok = _g(_y_of(mid, d, a, q), d, q, s) <= 0
-        hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
-    return hi
+    return smallest_feasible(_g_at, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS)
 
 
 def kkt_ok(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
