@@ -1,9 +1,9 @@
 """Fixed-step integrators (zero-order hold on the input), in a registry.
 
-``rk4`` guards its step against singular fields: where an agent's four stage slopes disagree
-by more than half their size *and* that disagreement moves it, over the step, by more than a
-tenth of its distance to the nearest agent it interacts with (two agents 1e-9 apart in the
-``1/r`` repelling field), the step of those agents and of every agent they interact with is
+``rk4`` guards its step against singular fields: where the four places an agent's stage slopes
+would move its output to over the step (``y(x + dt k_s)``) disagree by more than half the
+largest move *and* by more than a tenth of its distance to the nearest agent it interacts with
+(two agents 1e-9 apart in the ``1/r`` repelling field), the step of those agents and of every agent they interact with is
 redone by error-controlled Dormand-Prince 5(4) substeps while the rest of the team moves along
 its own classical step at constant velocity (so a close pair in a team of thousands costs the
 substeps of that pair, and the others keep the classical result bit for bit). Where the
@@ -33,9 +33,10 @@ from .ops import gather_rows
 __all__ = ["euler", "rk4", "dopri5", "implicit_euler", "INTEGRATORS", "RK4_AGREEMENT", "GUARD_SUBSTEPS",
            "GUARD_RTOL", "IMPLICIT_RTOL"]
 
-#: ``rk4`` trusts a step where, for every agent, ``max_{s,s'} |k_s - k_s'| <= RK4_AGREEMENT *
-#: max_s |k_s|`` (stage slopes ``k_s``, largest entry), or ``dt`` times that spread is below
-#: ``1e-9 (1 + |x|)`` or below a tenth of the distance to the nearest interacting agent.
+#: ``rk4`` trusts a step where, for every agent, ``max_{s,s'} |D_s - D_s'| <= RK4_AGREEMENT *
+#: max_s |D_s|`` (``D_s = y(x + dt k_s) - y(x)``: the output moved along the stage slope
+#: ``k_s``, largest entry), or that spread is below ``1e-9 (1 + |y|)`` or below a tenth of the
+#: distance to the nearest interacting agent (outputs, the units that distance is measured in).
 RK4_AGREEMENT = 0.5
 #: Dormand-Prince substeps the guard tries before it treats the step as stiff; it also stops
 #: early where 50 substeps did not triple the time covered (a stiff step advances linearly at
@@ -134,19 +135,26 @@ def _into(e: EdgeIndex, active: torch.Tensor, b: int | None = None) -> EdgeIndex
 
 def _troubled(net: Network, ks, x: torch.Tensor, dt: float, edges) -> torch.Tensor | None:
     """(B, n) bool of the agents whose step is not trusted, or None if every one is (``edges``:
-    :meth:`Network.edges` at ``x``)."""
-    k1, k2, k3, k4 = (kk.detach() for kk in ks)
-    hi = torch.maximum(torch.maximum(k1, k2), torch.maximum(k3, k4))  # (B, n, d), over the stages
-    lo = torch.minimum(torch.minimum(k1, k2), torch.minimum(k3, k4))
+    :meth:`Network.edges` at ``x``).
+
+    The stages are compared by where they would move the agent's output over the step,
+    ``D_s = y(x + dt k_s) - y(x)``: the distance to the nearest agent is measured between
+    outputs, and a state coordinate that is not a position (a unicycle's heading, in rad/s, whose
+    rate ``v / l`` varies fast near a neighbour) moves the output by its own factor (``l``)."""
+    x = x.detach()
+    y0 = net.output(x)
+    D = [net.output(x + dt * kk.detach()) - y0 for kk in ks]  # (B, n, p) each
+    hi = torch.maximum(torch.maximum(D[0], D[1]), torch.maximum(D[2], D[3]))  # over the stages
+    lo = torch.minimum(torch.minimum(D[0], D[1]), torch.minimum(D[2], D[3]))
     spread = (hi - lo).amax(-1)  # (B, n)
     size = torch.maximum(hi.abs(), lo.abs()).amax(-1)
-    ok = (spread <= RK4_AGREEMENT * size) | (dt * spread <= 1e-9 * (1 + x.detach().abs().amax(-1)))
+    ok = (spread <= RK4_AGREEMENT * size) | (spread <= 1e-9 * (1 + y0.abs().amax(-1)))
     if bool(ok.all()):
         return None
     # Is the disagreement large against the distance to the nearest neighbour? Asked of the
     # agents in doubt only (about 100 of 10^5 at the scale benchmark's start), not the team.
-    near = _nearest_neighbour(net, x.detach(), edges, only=~ok)
-    bad = ~(ok | (dt * spread <= 0.1 * near))
+    near = _nearest_neighbour(net, x, edges, only=~ok)
+    bad = ~(ok | (spread <= 0.1 * near))
     return bad if bool(bad.any()) else None
 
 
