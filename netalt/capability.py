@@ -50,12 +50,16 @@ def shifted_rows(rows: RuleRows, c: torch.Tensor) -> RuleRows:
     return RuleRows(H=rows.H, p=rows.p - 2.0 * Hc, s=rows.s + (c * Hc).sum(-1) - (rows.p * c).sum(-1), r=rows.r)
 
 
-def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol: float = 1e-9):
+def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol: float = 1e-9,
+               convex: bool = False):
     """Every agent's capability ``m_i = min_{u in U_i} l_i(u)`` and a minimiser.
 
-    Closed form where ``H = h I`` (after convexification; the minimiser closest to ``target``);
-    elsewhere :func:`_least_value` (eigenvectors of ``H``: the trust-region problem on a ball, the
-    faces of a box, the unconstrained minimum), with the convexified ``H``.
+    Closed form where ``H = h I`` (the minimiser closest to ``target``); elsewhere
+    :func:`_least_value` (eigenvectors of ``H``: the trust-region problem on a ball, the faces
+    of a box, the unconstrained minimum). An indefinite ``H`` is taken as it is (default): the
+    least value of the rule the filter solves exactly (``-inf`` without bounds, where the rule
+    has no minimum and ``u_min`` is ``target``); ``convex=True`` uses its PSD part instead
+    (the rule the team rule and the inclusive inputs minimise), whose least value is higher.
 
     Parameters
     ----------
@@ -63,6 +67,8 @@ def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol
     target : (B, n, m) the input the minimiser is chosen closest to
     bounds : InputBounds
     tol : float
+    convex : bool, keyword-only
+        Minimise the convexified rule (``H`` replaced by its PSD part) instead of the rule.
 
     Returns
     -------
@@ -70,20 +76,64 @@ def capability(rows: RuleRows, target: torch.Tensor, *, bounds: InputBounds, tol
     """
     B, n, m = target.shape
     with torch.no_grad():
-        u, f = least_values(rule_problem(rows, target.detach(), bounds, tol))
+        u, f = least_values(rule_problem(rows, target.detach(), bounds, tol), convex=convex)
     return f.reshape(B, n), u.reshape(B, n, m)
 
 
-def least_values(P: Problem):
-    """``(argmin_U l, min_U l)`` of every agent of ``P``: ``u (N, m)``, ``f (N,)`` (see :func:`capability`)."""
+def least_values(P: Problem, *, convex: bool = True):
+    """``(argmin_U l, min_U l)`` of every agent of ``P``: ``u (N, m)``, ``f (N,)`` (see
+    :func:`capability`); ``convex=False``: the agents with an indefinite ``H`` on the rule as given."""
     u, f = violation_minimiser(P)
-    other = ~P.exact_mask()
-    if bool(other.any()):
-        idx = other.nonzero().squeeze(-1)
-        uq, fq = _least_value(P.subset(idx))
-        u, f = u.clone(), f.clone()
-        u[idx], f[idx] = uq, fq
+    orig = torch.zeros_like(P.convexified) if convex else P.convexified
+    other = ~P.exact_mask() & ~orig
+    u, f = u.clone(), f.clone()
+    for sel, fn in ((other, _least_value), (orig, _least_original)):
+        if bool(sel.any()):
+            idx = sel.nonzero().squeeze(-1)
+            uq, fq = fn(P.subset(idx))
+            u[idx], f[idx] = uq, fq
     return u, f
+
+
+def _least_original(P: Problem):
+    """``min_{u in U} u^T H u + p.u + s`` with ``H`` indefinite (``d_0 < 0``): ``(u (N, m), f (N,))``.
+
+    No bounds: ``-inf`` (``u = u_nom``: no minimiser). A ball: the trust-region problem, whose
+    global minimiser is ``u = -(H + nu I)^{-1} p / 2`` on the sphere with ``nu >= -d_0`` (Moré and
+    Sorensen): ``t = nu + d_0`` by bisection (``|u|`` decreases in ``t``), completed along the
+    eigenvector of ``d_0`` where ``|u| < r`` at ``t = 0`` (the hard case). A box: every face
+    (each coordinate free, at ``lo`` or ``hi``), as for a PSD ``H``.
+    """
+    if P.kind == "box":
+        return _least_value_box(P, P.H)
+    if P.kind == "none":
+        return P.u_nom.clone(), torch.full_like(P.s, -float("inf"))
+    d, V = torch.linalg.eigh(P.H)
+    q = (V.transpose(-1, -2) @ P.p.unsqueeze(-1)).squeeze(-1)
+    r = P.r
+
+    def y_of(t):
+        return -q / (2 * (d - d[:, :1] + t.unsqueeze(-1)).clamp(min=1e-300))
+
+    lo = torch.zeros_like(r)
+    hi = (q.norm(dim=-1) / (2 * r)).clamp(min=1e-300)  # |y(hi)| <= |q| / (2 hi) = r
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        small = y_of(mid).norm(dim=-1) <= r
+        lo, hi = torch.where(small, lo, mid), torch.where(small, mid, hi)
+    y = y_of(hi)
+    # the hard case (|y| < r as t -> 0): the step tau along e_0 onto the sphere, the better root
+    short = (r * r - (y * y).sum(-1)).clamp(min=0)
+    root = torch.sqrt(y[:, 0] ** 2 + short)
+    best = None
+    for tau in (-y[:, 0] + root, -y[:, 0] - root):
+        yt = y.clone()
+        yt[:, 0] = y[:, 0] + tau
+        ft = (d * yt * yt).sum(-1) + (q * yt).sum(-1) + P.s
+        best = (yt, ft) if best is None else (torch.where((ft < best[1]).unsqueeze(-1), yt, best[0]),
+                                              torch.minimum(ft, best[1]))
+    u = (V @ best[0].unsqueeze(-1)).squeeze(-1)
+    return u, P.rule(u, convex=False)
 
 
 def _least_value(P: Problem):
@@ -100,13 +150,20 @@ def _least_value(P: Problem):
 
     zero = torch.zeros(P.N, dtype=q.dtype)
     unbounded = (flat & (q.abs() > 1e-12 * (1 + q.abs().amax(-1, keepdim=True)))).any(-1)
+    # the minimisers without U: c0 (least norm) plus the flat directions; the one closest to
+    # the target adds the target's flat part
+    c0 = u_of(zero)
+    tf = (V @ (flat.to(q.dtype) * (V.transpose(-1, -2) @ P.u_nom.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1)
     if P.kind == "none":
-        u = u_of(zero)
+        u = c0 + tf
         f = P.rule(u, convex=True)
         return u, torch.where(unbounded, torch.full_like(f, -float("inf")), f)
     if P.kind == "norm":
-        u0 = u_of(zero)
-        inside = ~unbounded & (u0.norm(dim=-1) <= P.r)
+        inside = ~unbounded & (c0.norm(dim=-1) <= P.r)
+        # inside: the minimisers in the ball are a ball of the flat directions around c0 (c0 is
+        # orthogonal to them); the closest to the target is c0 + tf pulled back into it
+        room = (P.r ** 2 - (c0 * c0).sum(-1)).clamp(min=0).sqrt()
+        u0 = c0 + tf * (room / tf.norm(dim=-1).clamp(min=1e-300)).clamp(max=1.0).unsqueeze(-1)
         lo, hi = zero.clone(), torch.ones_like(zero)
         for _ in range(2100):  # |u(nu)| decreases in nu: find nu with |u(nu)| <= r
             small = u_of(hi).norm(dim=-1) <= P.r
@@ -122,26 +179,38 @@ def _least_value(P: Problem):
     return _least_value_box(P)
 
 
-def _least_value_box(P: Problem):
-    """Box ``U``: the least value over every face (each coordinate free, at ``lo`` or at ``hi``)."""
-    N, m = P.N, P.m
-    best_f = torch.full((N,), float("inf"), dtype=P.p.dtype)
-    best_u = P.project_U(P.u_nom)
-    A = P.Hc
-    for pattern in itertools.product((0, 1, 2), repeat=m):  # 0 free, 1 lower, 2 upper
+def _least_value_box(P: Problem, H: torch.Tensor | None = None):
+    """Box ``U``: the least value over every face (each coordinate free, at ``lo`` or at ``hi``)
+    of the rule with ``H`` (default the convexified ``Hc``). Also exact for an indefinite ``H``:
+    the minimiser is a stationary point in the relative interior of some face (or a vertex),
+    and every candidate is a point of the box."""
+    cands = []
+    A = P.Hc if H is None else H
+    t = P.u_nom
+    for pattern in itertools.product((0, 1, 2), repeat=P.m):  # 0 free, 1 lower, 2 upper
         pat = torch.tensor(pattern)
         fixed = pat > 0
         u = torch.where(pat == 1, P.lo, torch.where(pat == 2, P.hi, torch.zeros_like(P.lo)))
         if bool((~fixed).any()):
             F = (~fixed).nonzero().squeeze(-1)
             C = fixed.nonzero().squeeze(-1)
+            AFF = 2 * A[:, F][:, :, F]
             rhs = -(P.p[:, F] + 2 * (A[:, F][:, :, C] @ u[:, C].unsqueeze(-1)).squeeze(-1))
-            uF = (torch.linalg.pinv(2 * A[:, F][:, :, F]) @ rhs.unsqueeze(-1)).squeeze(-1)
+            # the face's stationary point closest to the target (the least-norm correction from it)
+            res = rhs - (AFF @ t[:, F].unsqueeze(-1)).squeeze(-1)
+            uF = t[:, F] + (torch.linalg.pinv(AFF) @ res.unsqueeze(-1)).squeeze(-1)
             u = u.clone()
             u[:, F] = uF
         ok = (u >= P.lo - 1e-12).all(-1) & (u <= P.hi + 1e-12).all(-1)
-        f = P.rule(u.clamp(min=P.lo, max=P.hi), convex=True)
-        better = ok & (f < best_f)
-        best_f = torch.where(better, f, best_f)
-        best_u = torch.where(better.unsqueeze(-1), u.clamp(min=P.lo, max=P.hi), best_u)
-    return best_u, best_f
+        u = u.clamp(min=P.lo, max=P.hi)
+        f = torch.where(ok, P.rule(u, convex=H is None), torch.full_like(u[:, 0], float("inf")))
+        cands.append((u, f))
+    us = torch.stack([c[0] for c in cands], 1)  # (N, faces, m)
+    fs = torch.stack([c[1] for c in cands], 1)
+    best = fs.amin(1, keepdim=True)
+    # among the faces whose value is the least (to rounding), the point closest to the target
+    tie = fs <= best + 1e-12 * (1 + best.abs())
+    dist = torch.where(tie, ((us - t.unsqueeze(1)) ** 2).sum(-1), torch.full_like(fs, float("inf")))
+    k = dist.argmin(1)
+    ar = torch.arange(P.N, device=t.device)
+    return us[ar, k], fs[ar, k]

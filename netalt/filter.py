@@ -11,11 +11,12 @@ import torch
 
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .barriers.rows import support_fn
-from .capability import batch_bounds, capability
+from .capability import batch_bounds
 from .checks import is_choice
 from .edges import EdgeIndex
 from .lookahead import horizon_cross_g, with_horizon
 from .importance import Importance
+from .inclusive import inclusive_inputs
 from .network import Network
 from .nominal import MinNormCLF, NominalController
 from .qp import SOLVERS, InputBounds, QPResult, solve
@@ -98,7 +99,9 @@ class HamiltonFilter:
         the input that makes its rule's left side (its own ``b_i`` plus its weighted effect on
         the others) least, closest to ``u_nom`` where that is not unique; the paper's filter
         applies it only where the rule is infeasible.  With exact accounting this minimises
-        ``sum_i w_i phi2_i`` over ``U`` (docs/platoon.md, "Inclusive-fitness inputs").
+        ``sum_i w_i phi2_i`` over ``U`` (docs/platoon.md, "Inclusive-fitness inputs"). Solved
+        once, no QP (:func:`netalt.inclusive.inclusive_inputs`: ``FilterOutput.qp`` is its verdict at
+        the applied input); differentiable (``create_graph``) by implicit differentiation.
     barriers : sequence of Barrier
         Safety constraints (:mod:`netalt.barriers`), hard rows ``A u <= b`` of every QP, the
         baseline's too; where a barrier and the rule cannot both hold the rule is relaxed
@@ -208,17 +211,12 @@ class HamiltonFilter:
             # |v - target|^2 + d |u - u_prev|^2 = (1 + d) |v - (target + d (u_prev + c)) / (1 + d)|^2 + const
             target = (target + self.rule.damping * _shift(u_prev, c)) / (1 + self.rule.damping)
         qrows = rows if c is None else _in_command(rows, c)
-        res = solve(
-            qrows.H.reshape(B * n, m, m),
-            qrows.p.reshape(B * n, m),
-            qrows.s.reshape(B * n),
-            target.reshape(B * n, m),
-            bounds=batch_bounds(self.bounds, B, n),
-            solver=self.solver,
-        )
-        v = res.u.reshape(B, n, m)
-        if self.objective == "inclusive":  # the rule's minimiser over U (res keeps the QP's verdict)
-            v = capability(qrows, target, bounds=self.bounds)[1].to(v.dtype)
+        if self.objective == "inclusive":  # the rule's minimiser over U, solved once (netalt.inclusive)
+            v, res = inclusive_inputs(qrows, target, bounds=self.bounds)
+        else:
+            res = solve(qrows.H.reshape(B * n, m, m), qrows.p.reshape(B * n, m), qrows.s.reshape(B * n),
+                        target.reshape(B * n, m), bounds=batch_bounds(self.bounds, B, n), solver=self.solver)
+            v = res.u.reshape(B, n, m)
         team = None
         if self.rule.team != "off":
             team = team_inputs(qrows, w, target, v, bounds=self.bounds, mode=self.rule.team, edges=terms.edges)

@@ -93,9 +93,9 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
     w = out.weights
     sum_w = (w * parts.phi2).sum(-1)
     with torch.no_grad():
-        if out.team is not None:
-            mcap = out.team.capability
-        elif on_command and out.command is not None:
+        # the rule as given, an indefinite H included (the team rule's own capability is that of
+        # the convexified rule, which is higher: it called rules infeasible that the QP meets)
+        if on_command and out.command is not None:
             c = out.command - out.u
             mcap, _ = capability(shifted_rows(out.rows, c), out.command, bounds=bounds, tol=tol)
         else:

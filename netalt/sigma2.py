@@ -44,7 +44,7 @@ def _cap(rows, dp, ds, delta, target, bounds, c, tol):
     r = _rows_at(rows, dp, ds, delta)
     if c is not None:
         r = shifted_rows(r, c)
-    m, _ = capability(r, target, bounds=bounds, tol=tol)
+    m, _ = capability(r, target, bounds=bounds, tol=tol, convex=True)  # the convexified rule, as before
     return m
 
 
