@@ -250,13 +250,19 @@ class QpthSolver(QPSolver):
         Pd = detached(P) if grad else P
         acc = _Acc(P)
         with torch.no_grad():
-            _qpth.run(Pd, acc, tol, max_iter)
-            # the SQP solves the convexified rule; the agents with an indefinite H whose
-            # original problem the exact solver proves optimal get that answer (solver 0)
+            # the SQP solves the convexified rule: the agents with an indefinite H whose original
+            # problem the exact solver proves optimal take that answer (solver 0) and are left
+            # out of the SQP's batch (its answer for them was discarded)
             ug, orig = _indefinite_exact(Pd, nonconvex)
-            acc.u = torch.where(orig.unsqueeze(-1), ug, acc.u)
-            acc.feasible = acc.feasible | orig
-            acc.fallback = torch.where(orig, int(Fallback.NONE), acc.fallback.long()).to(torch.int8)
+            rest = (~orig).nonzero().squeeze(-1)
+            sub = acc if rest.numel() == P.N else _Acc(Pd.subset(rest))
+            _qpth.run(Pd if sub is acc else Pd.subset(rest), sub, tol, max_iter)
+            if sub is not acc:
+                acc.u, acc.feasible = ug.clone(), orig.clone()
+                acc.u[rest], acc.feasible[rest], acc.fallback[rest] = sub.u, sub.feasible, sub.fallback
+                acc.iterations, acc.cut_iters, acc.qpth_calls = sub.iterations, sub.cut_iters, sub.qpth_calls
+                acc.info.update(sub.info)
+            acc.info["qpth_batch"] = int(rest.numel())
         if grad:
             # the derivative belongs to the optimum, not to the method that found it: a
             # certified qpth answer (or the exact answer that replaced it) gets the same
