@@ -18,7 +18,7 @@ from ._common import Problem
 from ._certify import primal_ok, refine, restore, term_sizes
 from ._ipm import jacobian
 from ._ipm import Conic, certify, ipm, polish, values
-from ._scale import Scaled
+from ._scale import TRUST_FACTOR, Scaled
 from .types import Fallback
 
 __all__ = ["solve_general", "CERT_TOL"]
@@ -64,17 +64,30 @@ def _certified_solve(K: Conic, tol: float):
 
 def _refine_centred(K: Conic, tol: float):
     """Newton polish from ``e = 0`` of a problem centred on a candidate (active set and
-    least-squares multipliers read there), and its certificate: ``(e, ok)``."""
+    least-squares multipliers read there, rows within 1e-9 of their terms active, then 1e-6
+    and 1e-4 for the agents not certified: an interior point stopped early leaves active rows
+    slightly negative), and its certificate: ``(e, ok)``."""
     N, m = K.phi.shape
     e = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
-    act = values(K, e) >= -1e-9 * term_sizes(K, e)
-    J = jacobian(K, e) * act.unsqueeze(-1).to(e.dtype)
-    z = torch.linalg.lstsq(J.transpose(-1, -2), -K.phi.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
-    z = z * act.to(e.dtype)
-    e1, z1, okp = polish(K, e, z, act, iters=3)
-    ok1 = certify(K, e1, z1, tol=tol)[0] & okp
-    ok0 = certify(K, e, z, tol=tol)[0]
-    return torch.where(ok1[:, None], e1, e), ok1 | ok0
+    e_out = e.clone()
+    ok = torch.zeros(N, dtype=torch.bool, device=e.device)
+    vals, sizes, jac = values(K, e), term_sizes(K, e), jacobian(K, e)
+    for act_tol in (1e-9, 1e-6, 1e-4):
+        idx = (~ok).nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            break
+        Ki = K.subset(idx)
+        ei = e[idx]
+        act = vals[idx] >= -act_tol * sizes[idx]
+        J = jac[idx] * act.unsqueeze(-1).to(e.dtype)
+        z = torch.linalg.lstsq(J.transpose(-1, -2), -Ki.phi.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
+        z = z * act.to(e.dtype)
+        e1, z1, okp = polish(Ki, ei, z, act, iters=3)
+        ok1 = certify(Ki, e1, z1, tol=tol)[0] & okp
+        ok0 = certify(Ki, ei, z, tol=tol)[0] if act_tol == 1e-9 else torch.zeros_like(ok1)
+        e_out[idx] = torch.where(ok1[:, None], e1, ei)
+        ok[idx] = ok1 | ok0
+    return e_out, ok
 
 
 def _violation_of(P: Problem, u: torch.Tensor) -> torch.Tensor:
@@ -96,8 +109,11 @@ def _drop_rule(K: Conic) -> Conic:
 
 def _violation_problem(K: Conic) -> Conic:
     """min rule over the other constraints of ``K`` (the rule becomes the objective)."""
+    # the rows' rounding sizes at the centre go along: without them a row active at a
+    # centred candidate (value ~ rounding) is judged against its own rounding and looks far
+    # inactive or violated (the trust ball and an extra row of campaign seed 12 agent 183)
     return Conic(F=K.Q[:, 0], phi=K.a[:, 0], Q=K.Q[:, 1:], a=K.a[:, 1:], d=K.d[:, 1:], G=K.G, h=K.h,
-                 f0=K.d[:, 0])
+                 f0=K.d[:, 0], size=None if K.size is None else K.size[:, 1:])
 
 
 def _shift_rule(K: Conic, level: torch.Tensor) -> Conic:
@@ -124,9 +140,16 @@ def _violation_minimiser(P: Problem, S: Scaled):
     ev, _, ok, it = _certified_solve(_violation_problem(S.conic), CERT_TOL)
     u = S.to_u(ev)
     n_it = int(it.max()) if it.numel() else 0
+    # the translated coordinates measure the objective against its terms at u_t: with u_t far
+    # from U (a rank-one rule of 1e3, |p| 1e-6) a face 3e-3 above the least violation passed;
+    # the certificate that counts is the one centred on the answer
+    idx = ok.nonzero().squeeze(-1)
+    if idx.numel():
+        Sc = Scaled(P.subset(idx), trust=S.trust, centre=u[idx], trust_factor=S.trust_factor)
+        ok[idx] = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)[1]
     idx = (~ok).nonzero().squeeze(-1)
     if idx.numel():
-        Sv = Scaled(P.subset(idx), trust=S.trust, translate=False)
+        Sv = Scaled(P.subset(idx), trust=S.trust, translate=False, trust_factor=S.trust_factor)
         e2, _, ok2, it2 = _certified_solve(_violation_problem(Sv.conic), CERT_TOL)
         u[idx] = torch.where(ok2[:, None], Sv.to_u(e2), u[idx])
         ok[idx] = ok2
@@ -147,6 +170,110 @@ def _constant_rules(K: Conic, P: Problem, tol: float):
     return K, const_bad
 
 
+def _stage1(Pi: Problem, Si: Scaled):
+    """The certified violation minimiser of every agent of ``Pi`` (coordinates ``Si``):
+    ``(uv, okv, fstar, fterms, n_it)``, ``fstar`` the least violation in ``Si``'s units and
+    ``fterms`` the size of its terms."""
+    Ki = Si.conic
+    uv, okv, n_it = _violation_minimiser(Pi, Si)
+    Sc = Scaled(Pi, trust=Si.trust, centre=uv, trust_factor=Si.trust_factor)
+    ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
+    uv = torch.where(okc[:, None], Sc.to_u(ec), uv)
+    okv = okv | okc
+    ev = Si.to_e(uv)
+    Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
+    fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
+    fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)
+              + dr.abs())
+    return uv, okv, fstar, fterms, n_it
+
+
+#: trust balls tried, in units of the documented one, before an infeasible verdict without
+#: bounds stands (where the documented ball is active at the violation minimiser)
+_FAR_FACTORS = (1e4, 1e8)
+
+
+def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
+    """``(u, ok)``: the certified optimum of agents without bounds whose violation minimiser
+    ``uv`` lies on the trust ball (radius ``R``) with the rule still violated, found from a
+    point meeting the rule in a larger ball. Why: with a rank-deficient ``H+`` and ``|p| ~
+    1e-4`` the feasible set lay 7e4 from u_t (2000 trust radii): the trust ball decided the
+    verdict (false "infeasible", campaign seed 12 agent 228). The main problem is then solved
+    in coordinates centred on that point (its distance sets the scale)."""
+    u = uv.clone()
+    ok = torch.zeros(P.N, dtype=torch.bool, device=uv.device)
+    cand = (uv - P.u_nom).norm(dim=-1) >= R * (1 - 1e-6)
+    for factor in _FAR_FACTORS:
+        idx = (cand & ~ok).nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            break
+        Pj = P.subset(idx)
+        Sb = Scaled(Pj, trust=True, trust_factor=TRUST_FACTOR * factor)
+        ub, okb, _ = _violation_minimiser(Pj, Sb)
+        found = okb & (Pj.rule(ub, convex=True) <= 0)
+        jf = found.nonzero().squeeze(-1)
+        if jf.numel() == 0:
+            continue
+        Pf = Pj.subset(jf)
+        Sm = Scaled(Pf, centre=ub[jf])
+        e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
+        uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
+        sel = idx[jf]
+        u[sel] = torch.where(okf[:, None], uf, u[sel])
+        ok[sel] = okf
+    return u, ok
+
+
+def _lexicographic(Pi: Problem, tol: float):
+    """Stages 2 and 3 of the module docstring for agents ``Pi`` the main problem did not
+    certify: ``(u, feas_ok, inf_ok, n_it)`` (neither: the safe input)."""
+    Si = Scaled(Pi, trust=(Pi.kind == "none"))
+    Ki = Si.conic
+    uv, okv, fstar, fterms, n_it = _stage1(Pi, Si)
+    # infeasible: the least violation exceeds tol in the rule's units (the caller's
+    # absolute tolerance) and the rounding level of its terms
+    # (both judged in untranslated coordinates, free of the translation's cancellation)
+    f_abs = Pi.rule(uv, convex=True)
+    infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
+    far_u, far_ok = uv, torch.zeros_like(infeas)
+    if Si.trust and bool(infeas.any()):
+        far_u, far_ok = _far_feasible(Pi, uv, Si.trust_radius(), tol)
+        infeas = infeas & ~far_ok
+    # the least violation where it is positive: infeasible agents, and those whose least
+    # violation is within tol (a rule ball of radius ~1e-6, or empty by 1e-11: the rule is
+    # met to tol only at its violation minimiser; level 0 left stage 2 empty, and the
+    # answer was the safe input, violating the rule by up to 4)
+    level = fstar.clamp(min=0) + _SLACK * fterms
+    e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
+    n_it = max(n_it, int(it2.max()))
+    ok2 = ok2 & okv
+    u2 = Si.to_u(e2)
+    # feasible (to tol): certify the stage-2 answer as the main problem's, centred on it
+    u2r, ok2r = refine(Pi, u2, CERT_TOL)
+    held = ok2 & (Pi.rule(u2, convex=True) <= tol) & primal_ok(Pi, u2, CERT_TOL, skip_rule=True)
+    feas_ok = (okv & ~infeas & ~far_ok & (ok2r | held)) | far_ok
+    u_feas = torch.where(far_ok[:, None], far_u, torch.where(ok2r[:, None], u2r, u2))
+    # infeasible: the stage-2 answer (U and rows exact), or where stage 2 is degenerate (a
+    # unique violation minimiser leaves it a tiny ball) the certified minimiser of stage 1
+    u2s = restore(Pi, u2, skip_rule=True)
+    s2 = ok2 & primal_ok(Pi, u2s, CERT_TOL, skip_rule=True)
+    # stage 2 must not violate the rule more than the certified minimiser does
+    v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
+    sz = Scaled(Pi, translate=False)
+    t2 = term_sizes(sz.conic, sz.to_e(uv))[:, 0]
+    s2 = s2 & (v2 <= vv + 1e-13 * t2)
+    uvs = restore(Pi, uv, skip_rule=True)
+    # a certified least violation above tol but within the rounding of the rule's terms
+    # (|u| ~ 1e9 at the trust ball: 4e7 against terms of 3e18) is not "feasible to
+    # rounding" unless stage 2 certifies a point: it is reported infeasible with the
+    # certified minimiser (before: the unverified safe input)
+    undecided = okv & ~infeas & ~feas_ok & ~(f_abs <= tol)
+    inf_ok = okv & (infeas | undecided) & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
+    u_inf = torch.where(s2[:, None], u2s, uvs)
+    ui = torch.where(feas_ok[:, None], u_feas, torch.where(inf_ok[:, None], u_inf, Pi.project_U(Pi.u_nom)))
+    return ui, feas_ok, inf_ok, n_it
+
+
 def solve_general(P: Problem, tol: float):
     """Solve every agent of ``P`` (any H, U, rows).
 
@@ -155,8 +282,6 @@ def solve_general(P: Problem, tol: float):
     u : (N, m); feasible : (N,) bool; fallback : (N,) int8 (``Fallback`` codes);
     iters : int, the most interior-point iterations an agent needed
     """
-    N, m = P.N, P.m
-    dev = P.u_nom.device
     S = Scaled(P)
     K, const_bad = _constant_rules(S.conic, P, tol)
     e, z, ok, it = _certified_solve(K, CERT_TOL)
@@ -164,59 +289,14 @@ def solve_general(P: Problem, tol: float):
     fallback = torch.where(const_bad, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
     # polish and certify again centred on the answer: the translation to u_t leaves
     # cancellation in the constraint values when u_t is far from the answer
-    u, okc = refine(P, S.to_u(e), CERT_TOL)
-    ok = okc
+    u, ok = refine(P, S.to_u(e), CERT_TOL)
     feasible = ok & ~const_bad
     todo = ~ok
     if bool(todo.any()):
         idx = todo.nonzero().squeeze(-1)
-        Pi = P.subset(idx)
-        Si = Scaled(Pi, trust=(P.kind == "none"))
-        Ki = Si.conic
-        uv, okv, itv = _violation_minimiser(Pi, Si)
-        n_it = max(n_it, itv)
-        Sc = Scaled(Pi, trust=Si.trust, centre=uv)
-        ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
-        uv = torch.where(okc[:, None], Sc.to_u(ec), uv)
-        okv = okv | okc
-        ev = Si.to_e(uv)
-        Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
-        fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
-        fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)
-                  + dr.abs())
-        # infeasible: the least violation exceeds tol in the rule's units (the caller's
-        # absolute tolerance) and the rounding level of its terms
-        # (both judged in untranslated coordinates, free of the translation's cancellation)
-        f_abs = Pi.rule(uv, convex=True)
-        infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
-        # the least violation where it is positive: infeasible agents, and those whose least
-        # violation is within tol (a rule ball of radius ~1e-6, or empty by 1e-11: the rule is
-        # met to tol only at its violation minimiser; level 0 left stage 2 empty, and the
-        # answer was the safe input, violating the rule by up to 4)
-        level = fstar.clamp(min=0) + _SLACK * fterms
-        e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
-        n_it = max(n_it, int(it2.max()))
-        ok2 = ok2 & okv
-        u2 = Si.to_u(e2)
-        # feasible (to tol): certify the stage-2 answer as the main problem's, centred on it
-        u2r, ok2r = refine(Pi, u2, CERT_TOL)
-        held = ok2 & (Pi.rule(u2, convex=True) <= tol) & primal_ok(Pi, u2, CERT_TOL, skip_rule=True)
-        feas_ok = okv & ~infeas & (ok2r | held)
-        u_feas = torch.where(ok2r[:, None], u2r, u2)
-        # infeasible: the stage-2 answer (U and rows exact), or where stage 2 is degenerate (a
-        # unique violation minimiser leaves it a tiny ball) the certified minimiser of stage 1
-        u2s = restore(Pi, u2, skip_rule=True)
-        s2 = ok2 & primal_ok(Pi, u2s, CERT_TOL, skip_rule=True)
-        # stage 2 must not violate the rule more than the certified minimiser does
-        v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
-        sz = Scaled(Pi, translate=False)
-        t2 = term_sizes(sz.conic, sz.to_e(uv))[:, 0]
-        s2 = s2 & (v2 <= vv + 1e-13 * t2)
-        uvs = restore(Pi, uv, skip_rule=True)
-        inf_ok = okv & infeas & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
-        u_inf = torch.where(s2[:, None], u2s, uvs)
+        ui, feas_ok, inf_ok, itl = _lexicographic(P.subset(idx), tol)
+        n_it = max(n_it, itl)
         cb = const_bad[idx]
-        ui = torch.where(feas_ok[:, None], u_feas, torch.where(inf_ok[:, None], u_inf, Pi.project_U(Pi.u_nom)))
         u[idx] = ui
         feasible[idx] = feas_ok & ~cb
         fallback[idx] = torch.where(feas_ok & ~cb, int(Fallback.NONE),

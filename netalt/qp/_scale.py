@@ -54,10 +54,12 @@ class Scaled:
 
     Attributes: ``es`` (N,) exponent of sigma, ``et`` (N,) exponent of tau, ``y`` (N, m) the
     target, ``c`` (N, m) the centre, ``conic`` the main problem (objective
-    ``|e + (c - y)/tau|^2``), ``trust`` whether a trust ball was appended.
+    ``|e + (c - y)/tau|^2``), ``trust`` whether a trust ball was appended (radius
+    ``trust_factor * max(|u_t|, first-order distance)``, see :meth:`trust_radius`).
     """
 
-    def __init__(self, P: Problem, *, trust: bool = False, translate: bool = True, centre=None):
+    def __init__(self, P: Problem, *, trust: bool = False, translate: bool = True, centre=None,
+                 trust_factor: float = TRUST_FACTOR):
         N, m = P.N, P.m
         dt, dev = P.u_nom.dtype, P.u_nom.device
         mag = P.u_nom.abs().amax(-1)
@@ -113,7 +115,7 @@ class Scaled:
             sizes.append(szb)
         off = _ld(c - y, -et)  # objective |e + off|^2
         if trust:  # |u - u_t| <= R: in e, |e + off|^2 <= (R / tau)^2
-            R = TRUST_FACTOR * torch.maximum(torch.linalg.vector_norm(y, dim=-1), d_y) / tau
+            R = trust_factor * torch.maximum(torch.linalg.vector_norm(y, dim=-1), d_y) / tau
             R = torch.where(R > 0, R, torch.ones_like(R))
             R2 = (R * R)[:, None]
             Qs.append(eye / R2[..., None])
@@ -125,7 +127,7 @@ class Scaled:
         self.conic = Conic(F=eye.clone(), phi=2 * off, Q=torch.stack(Qs, 1), a=torch.stack(As, 1),
                            d=torch.stack(Ds, 1), G=G, h=h, f0=(off * off).sum(-1),
                            size=torch.cat(sizes, 1))
-        self.trust = trust
+        self.trust, self.trust_factor = trust, trust_factor
 
     @staticmethod
     def _linear_rows(P, c, et, lo1, hi1, b1):
@@ -178,7 +180,7 @@ class Scaled:
     def trust_radius(self) -> torch.Tensor:
         """``(N,)``: the radius of the trust ball around u_t in u units,
         ``TRUST_FACTOR * max(|u_t|, first-order distance to the violated constraints)``."""
-        r = TRUST_FACTOR * torch.maximum(torch.linalg.vector_norm(self.y, dim=-1), self.d_y)
+        r = self.trust_factor * torch.maximum(torch.linalg.vector_norm(self.y, dim=-1), self.d_y)
         return _ld(r, self.es)
 
     def to_u(self, e: torch.Tensor) -> torch.Tensor:
