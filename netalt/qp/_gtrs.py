@@ -10,11 +10,12 @@ Lagrangian ``L`` is then a convex quadratic whose gradient vanishes at ``u``.
 Per agent, in the eigenbasis ``H = V diag(d) V^T`` (``d`` ascending, ``d_0 < 0``):
 ``y(lam) = (a - lam q / 2) / (1 + lam d)`` with ``a = V^T u_t``, ``q = V^T p``, on
 ``0 <= lam < 1/|d_0|`` (where ``I + lam H`` is PD). ``phi(lam) = g(y(lam))`` decreases
-(``phi' = -grad^T (I + lam H)^{-1} grad / 2``), so its root is found by bisection for all
-agents at once. The multiplier is parametrised by ``rho``: ``lam |d_0| = rho / (1 + rho)``,
+(``phi' = -grad^T (I + lam H)^{-1} grad / 2``), so its root is found for all agents at once
+by a bracketed search (:func:`smallest_feasible_newton`). The multiplier is parametrised by ``rho``: ``lam |d_0| = rho / (1 + rho)``,
 so that ``1 + lam d_0 = 1 / (1 + rho)`` is computed without cancellation however close the
 root is to the end of the interval (``rho`` up to 2^60); ``rho``'s binary exponent is bisected
-first, then ``rho`` within its octave. When ``phi`` stays positive up to the end (the hard case:
+first, then ``rho`` is found within its octave by safeguarded Newton steps (``phi`` in ``rho`` is
+a sum of ratios of polynomials of degree two and one, its slope a sum of terms of one sign). When ``phi`` stays positive up to the end (the hard case:
 ``a - lam q/2`` has no component on ``d_0``'s eigenvector there) the answer is ``y`` at the end
 plus the step along that eigenvector that makes ``g = 0`` (either root is optimal; the one
 with the smaller objective is taken, which also settles the near-hard case).
@@ -35,7 +36,7 @@ from ._common import Problem
 from ._scale import binary_exponent as _exp
 from ._scale import times_pow2 as _ld
 
-__all__ = ["solve_unbounded", "smallest_feasible", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
+__all__ = ["solve_unbounded", "smallest_feasible", "smallest_feasible_newton", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
            "fixed_sum"]
 
 _EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last bit
@@ -130,6 +131,95 @@ def smallest_feasible(g_at, args, *, exp_lo: int, exp_hi: int, bisections: int) 
     return hi
 
 
+def _g_and_slope(rho, d, a, q, s):
+    """The rule's value at ``y(rho)`` (the same numbers as :func:`_g_at`) and its derivative
+    in ``rho``: ``dphi/dlam = -sum_i grad_i^2 / (2 (1 + lam d_i))`` times ``dlam/drho = 1 /
+    (|d_0| (1 + rho)^2)``, a sum of non-negative terms (no cancellation). Each ``(N,)``."""
+    y = _y_of(rho, d, a, q)
+    mu, nu = rho / (1 + rho), 1 / (1 + rho)
+    dn = -d[:, 0]
+    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - d[:, :1]) / dn.unsqueeze(-1)
+    grad = 2 * d * y + q
+    slope = -_sum(grad * grad / den) / (2 * dn * (1 + rho) * (1 + rho))
+    size = _sum(d.abs() * y * y) + _sum((q * y).abs()) + s.abs()
+    return _g(y, d, q, s), slope, size
+
+
+def _exponent_bracket(g_at, args, one, exp_lo: int, exp_hi: int):
+    """Per agent, ``2^k`` infeasible and ``2^(k+1)`` feasible, ``k`` in ``[exp_lo, exp_hi)``, by
+    bisection of the binary exponent (powers of two, exact; as :func:`smallest_feasible`), with
+    the rule's values at both ends (one more evaluation for the end never tried, ``2^exp_lo``
+    or ``2^exp_hi``). Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
+    klo = torch.full_like(one, float(exp_lo))
+    khi = torch.full_like(one, float(exp_hi))
+    flo = fhi = torch.full_like(one, float("nan"))
+    while bool((khi - klo > 1).any()):
+        kmid = torch.floor(0.5 * (klo + khi))
+        live = khi - klo > 1
+        val = g_at(torch.ldexp(one, kmid), *args)
+        ok, no = live & (val <= 0), live & ~(val <= 0)
+        khi, fhi = torch.where(ok, kmid, khi), torch.where(ok, val, fhi)
+        klo, flo = torch.where(no, kmid, klo), torch.where(no, val, flo)
+    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
+    untried = torch.isnan(flo)
+    v0 = g_at(torch.where(untried, lo, hi), *args)
+    return lo, hi, torch.where(untried, v0, flo), torch.where(torch.isnan(fhi), v0, fhi)
+
+
+def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """``lo`` and ``hi`` are adjacent doubles (or equal): their midpoint rounds to one of them."""
+    mid = 0.5 * (lo + hi)
+    return (mid == lo) | (mid == hi)
+
+
+def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, max_steps: int) -> torch.Tensor:
+    """:func:`smallest_feasible` (the same answer: the smallest double ``t`` with ``g_at(t,
+    *args) <= 0``, up to the rounding of ``g`` near its root), with Newton steps
+    within the octave instead of bisections: the exponent is bisected (~11 evaluations),
+    then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
+    ulp towards the root (so that the other end closes in once Newton has converged), a
+    bisection where it leaves the bracket, where the step did not halve in two steps (rounding
+    noise in ``g`` near its root, a kink), in the last 8 ulps and after ``max_steps``, until
+    ``lo`` and ``hi`` are adjacent doubles or a feasible point's ``g`` is within its rounding
+    (``2^-48`` of the size of its terms) of 0. ``g_slope(t, *args)``: ``(g, dg/dt, size of
+    g's terms)``, with ``g`` the same numbers as ``g_at`` (:func:`_g_and_slope`). (Measured
+    against the bisection on the indefinite rules: answers within 1e-14 relative, 4-6 Newton
+    steps on the unicycles' rules; the eigenbasis solve of a convexified rule keeps the
+    bisection: its far feasible sets, ``|y| ~ 1e15``, are certified only at the bisection's
+    last-bit root.)
+    Only ``+, *, /`` and an agent's own values decide its steps (an agent whose bracket is
+    closed is frozen), so its answer does not depend on its batch. Returns ``(N,)``."""
+    one = torch.ones(args[0].shape[0], dtype=args[0].dtype, device=args[0].device)
+    lo, hi, flo, fhi = _exponent_bracket(g_at, args, one, exp_lo, exp_hi)
+    low_ok = flo <= 0  # 2^exp_lo feasible: 2^exp_lo, as the bisection gives
+    hi = torch.where(low_ok, lo, hi)
+    done = low_ok | ~(fhi <= 0) | _adjacent(lo, hi)  # ~(fhi <= 0): none feasible, 2^exp_hi
+    t = (lo * fhi - hi * flo) / (fhi - flo)  # the first point: false position
+    steps = [hi - lo] * 2  # the last two step lengths
+    for it in range(4 * max_steps):
+        if bool(done.all()):
+            break
+        t = torch.where(torch.isfinite(t) & (t > lo) & (t < hi), t, 0.5 * (lo + hi))
+        f, fp, size = g_slope(t, *args)
+        ok, no = (f <= 0) & ~done, ~(f <= 0) & ~done
+        hi, lo = torch.where(ok, t, hi), torch.where(no, t, lo)
+        # closed, or a feasible point whose value is within the rounding of g of 0 (the root
+        # is then within that rounding over the slope of it: bisecting on would be choosing
+        # between doubles whose g differ by rounding only)
+        done = done | _adjacent(lo, hi) | ok & (f >= -(2.0**-48) * size)
+        tiny = hi * 2.0**-52
+        # Newton, at least an ulp towards the root: past it once Newton has converged
+        nt = t - f / fp
+        nt = torch.where(ok, torch.minimum(nt, t - tiny), torch.maximum(nt, t + tiny))
+        step = (nt - t).abs()
+        mid = 0.5 * (lo + hi)
+        slow = (step > 0.5 * steps[0]) & (it >= 2)
+        bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | slow | (hi - lo <= 8 * tiny) | (it >= max_steps)
+        t = torch.where(bisect, mid, nt)
+        steps = [steps[1], torch.where(bisect, 0.5 * (hi - lo), step)]
+    return hi
+
+
 def solve_unbounded(P: Problem):
     """The global minimiser of ``|u - u_t|^2`` s.t. the original rule, over all of ``R^m``,
     for agents of ``P`` whose ``H`` has a negative eigenvalue.
@@ -143,10 +233,11 @@ def solve_unbounded(P: Problem):
     d, V, a, q, s, es, _ = scaled_eig(P)
     inactive = _g(a, d, q, s) <= 0
     # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf): its binary exponent by bisection (powers
-    # of two, exact), then rho itself within its octave; only +, *, / (correctly rounded in
-    # every code path: transcendental functions may round differently in torch's vectorised
-    # and scalar loops, i.e. for another batch size)
-    hi = smallest_feasible(_g_at, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS)
+    # of two, exact), then rho itself within its octave by Newton; only +, *, / (correctly
+    # rounded in every code path: transcendental functions may round differently in torch's
+    # vectorised and scalar loops, i.e. for another batch size)
+    hi = smallest_feasible_newton(_g_at, _g_and_slope, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI,
+                                  max_steps=_BISECTIONS)
     y = _y_of(hi, d, a, q)
     gy = _g(y, d, q, s)
     hard = (gy > 0) & ~inactive
