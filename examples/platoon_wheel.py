@@ -17,6 +17,7 @@ helpers' arrivals and how often the barrier changed an input or relaxed the rule
     python examples/platoon_wheel.py --study --out results/platoon_wheel   # w_L/w_h sweep, figure
     python examples/platoon_wheel.py --ratios 1e3 1e4 --brake 20   # baseline + rule at these ratios
     python examples/platoon_wheel.py --study --rule cross_drift=receiver   # the sweep with a rule option
+    python examples/platoon_wheel.py --headline --out results/platoon_headline  # the pacing design, docs/platoon.md
 """
 from __future__ import annotations
 
@@ -50,17 +51,18 @@ def leader_goal() -> float:
 
 def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float | None, finish: float, steps: int,
              brake: float = 0.0, leader_speed: float | None = None, rule_opts: dict | None = None,
-             objective: str = "track") -> dict:
+             objective: str = "track", helper_speed: float = 10.5) -> dict:
     """The platoon scenario of this study; ``brake > 0`` [W/kg] lets every rider brake down to
     ``u = -brake`` (docs/platoon.md, "Riders that can brake"); ``leader_speed`` replaces the
     leader's target (default :func:`leader_goal`); ``rule_opts`` are further ``[rule]`` keys
-    (e.g. ``{"cross_drift": "receiver"}``, docs/platoon.md), applied with the rule only."""
+    (e.g. ``{"cross_drift": "receiver"}``, docs/platoon.md), applied with the rule only;
+    ``helper_speed`` is the domestiques' certificate target (their own goal)."""
     spec = get_builtin("platoon")
     n = len(spec["agents"]["initial"])
     spec["agents"]["goals"] = [[finish]] * n
     spec["steps"] = steps
     spec["couplings"][0]["r_max"] = R_MAX
-    spec["certificate"]["speeds"] = [leader_speed or leader_goal()] + [10.5] * (n - 1)
+    spec["certificate"]["speeds"] = [leader_speed or leader_goal()] + [float(helper_speed)] * (n - 1)
     spec["agents"]["weights"] = [float(ratio)] + [1.0] * (n - 1)
     spec["rule"] = {"enabled": rule, **((rule_opts or {}) if rule else {})}
     spec["objective"] = objective
@@ -74,12 +76,17 @@ def spec_for(ratio: float, *, rule: bool, max_gap: float | None, horizon: float 
 
 
 def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps=1100, brake=0.0, leader_speed=None,
-            rule_opts=None, objective="track", horizon_policy=None, horizon_substeps=4, recorders=()) -> dict:
+            rule_opts=None, objective="track", horizon_policy=None, horizon_substeps=4, recorders=(),
+            helper_speed=10.5, pace=None) -> dict:
     """One run: the leader's arrival and final wheel gap, the helpers' arrivals, the barrier's
-    counts; ``_traj`` (t, x, u) for the figures and ``_trajectory`` the whole run."""
+    counts; ``_traj`` (t, x, u) for the figures and ``_trajectory`` the whole run.  ``pace``
+    [m/s]: the domestiques' *nominal* rides at this speed (:class:`~netalt.nominal.OwnGoalCLF`)
+    while their certificate keeps ``helper_speed`` (docs/platoon.md, "A nominal that pulls")."""
     b = build(spec_for(ratio, rule=rule, max_gap=max_gap, horizon=horizon, finish=finish, steps=steps, brake=brake,
-                       leader_speed=leader_speed, rule_opts=rule_opts, objective=objective))
+                       leader_speed=leader_speed, rule_opts=rule_opts, objective=objective, helper_speed=helper_speed))
     b.filter.horizon_policy, b.filter.horizon_substeps = horizon_policy, horizon_substeps  # Python-only options
+    if pace is not None:
+        b.filter.nominal = pace_nominal(b.filter.net.certificate, pace)
     tr = simulate(b.filter, b.x0, steps=b.steps, integrator=b.integrator, recorders=recorders)
     t, x = tr.t, tr.x[:, 0]
     k = np.nonzero(x[:, 0, 0] >= finish)[0]
@@ -99,6 +106,16 @@ def run_one(ratio, *, rule=True, max_gap=1.0, horizon=None, finish=1000.0, steps
     }
 
 
+def pace_nominal(cert, pace: float):
+    """The domestiques' nominal paces the leader at ``pace`` [m/s]; the leader's nominal is unchanged."""
+    from netalt import CruiseGoal
+    from netalt.nominal import OwnGoalCLF
+
+    speeds = cert.speeds.clone()
+    speeds[1:] = float(pace)
+    return OwnGoalCLF(CruiseGoal(speeds, finish=cert.finish, sigma1=cert.sigma1, sigma2=cert.sigma2))
+
+
 CONFIGS = [  # (ratio, rule, max_gap, horizon)
     (1.0, False, 1.0, None), (1.0, True, 1.0, None), (1e3, True, 1.0, None), (1e3, True, None, None),
 ]
@@ -108,19 +125,19 @@ RATIOS = (1.0, 10.0, 100.0, 1e3, 1e6)
 
 
 def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None, ratios=RATIOS,
-          rule_kw: dict | None = None) -> list[dict]:
-    """w_L/w_h in ``ratios`` with and without the rule (same model, nominal and barrier; the rule
-    built with ``rule_opts`` and run with ``rule_kw``, further :func:`run_one` keywords such as
-    ``objective`` or ``horizon``); a table and a figure of the leader's speed, the helpers' power,
-    the leader's gap and the time gained."""
+          rule_kw: dict | None = None, model_kw: dict | None = None) -> list[dict]:
+    """w_L/w_h in ``ratios`` with and without the rule (same model, nominal and barrier: the
+    :func:`run_one` keywords ``model_kw`` in both arms, e.g. ``helper_speed``, ``max_gap``; the
+    rule built with ``rule_opts`` and run with ``rule_kw``, further keywords such as ``objective``
+    or ``horizon``); a table and a figure of the leader's speed, the helpers' power, the leader's
+    gap and the time gained."""
     import os
 
     os.makedirs(out, exist_ok=True)
-    base = run_one(1.0, rule=False, finish=finish, steps=steps)  # without the rule the weights only split the barrier
+    mk = dict(finish=finish, steps=steps, **(model_kw or {}))
     rows = []
-    for r in ratios:
-        off = base if r == 1.0 else run_one(r, rule=False, finish=finish, steps=steps)
-        rows += [off, run_one(r, rule=True, finish=finish, steps=steps, rule_opts=rule_opts, **(rule_kw or {}))]
+    for r in ratios:  # without the rule the weights only split the barrier
+        rows += [run_one(r, rule=False, **mk), run_one(r, rule=True, rule_opts=rule_opts, **mk, **(rule_kw or {}))]
     lines = ["| w_L/w_h | rule | leader arrival [s] | gain vs same w without rule [%] | gap at finish [m] | re-solved | rule relaxed |",
              "|---|---|---|---|---|---|---|"]
     for i in range(0, len(rows), 2):
@@ -135,6 +152,60 @@ def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None,
         fh.write(table + "\n")
     figure(rows, os.path.join(out, "platoon_wheel.png"))
     return rows
+
+
+#: The pacing design (docs/platoon.md, "A goal that pulls the leader"): the domestiques' own goal is
+#: the leader's draft speed, and the leader holds the wheel within 0.5 m.
+PACING = dict(helper_speed=None, max_gap=0.5)
+#: The same pace in the domestiques' *nominal* only (their certificate keeps 10.5 m/s).
+PACE_NOMINAL = dict(pace=None, max_gap=0.5)
+DESIGNS = {"pacing": PACING, "pace-nominal": PACE_NOMINAL}
+
+
+def largest_gap(r: dict) -> float:
+    """The leader's largest wheel gap before its finish [m] (a run of :func:`run_one`)."""
+    t, x, _ = r["_traj"]
+    k = max(int(np.searchsorted(t, r["leader_arrival_s"])), 1)
+    return float((np.where(x[:k, 1:, 0] > x[:k, :1, 0], x[:k, 1:, 0] - x[:k, :1, 0], np.inf).min(1) - BIKE).max())
+
+
+def headline(out: str | None, *, finish: float, steps: int, ratios=RATIOS, model_kw: dict | None = None,
+             rule_kw: dict | None = None) -> tuple[dict, list[dict]]:
+    """The paper's no-rule baseline (default model and nominal), then ``w_L/w_h`` in ``ratios``
+    with and without the rule for the design ``model_kw`` (default :data:`PACING`, the
+    domestiques' target the leader's draft speed); prints the table (and writes it and the figure
+    to ``out``)."""
+    mk = dict(PACING if model_kw is None else model_kw)
+    for key in ("helper_speed", "pace"):
+        if key in mk and mk[key] is None:
+            mk[key] = leader_goal()
+    base = run_one(1.0, rule=False, finish=finish, steps=steps)
+    rows = []
+    for r in ratios:
+        rows += [run_one(r, rule=False, finish=finish, steps=steps, **mk),
+                 run_one(r, rule=True, finish=finish, steps=steps, **mk, **(rule_kw or {}))]
+    tb = base["leader_arrival_s"]
+    lines = [f"design {mk}, {finish:g} m; no-rule baseline (paper's nominal, 10.5 m/s domestiques, 1 m barrier): "
+             f"{tb:.2f} s, gap {base['gap_at_finish_m']:.2f} m",
+             "| w_L/w_h | rule | leader arrival [s] | gain vs baseline [%] | vs same w without rule [%] | "
+             "gap at finish [m] | largest gap [m] | barrier violated steps |", "|---|---|---|---|---|---|---|---|"]
+    for i in range(0, len(rows), 2):
+        off = rows[i]["leader_arrival_s"]
+        for r in rows[i:i + 2]:
+            a = r["leader_arrival_s"]
+            lines.append(f"| {r['ratio']:g} | {'yes' if r['rule'] else 'no'} | {a:.2f} | {100 * (tb - a) / tb:.2f} | "
+                         f"{100 * (off - a) / off:.2f} | {r['gap_at_finish_m']:.2f} | {largest_gap(r):.2f} | "
+                         f"{r['barrier_violated_steps']} |")
+    table = "\n".join(lines)
+    print(table, flush=True)
+    if out:
+        import os
+
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "platoon_headline_table.md"), "w") as fh:
+            fh.write(table + "\n")
+        figure([base] + rows, os.path.join(out, "platoon_headline.png"))
+    return base, rows
 
 
 def figure(rows, path):
@@ -207,6 +278,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="300 m course")
     ap.add_argument("--horizon", type=float, default=None, help="look-ahead benefit terms [s] (default: one-step)")
     ap.add_argument("--study", action="store_true", help="the w_L/w_h sweep with and without the rule")
+    ap.add_argument("--design", default="pacing", choices=sorted(DESIGNS), help="with --headline: the design")
+    ap.add_argument("--headline", action="store_true",
+                    help="the pacing design (domestiques at the leader's draft speed, 0.5 m barrier) over --ratios, against the baseline")
     ap.add_argument("--out", default="results/platoon_wheel")
     ap.add_argument("--ratios", type=float, nargs="+", default=None,
                     help="run the no-rule baseline and the rule at these w_L/w_h (with --brake, --max-gap, ...)")
@@ -229,6 +303,9 @@ def main(argv=None):
         if not args.horizon:
             raise SystemExit("--line-following needs --horizon T")
         rule_kw.update(horizon_policy=line_policy(args.brake), horizon_substeps=max(4, round(args.horizon / 0.2)))
+    if args.headline:
+        return headline(args.out, finish=finish, steps=steps, ratios=tuple(args.ratios) if args.ratios else RATIOS,
+                        rule_kw=dict(rule_kw, rule_opts=rule_opts), model_kw=DESIGNS[args.design])
     if args.study:
         if args.horizon:
             rule_kw["horizon"] = args.horizon

@@ -17,7 +17,7 @@ _WHERE = {
     "LookaheadGoal": "certificates", "QuadraticGoal": "certificates", "Coupling": "couplings",
     "Drafting": "couplings", "Formation": "couplings", "Repulsion": "couplings", "EdgeIndex": "edges",
     "FilterOutput": "filter", "HamiltonFilter": "filter", "Importance": "importance", "Network": "network",
-    "GoToGoal": "nominal", "MinNormCLF": "nominal", "NominalController": "nominal", "InputBounds": "qp",
+    "GoToGoal": "nominal", "MinNormCLF": "nominal", "NominalController": "nominal", "OwnGoalCLF": "nominal", "InputBounds": "qp",
     "QPResult": "qp", "RuleOptions": "rule", "SimulationError": "simulate", "simulate": "simulate",
     "LieTerms": "terms", "lie_terms": "terms", "Trajectory": "trajectory", "load_trajectory": "trajectory",
 }
@@ -52,7 +52,7 @@ __all__ = [
     "Certificate", "QuadraticGoal", "LookaheadGoal",
     "Coupling", "Repulsion", "Formation", "Drafting", "EdgeIndex",
     "Network", "LieTerms", "lie_terms",
-    "RuleOptions", "Importance", "NominalController", "MinNormCLF", "GoToGoal",
+    "RuleOptions", "Importance", "NominalController", "MinNormCLF", "OwnGoalCLF", "GoToGoal",
     "InputBounds", "QPResult", "HamiltonFilter", "FilterOutput",
     "simulate", "SimulationError", "Trajectory", "load_trajectory",
 ]

@@ -9,7 +9,7 @@ from .checks import real
 from .network import Network
 from .terms import LieTerms
 
-__all__ = ["NominalController", "MinNormCLF", "GoToGoal", "NOMINALS"]
+__all__ = ["NominalController", "MinNormCLF", "OwnGoalCLF", "GoToGoal", "NOMINALS"]
 
 
 class NominalController:
@@ -40,6 +40,51 @@ class MinNormCLF(NominalController):
         n2 = (terms.LgV * terms.LgV).sum(-1)
         scale = torch.where(n2 > self.eps, need / torch.where(n2 > self.eps, n2, torch.ones_like(n2)), torch.zeros_like(n2))
         return -scale.unsqueeze(-1) * terms.LgV
+
+
+class OwnGoalCLF(NominalController):
+    """The min-norm CLF input of :class:`MinNormCLF` for a goal of the nominal's own.
+
+    The rule judges every input against the network's certificate ``V_i``; this nominal steers
+    towards another certificate ``W_i`` (e.g. a domestique whose nominal paces its leader at the
+    leader's draft speed while its own certificate still prefers a slower cruise, docs/platoon.md)::
+
+        u = -max(0, L_f W + sigma1_W W) / |L_g W|^2  L_g W^T
+
+    ``L_f W = dW/dx . fbar`` and ``L_g W = dW/dx g`` along the coupled drift ``fbar`` of the
+    network's terms (by autograd), so ``W_i`` must depend on agent ``i``'s own state only.
+
+    Parameters
+    ----------
+    certificate : Certificate
+        ``W``; ``W(x, y): (B, n)`` for ``x: (B, n, d)``, ``y: (B, n, p)``; its ``sigma1`` is used.
+    eps : float
+        Where ``|L_g W|^2 <= eps`` the input is 0.
+    """
+
+    def __init__(self, certificate, *, eps: float = 1e-12):
+        if not (hasattr(certificate, "V") and hasattr(certificate, "gains")):
+            raise TypeError(f"OwnGoalCLF: certificate must be a Certificate (with V and gains), got {type(certificate).__name__}")
+        self.certificate, self.eps = certificate, real(eps, "OwnGoalCLF: eps")
+
+    def __call__(self, net, x, terms, t):
+        with torch.enable_grad():
+            xr = x.detach().requires_grad_(True)
+            W = self.certificate.V(xr, net.output(xr))
+            (dW,) = torch.autograd.grad(W.sum(), xr)
+        W = W.detach()
+        LfW = (dW * terms.fbar.detach()).sum(-1)
+        LgW = (dW.unsqueeze(-1) * terms.g.detach()).sum(-2)
+        s1, _ = self.certificate.gains(*W.shape, dtype=x.dtype, device=x.device)
+        need = torch.clamp(LfW + s1 * W, min=0.0)
+        n2 = (LgW * LgW).sum(-1)
+        scale = torch.where(n2 > self.eps, need / torch.where(n2 > self.eps, n2, torch.ones_like(n2)), torch.zeros_like(n2))
+        return -scale.unsqueeze(-1) * LgW
+
+    def to_dict(self) -> dict:
+        cert = self.certificate
+        return {"type": "OwnGoalCLF", "eps": self.eps, "certificate": type(cert).__name__,
+                **({"speeds": cert.speeds.tolist()} if hasattr(cert, "speeds") else {})}
 
 
 class GoToGoal(NominalController):
