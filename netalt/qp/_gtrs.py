@@ -177,7 +177,8 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
     *args) <= 0``, up to the rounding of ``g`` near its root), with Newton steps
     within the octave instead of bisections: the exponent is bisected (~11 evaluations),
     then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
-    ulp towards the root (so that the other end closes in once Newton has converged), a
+    ulp and ``2^-50`` of g's size over its slope towards the root (so that the other end
+    closes in once Newton has converged, where g is rounding noise), a
     bisection where it leaves the bracket, where the step did not halve in two steps (rounding
     noise in ``g`` near its root, a kink), in the last 8 ulps and after ``max_steps``, until
     ``lo`` and ``hi`` are adjacent doubles or a feasible point's ``g`` is within its rounding
@@ -208,9 +209,12 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
         # between doubles whose g differ by rounding only)
         done = done | _adjacent(lo, hi) | ok & (f >= -(2.0**-48) * size)
         tiny = hi * 2.0**-52
-        # Newton, at least an ulp towards the root: past it once Newton has converged
+        # Newton, at least an ulp, and a quarter of g's rounding over its slope, towards the
+        # root: past it once Newton has converged, into the band where g rounds to about 0
+        push = torch.maximum(tiny, 2.0**-50 * size / fp.abs())
+        push = torch.where(torch.isfinite(push), push, tiny)
         nt = t - f / fp
-        nt = torch.where(ok, torch.minimum(nt, t - tiny), torch.maximum(nt, t + tiny))
+        nt = torch.where(ok, torch.minimum(nt, t - push), torch.maximum(nt, t + push))
         step = (nt - t).abs()
         mid = 0.5 * (lo + hi)
         slow = (step > 0.5 * steps[0]) & (it >= 2)
