@@ -15,7 +15,8 @@ implicit Euler substeps on the same agents (:func:`implicit_euler`). Bounded jum
 field (the hard cutoff of ``Repulsion`` at ``Delta``) do not trigger the guard.
 
 What the guard costs: its substeps hold their error below :data:`GUARD_RTOL` of the gap to the
-nearest agent (not below ``1e-9 |x|``, which the integrator :func:`dopri5` keeps); their field
+nearest agent, for each state entry measured by how far it moves the output (a unicycle's
+heading by ``l`` per radian; not below ``1e-9 |x|``, which the integrator :func:`dopri5` keeps); their field
 sums the couplings over the edges into the redone agents only; the Dormand-Prince stages reuse
 the last slope of the previous substep; the implicit substeps take their Jacobian in one batched
 backward pass and share it between the full and the first half step.
@@ -99,6 +100,7 @@ class _Field:
 
     def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None, pairs=None):
         self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
+        self.sens = None
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if self.active is None:
@@ -110,16 +112,37 @@ class _Field:
         return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, edges), self.vel)
 
     def scale(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, n, d)``: ``min(1 + |x|, distance to the nearest agent)`` per entry, what the
-        substeps' errors are measured against (an error small against the gap a pair keeps)."""
+        """``(B, n, d)``: ``min(1 + |x|, distance to the nearest agent / |dy/dx_e|)`` per entry
+        ``e``, what the substeps' errors are measured against: an error that moves the output by
+        little against the gap a pair keeps (a unicycle's heading moves its look-ahead point by
+        ``l`` per radian). ``|dy/dx_e|`` (the output's sensitivity, 2-norm over the output's
+        coordinates) is taken at the first state asked about, and 1 where it is 0 (a velocity
+        moves the output only through the position)."""
+        if self.sens is None:
+            self.sens = _output_sensitivity(self.net, x.detach())
         near = _nearest_neighbour(self.net, x.detach(), self.pairs)
-        return torch.minimum(1 + x.detach().abs(), near.unsqueeze(-1))
+        return torch.minimum(1 + x.detach().abs(), near.unsqueeze(-1) / self.sens)
 
     def entries(self, x: torch.Tensor) -> torch.Tensor:
         """Flat indices of the state entries that follow ``xdot``."""
         B, n, d = x.shape
         act = torch.ones(B, n, dtype=torch.bool, device=x.device) if self.active is None else self.active
         return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
+
+
+def _output_sensitivity(net: Network, x: torch.Tensor) -> torch.Tensor:
+    """``(B, n, d)``: ``|d y_i / d x_i[e]|`` (2-norm over the output's coordinates; an agent's
+    output depends on its own state only), 1 where it is 0."""
+    with torch.enable_grad():
+        xl = x.detach().requires_grad_(True)
+        y = net.output(xl)
+        sq = torch.zeros_like(x)
+        for j in range(y.shape[-1]):
+            (gj,) = torch.autograd.grad(y[..., j].sum(), xl, retain_graph=True, allow_unused=True)
+            if gj is not None:
+                sq = sq + gj * gj
+    sens = torch.sqrt(sq)
+    return torch.where(sens > 0, sens, torch.ones_like(sens))
 
 
 def _into(e: EdgeIndex, active: torch.Tensor, b: int | None = None) -> EdgeIndex:

@@ -77,3 +77,23 @@ def test_near_coincident_unicycles_are_still_redone():
         yn = net.output(rk4(net, x, u, dt))[0]
         r = float((yn[0] - yn[1]).norm())
         assert abs(r - math.sqrt(1e-18 + 4 * gamma * dt)) <= 1e-3 * r, r
+
+
+def test_guard_errors_are_measured_by_how_far_they_move_the_output():
+    """The substeps' error scale per state entry is the gap over the output's sensitivity to
+    it: a unicycle's heading (look-ahead l) gets gap / l, positions the gap, and a double
+    integrator's velocity, which moves the output only through the position, the gap."""
+    from netalt import DoubleIntegrator
+
+    l = 0.1
+    net, x, u = _unicycles(16, 3)
+    sens = integrators._output_sensitivity(net, x)
+    torch.testing.assert_close(sens, torch.tensor([1.0, 1.0, l], dtype=f64).expand_as(x), rtol=1e-15, atol=0)
+    field = integrators._Field(net, u)
+    near = integrators._nearest_neighbour(net, x)
+    expect = torch.minimum(1 + x.abs(), near.unsqueeze(-1) / torch.tensor([1.0, 1.0, l], dtype=f64))
+    torch.testing.assert_close(field.scale(x), expect, rtol=1e-15, atol=0)
+    dnet = Network(DoubleIntegrator(), n=3, couplings=[Repulsion(0.1, 0.5)],
+                   certificate=QuadraticGoal(torch.zeros(3, 2, dtype=f64)))
+    xd = torch.randn(1, 3, 4, generator=torch.Generator().manual_seed(0), dtype=f64)
+    assert torch.equal(integrators._output_sensitivity(dnet, xd), torch.ones_like(xd))
