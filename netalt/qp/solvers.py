@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from . import _certify, _exact, _gtrs, _spectral
+from . import _certify, _exact, _faces, _gtrs, _spectral
 from ._common import Problem
 from ._general import CERT_TOL, solve_general
 from .types import Fallback, QPResult, Solver
@@ -98,7 +98,14 @@ def _indefinite_exact(P: Problem, nonconvex: str):
     ok = torch.zeros(P.N, dtype=torch.bool, device=P.u_nom.device)
     if nonconvex == "exact" and bool(P.convexified.any()):
         idx = P.convexified.nonzero().squeeze(-1)
-        ui, oki = _gtrs.exact_indefinite(P.subset(idx))
+        Pi = P.subset(idx)
+        ui, oki = _gtrs.exact_indefinite(Pi)
+        if Pi.kind == "box" and Pi.k == 0 and Pi.m <= _faces.MAX_M and not bool(oki.all()):
+            # the box cuts the rule's own optimum off: enumerate the faces (certified or left)
+            jj = (~oki).nonzero().squeeze(-1)
+            uf, okf = _faces.box_faces(Pi.subset(jj))
+            ui[jj] = torch.where(okf[:, None], uf, ui[jj])
+            oki[jj] = okf
         u[idx], ok[idx] = ui, oki
     return u, ok
 
@@ -166,7 +173,7 @@ def _with_gradients(P: Problem, u: torch.Tensor, feas: torch.Tensor, fb: torch.T
     out = u.clone()
     oi = orig.nonzero().squeeze(-1)
     if oi.numel():
-        R = _gtrs.relaxed(P.subset(oi))
+        R = _gtrs.original_problem(P.subset(oi))  # with U: answers on a face of the box too
         with torch.no_grad():
             _, active = _certify.certificate(detached(R), u[oi], CERT_TOL)
         out = out.index_put((oi,), _certify.attach(R, u[oi], active, torch.ones_like(orig[oi])))

@@ -1,0 +1,124 @@
+"""The original indefinite rule with a box, by face enumeration (netalt/qp/_faces.py): an
+analytic case the convexified rule calls infeasible, a grid (m = 2) and multistart SLSQP
+(m = 3) that no certified answer may lose to, and batch independence."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+
+import netalt.qp as Q
+
+DT = torch.float64
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_box_face_answer_where_the_convexified_rule_is_empty():
+    # y^2 - x^2 + 1 <= 0, u_t = (0, 0.5), y <= 0.2: the rule's own optimum (y = 0.25) is cut
+    # off; on the face y = 0.2, x^2 >= 1.04; the Lagrangian multiplier is 1 and I + H =
+    # diag(0, 2) >= 0 (certified). The convexified rule y^2 + 1 <= 0 is empty.
+    H = torch.tensor([[[-1.0, 0.0], [0.0, 1.0]]], dtype=DT)
+    p, s, u_t = torch.zeros(1, 2, dtype=DT), torch.ones(1, dtype=DT), torch.tensor([[0.0, 0.5]], dtype=DT)
+    box = Q.InputBounds("box", lower=torch.tensor([[-2.0, -1.0]], dtype=DT), upper=torch.tensor([[2.0, 0.2]], dtype=DT))
+    r = Q.solve(H, p, s, u_t, bounds=box)
+    assert bool(r.feasible[0]) and not bool(r.convexified[0])
+    assert abs(abs(float(r.u[0, 0])) - 1.04 ** 0.5) < 1e-12 and float(r.u[0, 1]) == 0.2
+    rc = Q.solve(H, p, s, u_t, bounds=box, nonconvex="convexify")
+    assert bool(rc.convexified[0]) and not bool(rc.feasible[0])
+
+
+def _random(seed, N, m):
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(N, m, m))
+    H = (M + M.transpose(0, 2, 1)) / 2
+    p, s = rng.normal(size=(N, m)), rng.normal(size=N)
+    u0 = rng.normal(size=(N, m)) * 2
+    lo, hi = -rng.uniform(0.2, 1.5, size=(N, m)), rng.uniform(0.2, 1.5, size=(N, m))
+    return H, p, s, u0, lo, hi
+
+
+def _solve(H, p, s, u0, lo, hi, **kw):
+    return Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0),
+                   bounds=Q.InputBounds("box", lower=torch.tensor(lo), upper=torch.tensor(hi)), **kw)
+
+
+def test_box_faces_not_beaten_by_a_grid():
+    H, p, s, u0, lo, hi = _random(0, 150, 2)
+    r = _solve(H, p, s, u0, lo, hi)
+    rc = _solve(H, p, s, u0, lo, hi, nonconvex="convexify")
+    exact = (~r.convexified & rc.convexified).numpy()
+    n_face = 0
+    for i in np.nonzero(exact)[0]:
+        u = r.u[i].numpy()
+        assert (u >= lo[i]).all() and (u <= hi[i]).all()
+        terms = np.abs(u) @ np.abs(H[i]) @ np.abs(u) + np.abs(p[i]) @ np.abs(u) + abs(s[i])
+        assert u @ H[i] @ u + p[i] @ u + s[i] <= 1e-9 * terms
+        f = float((u - u0[i]) @ (u - u0[i]))
+        gx, gy = np.meshgrid(np.linspace(lo[i, 0], hi[i, 0], 801), np.linspace(lo[i, 1], hi[i, 1], 801))
+        pts = np.stack([gx.ravel(), gy.ravel()], 1)
+        ok = np.einsum("ni,ij,nj->n", pts, H[i], pts) + pts @ p[i] + s[i] <= 0
+        if ok.any():
+            assert f <= ((pts[ok] - u0[i]) ** 2).sum(1).min() * (1 + 1e-12)
+        on_face = np.isclose(u, lo[i], rtol=0, atol=1e-12).any() or np.isclose(u, hi[i], rtol=0, atol=1e-12).any()
+        n_face += int(on_face and not np.allclose(u, np.clip(u0[i], lo[i], hi[i])))
+    assert n_face >= 10  # answers on a face of the box, other than Proj_U(u_t) (before: none)
+
+
+def test_box_faces_not_beaten_by_multistart_slsqp():
+    H, p, s, u0, lo, hi = _random(1, 60, 3)
+    r = _solve(H, p, s, u0, lo, hi)
+    rng = np.random.default_rng(5)
+    for i in np.nonzero((~r.convexified).numpy() & r.feasible.numpy())[0]:
+        u = r.u[i].numpy()
+        f = float((u - u0[i]) @ (u - u0[i]))
+        cons = [{"type": "ineq", "fun": lambda x, i=i: -(x @ H[i] @ x + p[i] @ x + s[i])}]
+        for x0 in [u0[i]] + [rng.uniform(lo[i], hi[i]) for _ in range(8)]:
+            y = minimize(lambda x, i=i: (x - u0[i]) @ (x - u0[i]), np.clip(x0, lo[i], hi[i]), method="SLSQP",
+                         bounds=list(zip(lo[i], hi[i])), constraints=cons, options={"ftol": 1e-14, "maxiter": 300}).x
+            if y @ H[i] @ y + p[i] @ y + s[i] <= 0 and (y >= lo[i]).all() and (y <= hi[i]).all():
+                assert f <= float((y - u0[i]) @ (y - u0[i])) * (1 + 1e-8)
+
+
+def test_box_faces_batch_independent():
+    H, p, s, u0, lo, hi = _random(2, 40, 3)
+    r = _solve(H, p, s, u0, lo, hi)
+    rev = np.arange(40)[::-1].copy()
+    rr = _solve(H[rev], p[rev], s[rev], u0[rev], lo[rev], hi[rev])
+    assert torch.equal(r.u[rev], rr.u) and torch.equal(r.convexified[rev], rr.convexified)
+    for i in range(0, 40, 7):
+        ri = _solve(H[i:i + 1], p[i:i + 1], s[i:i + 1], u0[i:i + 1], lo[i:i + 1], hi[i:i + 1])
+        assert torch.equal(ri.u[0], r.u[i])
+
+
+def test_box_face_gradient_matches_finite_differences():
+    H, p, s, u0, lo, hi = _random(0, 150, 2)
+    r = _solve(H, p, s, u0, lo, hi)
+    on_face = (np.isclose(r.u.numpy(), lo, rtol=0, atol=1e-12) | np.isclose(r.u.numpy(), hi, rtol=0, atol=1e-12)).any(1)
+    idx = np.nonzero(on_face & ~r.convexified.numpy() & r.feasible.numpy()
+                     & ~np.isclose(r.u.numpy(), np.clip(u0, lo, hi), rtol=0, atol=1e-9).all(1))[0][:6]
+    assert idx.size >= 3
+    c = np.random.default_rng(3).normal(size=2)
+    for i in idx:
+        sl = slice(i, i + 1)
+        pt = torch.tensor(p[sl]).requires_grad_(True)
+        st = torch.tensor(s[sl]).requires_grad_(True)
+        ut = torch.tensor(u0[sl]).requires_grad_(True)
+        ri = Q.solve(torch.tensor(H[sl]), pt, st, ut, bounds=Q.InputBounds("box", lower=torch.tensor(lo[sl]), upper=torch.tensor(hi[sl])))
+        assert not bool(ri.convexified[0])
+        (ri.u[0] @ torch.tensor(c)).backward()
+        for name, arr, g in (("p", p, pt.grad), ("s", s, st.grad), ("u0", u0, ut.grad)):
+            flat = np.atleast_1d(arr[i]).astype(float)
+            fd = np.zeros_like(flat)
+            for j in range(flat.size):
+                vals = []
+                for h in (1e-6, -1e-6):
+                    a2 = [p.copy(), s.copy(), u0.copy()]
+                    k = ("p", "s", "u0").index(name)
+                    if name == "s":
+                        a2[k][i] += h
+                    else:
+                        a2[k][i, j] += h
+                    rr = _solve(H[sl], a2[0][sl], a2[1][sl], a2[2][sl], lo[sl], hi[sl])
+                    vals.append(float(rr.u[0].numpy() @ c))
+                fd[j] = (vals[0] - vals[1]) / 2e-6
+            np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6, err_msg=f"{name} agent {i}")
