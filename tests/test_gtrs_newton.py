@@ -99,3 +99,30 @@ def test_an_agents_multiplier_does_not_depend_on_its_batch():
     for i in range(0, P.N, 23):
         ui, _ = _gtrs.solve_unbounded(P.subset(torch.tensor([i])))
         assert torch.equal(ui[0], u[i])
+
+
+def test_eigenbasis_solve_with_newton_where_well_conditioned_matches_the_bisection(monkeypatch):
+    """netalt/qp/_spectral.py takes Newton for agents whose scaled eigenvalues are all at least
+    2^-20 (positive definite H+, e.g. the README's SlowInTheMud): on 2000 random positive
+    definite rules (condition 1 .. 1e8, scales 1e-6 .. 1e12) the same verdicts as with the
+    bisection everywhere and answers within 1e-10 relative."""
+    import netalt.qp as Q
+    from netalt.qp import _spectral
+
+    g = torch.Generator().manual_seed(11)
+    N, m = 2000, 3
+    V = torch.linalg.qr(torch.randn(N, m, m, generator=g, dtype=DT))[0]
+    ev = 10.0 ** (-8 * torch.rand(N, m, generator=g, dtype=DT) * torch.rand(N, 1, generator=g, dtype=DT))
+    sc = 10.0 ** torch.randint(-6, 13, (N, 4), generator=g).to(DT)
+    H = V @ torch.diag_embed(ev) @ V.transpose(1, 2) * sc[:, 0, None, None]
+    p = torch.randn(N, m, generator=g, dtype=DT) * sc[:, 1:2]
+    s = torch.randn(N, generator=g, dtype=DT) * 3 * sc[:, 2]
+    t = torch.randn(N, m, generator=g, dtype=DT) * sc[:, 3:4]
+    new = Q.solve(H, p, s, t)
+    monkeypatch.setattr(_spectral, "smallest_feasible_newton", lambda g_at, g_slope, args, **kw: _gtrs.smallest_feasible(
+        g_at, args, exp_lo=kw["exp_lo"], exp_hi=kw["exp_hi"], bisections=kw["max_steps"]))
+    old = Q.solve(H, p, s, t)
+    assert torch.equal(new.feasible, old.feasible) and torch.equal(new.fallback, old.fallback)
+    scale = torch.maximum(new.u.abs().amax(-1), old.u.abs().amax(-1))
+    assert bool(((new.u - old.u).abs().amax(-1) <= 1e-10 * scale).all())
+    assert int(new.feasible.sum()) > N // 4

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._gtrs import fixed_sum, scaled_eig, smallest_feasible
+from ._gtrs import fixed_sum, scaled_eig, smallest_feasible, smallest_feasible_newton
 from ._scale import times_pow2 as _ld
 
 __all__ = ["solve_convex_unbounded", "kkt_ok"]
@@ -44,9 +44,31 @@ def _g_at(lam, d, a, q, s):
     return _g(_y_of(lam, d, a, q), d, q, s)
 
 
+def _g_and_slope(lam, d, a, q, s):
+    """``g(y(lam))`` (the numbers of :func:`_g_at`), ``dg/dlam = -sum_i grad_i^2 / (2 (1 + lam
+    d_i))`` and the size of g's terms (for ``_gtrs.smallest_feasible_newton``)."""
+    y = _y_of(lam, d, a, q)
+    grad = 2 * d * y + q
+    slope = -0.5 * fixed_sum(grad * grad / (1 + lam.unsqueeze(-1) * d))
+    return _g(y, d, q, s), slope, fixed_sum(d.abs() * y * y) + fixed_sum((q * y).abs()) + s.abs()
+
+
 def _root(d, a, q, s):
-    """Smallest scaled multiplier with ``g(y(lam)) <= 0`` (``2^_EXP_HI`` if none)."""
-    return smallest_feasible(_g_at, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS)
+    """Smallest scaled multiplier with ``g(y(lam)) <= 0`` (``2^_EXP_HI`` if none): by Newton
+    (``_gtrs.smallest_feasible_newton``) where every scaled eigenvalue is at least ``2^-20``
+    (``y`` stays within ``2^20`` of the scale), by bisection elsewhere (a rank-deficient or
+    nearly so ``H+`` whose feasible set lies 1e15 away is certified only at the bisection's
+    last-bit root). Each agent's own eigenvalues decide: no dependence on the batch."""
+    lam = torch.empty_like(s)
+    pd = d[:, 0] >= 2.0**-20
+    for mask, newton in ((pd, True), (~pd, False)):
+        idx = mask.nonzero().squeeze(-1)
+        if idx.numel():
+            args = (d[idx], a[idx], q[idx], s[idx])
+            lam[idx] = (smallest_feasible_newton(_g_at, _g_and_slope, args, exp_lo=_EXP_LO, exp_hi=_EXP_HI,
+                                                 max_steps=_BISECTIONS) if newton else
+                        smallest_feasible(_g_at, args, exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS))
+    return lam
 
 
 def kkt_ok(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
