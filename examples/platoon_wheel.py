@@ -179,7 +179,7 @@ def headline(out: str | None, *, finish: float, steps: int, ratios=RATIOS, model
     for key in ("helper_speed", "pace"):
         if key in mk and mk[key] is None:
             mk[key] = leader_goal()
-    base = run_one(1.0, rule=False, finish=finish, steps=steps)
+    base = dict(run_one(1.0, rule=False, finish=finish, steps=steps), label="baseline (10.5 m/s domestiques, no rule)")
     rows = []
     for r in ratios:
         rows += [run_one(r, rule=False, finish=finish, steps=steps, **mk),
@@ -188,14 +188,14 @@ def headline(out: str | None, *, finish: float, steps: int, ratios=RATIOS, model
     lines = [f"design {mk}, {finish:g} m; no-rule baseline (paper's nominal, 10.5 m/s domestiques, 1 m barrier): "
              f"{tb:.2f} s, gap {base['gap_at_finish_m']:.2f} m",
              "| w_L/w_h | rule | leader arrival [s] | gain vs baseline [%] | vs same w without rule [%] | "
-             "gap at finish [m] | largest gap [m] | barrier violated steps |", "|---|---|---|---|---|---|---|---|"]
+             "gap at finish [m] | largest gap [m] | barrier violated steps | helpers [s] |", "|---|---|---|---|---|---|---|---|---|"]
     for i in range(0, len(rows), 2):
         off = rows[i]["leader_arrival_s"]
         for r in rows[i:i + 2]:
             a = r["leader_arrival_s"]
             lines.append(f"| {r['ratio']:g} | {'yes' if r['rule'] else 'no'} | {a:.2f} | {100 * (tb - a) / tb:.2f} | "
                          f"{100 * (off - a) / off:.2f} | {r['gap_at_finish_m']:.2f} | {largest_gap(r):.2f} | "
-                         f"{r['barrier_violated_steps']} |")
+                         f"{r['barrier_violated_steps']} | {', '.join(f'{h:.2f}' for h in r['helper_arrival_s'])} |")
     table = "\n".join(lines)
     print(table, flush=True)
     if out:
@@ -218,14 +218,14 @@ def figure(rows, path):
     fig, ax = plt.subplots(1, 4, figsize=(19, 4.2))
     for r in rows:
         t, x, u = r["_traj"]
-        lab = f"w={r['ratio']:g}, {'rule' if r['rule'] else 'no rule'}"
+        lab = r.get("label", f"w={r['ratio']:g}, {'rule' if r['rule'] else 'no rule'}")
         ls = "-" if r["rule"] else ":"
         ax[0].plot(t, x[:, 0, 1], ls, label=lab)
         ax[1].plot(t[:-1], u[:, 1:].mean(1), ls, label=lab)
         ahead = np.where(x[:, 1:, 0] > x[:, :1, 0], x[:, 1:, 0] - x[:, :1, 0], np.inf).min(1) - BIKE
         ax[2].plot(t, ahead, ls, label=lab)
     on = [r for r in rows if r["rule"]]
-    off = {r["ratio"]: r for r in rows if not r["rule"]}
+    off = {r["ratio"]: r for r in rows if not r["rule"] and "label" not in r}
     first = next(iter(off.values()))  # the no-rule run of the same ratio, else the first one
     ax[3].semilogx([r["ratio"] for r in on], [off.get(r["ratio"], first)["leader_arrival_s"] - r["leader_arrival_s"] for r in on], "o-")
     ax[0].set(xlabel="t [s]", ylabel="leader speed [m/s]")
