@@ -154,9 +154,13 @@ def lie_terms(
 
 
 def _vjp(output: torch.Tensor, grad_output: torch.Tensor, inputs: list, *, create_graph: bool):
-    """``torch.autograd.grad`` keeping the graph of ``output`` (later passes reuse it);
-    ``None`` for an input ``output`` does not depend on."""
-    return torch.autograd.grad(output, inputs, grad_output, retain_graph=True, create_graph=create_graph,
+    """``torch.autograd.grad`` of ``sum(output * grad_output)`` (the same numbers as passing
+    ``grad_output``: the backward of the sum and the product hands ``grad_output`` on exactly),
+    keeping the graph of ``output`` (later passes reuse it); ``None`` for an input ``output``
+    does not depend on. A scalar output rather than a ``grad_outputs`` tensor: torch checks
+    the shape of such a tensor through ``torch.fx.experimental.symbolic_shapes``, whose first
+    import (sympy) cost 2.3 s of the README's 20-step example at load 9."""
+    return torch.autograd.grad((output * grad_output).sum(), inputs, retain_graph=True, create_graph=create_graph,
                                allow_unused=True)
 
 
