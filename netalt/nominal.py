@@ -12,6 +12,14 @@ from .terms import LieTerms
 __all__ = ["NominalController", "MinNormCLF", "OwnGoalCLF", "GoToGoal", "NOMINALS"]
 
 
+def _eps(eps, who: str) -> float:
+    # below 0 the guard |L_g V|^2 > eps passes at the goal (|L_g V|^2 = 0) and the input is 0/0
+    eps = real(eps, f"{who}: eps")
+    if not eps >= 0:
+        raise ValueError(f"{who}: eps must be >= 0, got {eps!r}")
+    return eps
+
+
 class NominalController:
     """Base class. ``__call__(net, x, terms, t) -> u_nom: (B, n, m)`` for ``x: (B, n, d)``."""
 
@@ -32,7 +40,7 @@ class MinNormCLF(NominalController):
     """
 
     def __init__(self, *, eps: float = 1e-12):
-        self.eps = real(eps, "MinNormCLF: eps")
+        self.eps = _eps(eps, "MinNormCLF")
 
     def __call__(self, net, x, terms, t):
         s1, _ = net.certificate.gains(*terms.V.shape, dtype=x.dtype, device=x.device)
@@ -54,6 +62,9 @@ class OwnGoalCLF(NominalController):
     ``L_f W = dW/dx . fbar`` and ``L_g W = dW/dx g`` along the coupled drift ``fbar`` of the
     network's terms (by autograd), so ``W_i`` must depend on agent ``i``'s own state only.
 
+    In a scenario: ``[nominal] type = "own_goal"`` with ``certificate = {type = ..., ...}``, a
+    certificate table like ``[certificate]`` (the goals or finish lines are the scenario's).
+
     Parameters
     ----------
     certificate : Certificate
@@ -65,7 +76,7 @@ class OwnGoalCLF(NominalController):
     def __init__(self, certificate, *, eps: float = 1e-12):
         if not (hasattr(certificate, "V") and hasattr(certificate, "gains")):
             raise TypeError(f"OwnGoalCLF: certificate must be a Certificate (with V and gains), got {type(certificate).__name__}")
-        self.certificate, self.eps = certificate, real(eps, "OwnGoalCLF: eps")
+        self.certificate, self.eps = certificate, _eps(eps, "OwnGoalCLF")
 
     def __call__(self, net, x, terms, t):
         with torch.enable_grad():
@@ -118,4 +129,4 @@ class GoToGoal(NominalController):
         return net.velocity_to_input(x, v)
 
 
-NOMINALS = {"clf": MinNormCLF, "goto": GoToGoal}
+NOMINALS = {"clf": MinNormCLF, "goto": GoToGoal, "own_goal": OwnGoalCLF}

@@ -21,6 +21,7 @@ from ..certificates import LookaheadGoal
 from ..couplings import Formation
 from ..filter import HamiltonFilter
 from ..network import Network
+from ..nominal import OwnGoalCLF
 from ..qp import InputBounds
 from ..rule import RuleOptions
 from . import checks as C
@@ -118,25 +119,34 @@ def _per_scenario(fulls, section: str, key: str, default, n: int) -> np.ndarray:
 
 
 def _certificate(fulls, goals: np.ndarray, batched: bool, types):
-    table = fulls[0]["certificate"]
-    cls = resolve("certificate", table["type"], "certificate.type")
-    kwargs = {k: v for k, v in table.items() if k != "type"}
-    n = goals.shape[1]
-    if batched:
-        for g in ("sigma1", "sigma2"):
-            kwargs[g] = _per_scenario(fulls, "certificate", g, 1.0, n)
+    gains = {g: _per_scenario(fulls, "certificate", g, 1.0, goals.shape[1]) for g in ("sigma1", "sigma2")} if batched else {}
+    return _certificate_of(fulls[0]["certificate"], gains, goals, batched, types, "certificate")
+
+
+def _certificate_of(table: dict, gains: dict, goals: np.ndarray, batched: bool, types, where: str):
+    """A certificate from its table (``[certificate]``, or a nominal's own ``nominal.certificate``)."""
+    cls = resolve("certificate", table["type"], f"{where}.type")
+    kwargs = {**{k: v for k, v in table.items() if k != "type"}, **gains}
     if issubclass(cls, LookaheadGoal):
         for t in types:
             if t.state_dim < 2 * t.output_dim:
                 raise ScenarioError(
-                    f"certificate.type = {table['type']!r} needs agents whose state is (position, velocity), "
+                    f"{where}.type = {table['type']!r} needs agents whose state is (position, velocity), "
                     f"state_dim >= 2 * output_dim (e.g. double_integrator); {type(t).__name__} has "
                     f"state_dim {t.state_dim}, output_dim {t.output_dim}")
     if issubclass(cls, CruiseGoal):  # goals are finish lines s = goal (docs/platoon.md)
         kwargs["finish"] = goals[0, :, 0]
     elif _takes_goals(cls):
         kwargs["goals"] = goals if batched else goals[0]
-    return _make(cls, kwargs, "certificate")
+    return _make(cls, kwargs, where)
+
+
+def _nominal(table: dict, goals: np.ndarray, batched: bool, types):
+    cls = resolve("nominal", table["type"], "nominal.type")
+    kwargs = {k: v for k, v in table.items() if k != "type"}
+    if issubclass(cls, OwnGoalCLF):
+        kwargs["certificate"] = _certificate_of(kwargs["certificate"], {}, goals, batched, types, "nominal.certificate")
+    return _make(cls, kwargs, "nominal")
 
 
 def _takes_goals(cls) -> bool:
@@ -243,8 +253,7 @@ def build(spec, *, batched: bool = False) -> Built:
     if goals.shape[2] != net.p:
         raise ScenarioError(f"agents.goals must have shape (n, p) = ({net.n}, {net.p}) (p = the agents' output size), "
                             f"got {goals.shape[1:]}")
-    nom = f0["nominal"]
-    nominal = _make(resolve("nominal", nom["type"], "nominal.type"), {k: v for k, v in nom.items() if k != "type"}, "nominal")
+    nominal = _nominal(f0["nominal"], goals, batched, types)
     bounds = _bounds(f0["bounds"], n, net.m, B)
     try:
         filt = HamiltonFilter(net, weights=_weights(fulls, n, batched), dt=f0["dt"], rule=RuleOptions(**f0["rule"]),

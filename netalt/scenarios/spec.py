@@ -27,6 +27,7 @@ Schema (every key optional unless marked; see docs/scenarios.md)::
     [rule]     enabled, order, quadratic, rate, accounting, team, damping, sigma2_range, cross_drift
                (netalt.RuleOptions)
     [nominal]  type = "clf" (eps) | "goto" (gain, vmax) | "package.module:ClassName"
+                      | "own_goal" (certificate = {a [certificate] table} (required), eps)
     [bounds]   kind = "none" | "box" (lower, upper) | "norm" (radius),
                on = "command" (u + u_N, what the robot receives) | "input" (u alone, the paper)
 
@@ -38,6 +39,7 @@ from __future__ import annotations
 import copy
 
 from ..filter import BOUNDS_ON
+from ..nominal import OwnGoalCLF
 from ..rule import RuleOptions
 from . import checks as C
 from .errors import ScenarioError, suggest
@@ -221,6 +223,12 @@ def _check_typed(table: dict, kind: str, where: str, n: int) -> None:
     if kind == "certificate" and "speeds" in rest:
         C.per_agent(rest["speeds"], f"{where}.speeds", n, scalar=False)
         C.array(rest["speeds"], f"{where}.speeds", 1, max_abs=C.COORD_MAX)
+    if kind == "nominal" and issubclass(cls, OwnGoalCLF):  # the nominal's own certificate W
+        sub = rest["certificate"]
+        if not isinstance(sub, dict):
+            raise ScenarioError(f"{where}.certificate must be a certificate table {{type = ..., ...}} "
+                                f"(like [certificate]), got {sub!r}")
+        _check_typed(sub, "certificate", f"{where}.certificate", n)
     if kind == "coupling" and table.get("type") == "formation":
         C.edges(rest["edges"], f"{where}.edges", n)
         if rest.get("offsets") is not None:
