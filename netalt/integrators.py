@@ -31,8 +31,8 @@ from .edges import EdgeIndex
 from .network import Network
 from .ops import gather_rows
 
-__all__ = ["euler", "rk4", "dopri5", "implicit_euler", "INTEGRATORS", "RK4_AGREEMENT", "GUARD_SUBSTEPS",
-           "GUARD_RTOL", "IMPLICIT_RTOL"]
+__all__ = ["euler", "rk4", "dopri5", "implicit_euler", "held_command_step", "INTEGRATORS", "HOLDS_COMMAND",
+           "RK4_AGREEMENT", "GUARD_SUBSTEPS", "GUARD_RTOL", "IMPLICIT_RTOL"]
 
 #: ``rk4`` trusts a step where, for every agent, ``max_{s,s'} |D_s - D_s'| <= RK4_AGREEMENT *
 #: max_s |D_s|`` (``D_s = y(x + dt k_s) - y(x)``: the output moved along the stage slope
@@ -56,12 +56,22 @@ def euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Te
     return x + dt * net.xdot(x, u)
 
 
-def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
+        command: torch.Tensor | None = None) -> torch.Tensor:
     """One classical Runge-Kutta step, ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``; the
     interaction graph is re-evaluated at every stage. The agents whose stage slopes disagree
     (see :data:`RK4_AGREEMENT`) and their neighbours are redone by Dormand-Prince substeps,
     then, if the step is stiff, linearly implicit Euler substeps, while the rest of the team
-    moves along its classical step at constant velocity."""
+    moves along its classical step at constant velocity.
+
+    ``command: (B, n, m)``, given by a filter whose bounds limit the command ``u + u_N``
+    (``bounds_on="command"``): the agents the guard redoes are moved instead under that
+    command held over the step (``x' = f + natural couplings + g v``, the induced field sampled
+    at ``x`` like the bounds that limit it; :func:`held_command_step`). With ``u`` held and the
+    field acting continuously, ``u = v - u_N(x)`` cancels a near-singular field at ``x`` only:
+    a pair 1e-3 apart with opposite goal commands across their line was pushed through each
+    other by the held ``|u| = 100`` once the field it cancelled had gone (1.97 apart after one
+    step of 0.01 under a command bound of 1)."""
     edges = net.edges(x)  # the guard asks who interacts at x again: the first stage's answer
     k1 = net.xdot(x, u, edges)
     k2 = net.xdot(x + 0.5 * dt * k1, u)
@@ -72,6 +82,8 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
     if bad is None:
         return x_new
     active = _with_neighbours(net, bad, edges)
+    if command is not None:
+        return torch.where(active.unsqueeze(-1), held_command_step(net, x, command, dt), x_new)
     vel = (x_new - x).detach() / dt
     rows = [x_new[b : b + 1] for b in range(x.shape[0])]
     # One scenario at a time: the substep sizes and the stall test are then its own, so a
@@ -90,6 +102,32 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tens
             continue
         rows[b] = torch.where(active[sl].unsqueeze(-1), guarded, x_new[sl])
     return torch.cat(rows, 0)
+
+
+#: Integrators that take ``command=`` (the held command of a filter bounding ``u + u_N``);
+#: :func:`euler` holds it already (``x + dt (f + g (u + u_N(x)))``).
+HOLDS_COMMAND = ("rk4",)
+
+
+def held_command_step(net: Network, x: torch.Tensor, command: torch.Tensor, dt: float) -> torch.Tensor:
+    """One classical Runge-Kutta step of ``x' = f(x) + natural couplings + g(x) v`` with the
+    command ``v = command: (B, n, m)`` held (the induced couplings' part of it sampled at ``x``),
+    ``x: (B, n, d) -> (B, n, d)``. Smooth wherever the agents' own dynamics are: a single
+    integrator moves by exactly ``dt v``, within the bounds on ``v``."""
+
+    def xdot(z):
+        edges = [_no_edges(e) if c.kind == "induced" else e for c, e in zip(net.couplings, net.edges(z))]
+        return net.xdot(z, command, edges)
+
+    k1 = xdot(x)
+    k2 = xdot(x + 0.5 * dt * k1)
+    k3 = xdot(x + 0.5 * dt * k2)
+    k4 = xdot(x + dt * k3)
+    return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _no_edges(e: EdgeIndex) -> EdgeIndex:
+    return EdgeIndex(e.batch[:0], e.src[:0], e.dst[:0], e.num_batch, e.num_agents)
 
 
 class _Field:

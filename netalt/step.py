@@ -13,7 +13,7 @@ import torch
 from .cclf import Phi, phi as phi_fn
 from .checks import as_float64, is_choice
 from .filter import FilterOutput, HamiltonFilter
-from .integrators import INTEGRATORS
+from .integrators import HOLDS_COMMAND, INTEGRATORS
 
 __all__ = ["Step", "take_step", "check_run", "initial_input"]
 
@@ -97,7 +97,12 @@ def take_step(filt: HamiltonFilter, x: torch.Tensor, u_prev: torch.Tensor, k: in
     lhs = out.rows.value(out.u)
     feas, solver, fb = _statuses(out, B, n, x.device)
     # Angles back to their principal range (Agent.wrap_state: the same state, e.g. a unicycle's heading).
-    x_new = net.wrap_state(integrate(net, x, out.u, filt.dt))
+    # Bounds on the command u + u_N: where the rk4 guard redoes a step (a near-singular field)
+    # the command the bounds limit is held over it, not u (netalt.integrators.rk4).
+    held = filt.bounds_on == "command" and filt.bounds.kind != "none" and any(
+        c.kind == "induced" for c in net.couplings)
+    kw = {"command": out.command} if held and getattr(integrate, "__name__", "") in HOLDS_COMMAND else {}
+    x_new = net.wrap_state(integrate(net, x, out.u, filt.dt, **kw))
     return Step(k, t, x, u_prev, out, parts, lhs, feas, solver, fb, s1, s2, x_new, net)
 
 

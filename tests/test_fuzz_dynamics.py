@@ -124,6 +124,8 @@ def test_guarded_step_of_a_scenario_does_not_depend_on_its_batch():
     healthy = run(goals[1:], x0[1:])
     assert not healthy.cut
     np.testing.assert_allclose(batch.x[:, 1], healthy.x[:, 0], rtol=0, atol=1e-12)
-    alone = run(goals[:1], x0[:1])  # the 1e-6 pair is a saddle of the held input: cut by run health
-    assert alone.cut and "0" in batch.meta["scenario_cuts"]
-    np.testing.assert_allclose(batch.x[: alone.T + 1, 0], alone.x[:, 0], rtol=0, atol=1e-12)
+    # The 1e-6 pair was a saddle of the held input u = v - u_N(x_k) and was cut by run health;
+    # with the bounded command held over the guarded step it moves by dt v and runs on.
+    alone = run(goals[:1], x0[:1])
+    assert not alone.cut and not batch.meta.get("scenario_cuts")
+    np.testing.assert_allclose(batch.x[:, 0], alone.x[:, 0], rtol=0, atol=1e-12)

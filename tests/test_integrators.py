@@ -129,18 +129,60 @@ def test_guard_redoes_only_the_scenarios_in_trouble():
                                rtol=integrators.GUARD_RTOL)
 
 
-def test_near_coincident_agents_with_command_bounds():
-    """The issue's pair with the default bounds on the command u + u_N (|u + u_N| <= 1): the
-    run is not cut, nothing blows up, and the pair is never pushed through each other."""
-    x0 = torch.tensor([[0.0, 0.0], [1e-9, 0.0]], dtype=f64)
+def _command_bounded_pair(offset):
+    """Two single integrators, agent 1 at ``offset`` from agent 0, their goals swapped across
+    (1, 0) and (-1, 0), the default bounds on the command ``|u + u_N| <= 1``."""
+    x0 = torch.tensor([[0.0, 0.0], list(offset)], dtype=f64)
     net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=GAMMA, delta=0.5)],
                   certificate=QuadraticGoal(torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)))
-    filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0))
+    return HamiltonFilter(net, weights=[1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=1.0)), x0
+
+
+def _moves_by_the_held_command(traj, steps, dt=0.01):
+    """The first ``steps`` steps of a single integrator move by ``dt`` times their recorded
+    command (commands in the ball throughout)."""
+    dx = np.diff(traj.x[: steps + 1, 0], axis=0)
+    np.testing.assert_allclose(dx, dt * traj.steps["command"][:steps, 0], rtol=0, atol=1e-15)
+    assert np.linalg.norm(traj.steps["command"], axis=-1).max() <= 1 + 1e-9
+
+
+def test_near_coincident_agents_with_command_bounds():
+    """The issue's pair 1e-9 apart with the default bounds on the command u + u_N (|u + u_N| <=
+    1): the guard holds the bounded command over the step, so each agent moves by dt times a
+    command in the ball; the run is not cut and nothing blows up. (With u held instead, the field
+    it cancelled at x_k pinned the pair in a stiff equilibrium at 1e-9, a command of 0 instead
+    of the filter's; a bounded command cannot keep a pair at 1e-9 apart: barriers do that.)"""
+    filt, x0 = _command_bounded_pair((1e-9, 0.0))
     traj = simulate(filt, x0, steps=5, progress=False)
     assert not traj.cut and not traj.health.any()
-    gap = traj.x[:, 0, 1, 0] - traj.x[:, 0, 0, 0]
-    assert (gap > 0).all() and np.abs(traj.x).max() < 1e-6
-    assert np.linalg.norm(traj.steps["command"], axis=-1).max() <= 1 + 1e-9
+    _moves_by_the_held_command(traj, 5)
+    assert np.abs(traj.x).max() < 1e-6
+
+
+def test_pair_offset_across_the_goal_line_is_not_flung_apart():
+    """Campaign finding: a pair 1e-3 apart across the line between their goals, bounds on the
+    command (|u + u_N| <= 1). The held input u = v - u_N(x_k) (|u| = 100) cancelled the field at
+    x_k only: as the goal commands moved the pair sideways the field faded and the held u pushed
+    them through each other, 1.97 apart after one step of 0.01 (each agent 0.99, under the
+    monitor's one-step limit L_x = 2; the exact flow of that held-u ODE, not an integration
+    error). The guard now holds the bounded command over that step (dt * command); later steps,
+    the pair apart, are classical ones."""
+    filt, x0 = _command_bounded_pair((0.0, 1e-3))
+    traj = simulate(filt, x0, steps=10, progress=False)
+    assert not traj.cut and not traj.health.any()
+    _moves_by_the_held_command(traj, 1)
+    assert np.abs(np.diff(traj.x[:, 0], axis=0)).max() <= 0.01 + 1e-12  # was 0.987 at step 0
+
+
+def test_the_old_jump_was_the_exact_flow_of_the_held_input():
+    """What the held input did over the step (an independent integration by dopri5 at 1e-9 of
+    the held-u field): the pair ends ~1.97 apart. The step that holds the command does not."""
+    filt, x0 = _command_bounded_pair((0.0, 1e-3))
+    out = filt(x0[None], torch.zeros(1, 2, 2, dtype=f64))
+    exact = dopri5(filt.net, x0[None], out.u.detach(), 0.01)
+    assert float((exact[0, 0] - exact[0, 1]).norm()) > 1.9
+    held = rk4(filt.net, x0[None], out.u.detach(), 0.01, command=out.command.detach())
+    np.testing.assert_allclose(held, x0[None] + 0.01 * out.command.detach(), rtol=0, atol=1e-15)
 
 
 def test_guard_redoes_only_the_agents_in_trouble():
