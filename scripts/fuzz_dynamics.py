@@ -22,7 +22,8 @@ one :func:`netalt.simulate` call. Invariants, per scenario (``check_scenario``):
 * **QP answers against cvxpy + Clarabel** on two sampled steps, two agents per scenario
   (agents re-solved for a barrier are skipped: their QP has the barrier's rows);
 * **barriers** (on in a third of the families): the smallest distance between two agents
-  over the run is at least ``D - BARRIER_TOL * D`` unless a violated row was reported
+  over the run is at least ``D - BARRIER_TOL * D`` (minus, for unicycles, the look-ahead
+  points' turn within a held step, :func:`turn_allowance`) unless a violated row was reported
   (``barrier_violated``: ``U`` excludes the rows), which is counted apart.
 """
 from __future__ import annotations
@@ -274,9 +275,29 @@ def _check_barrier(fam, filt, traj, b, T, seen) -> list[str]:
     seen["barrier_shortfall"] = (D - closest) / D
     reported = bool(traj.steps["barrier_violated"][:T, b].any())
     seen["barrier_reported"] = reported
-    if closest < D * (1 - BARRIER_TOL) and not reported:
-        return [f"barrier: closest approach {closest:.6g} < D = {D:.6g} by {(D - closest) / D:.3g} D, none reported"]
+    turn = turn_allowance(fam, traj, b, T)
+    seen["barrier_turn"] = turn / D
+    if closest < D * (1 - BARRIER_TOL) - turn and not reported:
+        return [f"barrier: closest approach {closest:.6g} < D = {D:.6g} by {(D - closest) / D:.3g} D, none reported"
+                f" (tolerance {BARRIER_TOL} D + the look-ahead points' turn {turn / D:.3g} D)"]
     return []
+
+
+def turn_allowance(fam, traj, b, T) -> float:
+    """What the barrier cannot see of a unicycle's held step: the largest sum, over two agents
+    and a step, of how far a look-ahead point ends from the straight line along its velocity
+    at the sample (the barrier's relative-degree-one model). With ``(v, omega)`` held over
+    ``dt`` the point moves at the constant speed ``s = |(v, l omega)|`` while its direction
+    turns at ``omega``: ``|y(t + dt) - y(t) - dt y'(t)| <= s min(2 dt, |omega| dt^2 / 2)``
+    (the Euler step of the same input too). 0 for single and double integrators."""
+    team = fam.get("team")
+    if team not in ("uni", "mixed"):
+        return 0.0
+    v = np.asarray(traj.steps["command"])[:T, b]  # (T, n, 2): (v, omega), what each robot receives
+    uni = np.arange(v.shape[1]) >= (fam["n_si"] if team == "mixed" else 0)
+    dt, l = fam["dt"], fam["lookahead"]
+    eps = np.hypot(v[..., 0], l * v[..., 1]) * np.minimum(2 * dt, np.abs(v[..., 1]) * dt**2 / 2) * uni
+    return float(np.sort(eps, axis=-1)[:, -2:].sum(-1).max())
 
 
 def check_qps(fam, filt, b, bd) -> tuple[list[str], int]:
@@ -373,7 +394,8 @@ def _category(fam) -> dict:
 def summarise(rows, fams) -> dict:
     """Counts per category (cases = scenarios), QP checks, barrier statistics, failures."""
     summ = dict(cases=len(rows), status={}, by={}, qp_checked=0, ended=0, theorem1_checked=0,
-                barrier=dict(cases=0, reported=0, worst_shortfall=-math.inf), failures=[])
+                barrier=dict(cases=0, reported=0, worst_shortfall=-math.inf, turned=0, worst_net=-math.inf),
+                failures=[])
     for r in rows:
         summ["status"][r["status"]] = summ["status"].get(r["status"], 0) + 1
         for axis, val in _category(fams[r["family"]]).items():
@@ -389,6 +411,9 @@ def summarise(rows, fams) -> dict:
             bar["reported"] += r["barrier_reported"]
             if not r["barrier_reported"]:
                 bar["worst_shortfall"] = max(bar["worst_shortfall"], r["barrier_shortfall"])
+                turn = r.get("barrier_turn", 0.0)
+                bar["turned"] += turn > 0.01  # the look-ahead points' turn allows more than 0.01 D
+                bar["worst_net"] = max(bar["worst_net"], r["barrier_shortfall"] - turn)
         if r["status"] != "pass":
             summ["failures"].append(dict(family=r["family"], b=r["b"], errors=r["errors"][:3]))
     return summ
@@ -433,7 +458,9 @@ def main(argv=None) -> int:
         print(f"  {axis}: " + ", ".join(f"{k} {v['cases']}/{v['fail']}" for k, v in sorted(cells.items())))
     bar = summ["barrier"]
     print(f"  barriers: {bar['cases']} cases, {bar['reported']} with a reported violated row, worst unreported "
-          f"shortfall {bar['worst_shortfall']:.3g} D (tolerance {BARRIER_TOL} D)")
+          f"shortfall {bar['worst_shortfall']:.3g} D (tolerance {BARRIER_TOL} D; {bar['turned']} cases whose "
+          f"look-ahead points turned by more than 0.01 D within a step, worst shortfall net of the turn "
+          f"{bar['worst_net']:.3g} D)")
     for f in summ["failures"][:20]:
         print(f"  FAIL family {f['family']} scenario {f['b']}: {f['errors']}")
     return 1 if summ["failures"] else 0

@@ -129,3 +129,56 @@ def test_guarded_step_of_a_scenario_does_not_depend_on_its_batch():
     alone = run(goals[:1], x0[:1])
     assert not alone.cut and not batch.meta.get("scenario_cuts")
     np.testing.assert_allclose(batch.x[:, 0], alone.x[:, 0], rtol=0, atol=1e-12)
+
+
+def _held_unicycle(x, v, w, l, dt):
+    """Look-ahead point of a unicycle ``(px, py, theta)`` after ``(v, w)`` held over ``dt``,
+    in closed form (the arc of radius ``v / w``)."""
+    px, py, th = x
+    th1 = th + w * dt
+    if abs(w) > 1e-12:
+        px, py = px + v / w * (np.sin(th1) - np.sin(th)), py - v / w * (np.cos(th1) - np.cos(th))
+    else:
+        px, py = px + v * dt * np.cos(th), py + v * dt * np.sin(th)
+    return np.array([px + l * np.cos(th1), py + l * np.sin(th1)])
+
+
+def test_turn_allowance_bounds_the_exact_arc():
+    """The look-ahead point's deviation from the straight line along its sampled velocity, for
+    (v, omega) held over dt (the exact arc), is within turn_allowance's per-agent bound, and the
+    bound is tight to second order for small turns."""
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        x = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi)])
+        v, w, l, dt = rng.uniform(-3, 3), 10 ** rng.uniform(-2, 2) * rng.choice([-1, 1]), rng.uniform(0.05, 0.3), 0.05
+        y0 = x[:2] + l * np.array([np.cos(x[2]), np.sin(x[2])])
+        ydot = np.array([np.cos(x[2]) * v - l * np.sin(x[2]) * w, np.sin(x[2]) * v + l * np.cos(x[2]) * w])
+        dev = np.linalg.norm(_held_unicycle(x, v, w, l, dt) - y0 - dt * ydot)
+        traj = type("T", (), {"steps": {"command": np.array([[[[v, w], [0.0, 0.0]]]])}})()
+        bound = fd.turn_allowance(dict(team="uni", dt=dt, lookahead=l), traj, 0, 1)
+        assert dev <= bound * (1 + 1e-9) + 1e-15
+        if abs(w) * dt < 0.05:
+            assert dev >= 0.9 * bound  # |dev| = s |w| dt^2 / 2 + O(dt^3)
+    single = fd.turn_allowance(dict(team="si", dt=dt, lookahead=l), traj, 0, 1)
+    assert single == 0.0
+
+
+def test_stress_family_57033_shortfall_is_the_look_ahead_turn():
+    """Campaign finding (--stress family 57033, scenario 3: five unicycles, no bounds): closest
+    approach 0.9723 D, 0.0277 D below D, beyond BARRIER_TOL = 0.02 with no row reported. The
+    rows held at every sample: the straight-line prediction the barrier sees keeps every pair
+    >= 1.027 D; the held (v, omega) turned two look-ahead points (omega dt = 0.61 rad) and
+    moved them 0.031 off that line. The check allows that turn (and is the same for single and
+    double integrators)."""
+    fam = fd.draw_family(57033, stress=True)
+    filt, x0, _ = fd.build(fam, only=3)
+    traj = simulate(filt, x0, steps=fam["steps"], integrator=fam["integrator"], progress=False)
+    D = fam["barrier"]["distance"]
+    y = filt.net.output(torch.as_tensor(traj.x[:, 0])).numpy()
+    iu = np.triu_indices(fam["n"], 1)
+    closest = np.linalg.norm(y[:, :, None] - y[:, None], axis=-1)[:, iu[0], iu[1]].min()
+    assert closest < D * (1 - fd.BARRIER_TOL)  # the finding: below the old tolerance
+    assert not traj.steps["barrier_violated"].any()
+    turn = fd.turn_allowance(fam, traj, 0, traj.T)
+    assert D * (1 - fd.BARRIER_TOL) - turn <= closest
+    assert fd._check_barrier(fam, filt, traj, 0, traj.T, {}) == []
