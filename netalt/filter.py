@@ -205,7 +205,8 @@ class HamiltonFilter:
             v, bout = self._barriers(x, edges, terms, w, v, u_nom, _shift(u_nom, c), None, mask, c)
             u = _shift(v, c, -1.0)
             udot = input_rate(u, u_prev=u_prev, u_nom=u_nom, dt=self.dt, options=self.rule)
-            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout, _shift(u, u_n))
+            # In command mode v is the command (u + u_N adds back the round-off of v - c: 2e-6 out of U at |u_N| = 6e10).
+            return FilterOutput(u, u_nom, udot, terms, rows, None, w, edges, None, bout, _shift(u, u_n) if c is None else v)
         target = _shift(u_nom if self.objective != "min_norm" else torch.zeros_like(u_nom), c)
         if self.rule.damping:
             # |v - target|^2 + d |u - u_prev|^2 = (1 + d) |v - (target + d (u_prev + c)) / (1 + d)|^2 + const

@@ -297,3 +297,23 @@ def test_guard_field_sums_the_edges_into_its_agents_only():
     dense = torch.autograd.functional.jacobian(lambda z: field(z).reshape(-1), x).reshape(f.numel(), -1)
     assert float(J.abs().max()) > 1.0  # the close pair's 1/r^2 entries
     torch.testing.assert_close(J, dense[idx][:, idx], rtol=1e-12, atol=1e-12)
+
+
+def test_rule_off_command_of_a_pair_1e_12_apart_stays_in_U():
+    """Campaign finding (fuzz_dynamics family 92065, rule disabled, |u + u_N| <= 0.148): with the
+    pair 1e-12 apart (|u_N| = 6e10) the recorded command was u + u_N recomputed from u = v - c,
+    2e-6 (relative) outside U; and the guard holds that command. It is v itself now, as with
+    the rule on."""
+    from netalt import RuleOptions
+
+    x0 = torch.tensor([[[0.0, 0.0], [1e-12, 0.0]]], dtype=f64)
+    net = Network(SingleIntegrator(), n=2, couplings=[Repulsion(gamma=0.0613, delta=1.19)],
+                  certificate=QuadraticGoal(torch.tensor([[1.0, 0.3], [-1.0, 0.2]], dtype=f64)))
+    r = 0.14805006783302685
+    for rule in (RuleOptions(enabled=False), RuleOptions()):
+        filt = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.02, bounds=InputBounds("norm", radius=r), rule=rule)
+        out = filt(x0, torch.zeros(1, 2, 2, dtype=f64))
+        assert float(out.command.norm(dim=-1).max()) <= r * (1 + 1e-12)
+        traj = simulate(filt, x0, steps=2, progress=False)
+        assert np.linalg.norm(traj.steps["command"], axis=-1).max() <= r * (1 + 1e-12)
+        assert np.abs(np.diff(traj.x[:2, 0], axis=0)).max() <= 0.02 * r * (1 + 1e-9)
