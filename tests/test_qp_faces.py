@@ -122,3 +122,83 @@ def test_box_face_gradient_matches_finite_differences():
                     vals.append(float(rr.u[0].numpy() @ c))
                 fd[j] = (vals[0] - vals[1]) / 2e-6
             np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6, err_msg=f"{name} agent {i}")
+
+
+# ---- the norm bound (netalt/qp/_faces.py::ball_sphere) -----------------------------------
+
+def test_ball_answer_where_the_convexified_rule_is_empty():
+    # y^2 - x^2 + 1 <= 0, u_t = (0, 0.5), |u| <= 1.05: the rule's own optimum (|u| = 1.06) is
+    # cut off; on both boundaries 1 + 2 y^2 = r^2, y = sqrt(0.05125) (the objective decreases
+    # in y up to 0.25); multipliers lam = 1 + mu, mu = 0.25 / y - 1, Lagrangian Hessian
+    # diag(0, 2 + 2 mu) >= 0 (certified). The convexified rule y^2 + 1 <= 0 is empty.
+    H = torch.tensor([[[-1.0, 0.0], [0.0, 1.0]]], dtype=DT)
+    p, s, u_t = torch.zeros(1, 2, dtype=DT), torch.ones(1, dtype=DT), torch.tensor([[0.0, 0.5]], dtype=DT)
+    ball = Q.InputBounds("norm", radius=1.05)
+    r = Q.solve(H, p, s, u_t, bounds=ball)
+    assert bool(r.feasible[0]) and not bool(r.convexified[0])
+    assert abs(abs(float(r.u[0, 0])) - 1.05125 ** 0.5) < 1e-9 and abs(float(r.u[0, 1]) - 0.05125 ** 0.5) < 1e-9
+    rc = Q.solve(H, p, s, u_t, bounds=ball, nonconvex="convexify")
+    assert bool(rc.convexified[0]) and not bool(rc.feasible[0])
+
+
+def _ball_solve(H, p, s, u0, R, **kw):
+    return Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0),
+                   bounds=Q.InputBounds("norm", radius=torch.tensor(R)), **kw)
+
+
+def test_ball_answers_not_beaten_by_a_grid_and_batch_independent():
+    H, p, s, u0, lo, _ = _random(4, 120, 2)
+    R = -lo[:, 0] + 0.1
+    r = _ball_solve(H, p, s, u0, R)
+    rc = _ball_solve(H, p, s, u0, R, nonconvex="convexify")
+    n_sphere = 0
+    th, rad = np.linspace(0, 2 * np.pi, 2001), np.linspace(0, 1, 401)
+    for i in np.nonzero((~r.convexified & rc.convexified).numpy())[0]:
+        u = r.u[i].numpy()
+        assert np.linalg.norm(u) <= R[i] * (1 + 1e-15)
+        terms = np.abs(u) @ np.abs(H[i]) @ np.abs(u) + np.abs(p[i]) @ np.abs(u) + abs(s[i])
+        assert u @ H[i] @ u + p[i] @ u + s[i] <= 1e-9 * terms
+        T, Rr = np.meshgrid(th, rad * R[i])
+        pts = np.stack([(Rr * np.cos(T)).ravel(), (Rr * np.sin(T)).ravel()], 1)
+        ok = np.einsum("ni,ij,nj->n", pts, H[i], pts) + pts @ p[i] + s[i] <= 0
+        f = float((u - u0[i]) @ (u - u0[i]))
+        if ok.any():
+            assert f <= ((pts[ok] - u0[i]) ** 2).sum(1).min() * (1 + 1e-12)
+        n_sphere += int(np.linalg.norm(u) >= R[i] * (1 - 1e-12) and np.linalg.norm(u0[i]) > R[i] * (1 + 1e-9)
+                        and not np.allclose(u, u0[i] * R[i] / np.linalg.norm(u0[i])))
+    assert n_sphere >= 10  # answers on the sphere other than Proj_U(u_t) (before: none)
+    rev = np.arange(120)[::-1].copy()
+    rr = _ball_solve(H[rev], p[rev], s[rev], u0[rev], R[rev])
+    assert torch.equal(r.u[rev], rr.u)
+    for i in range(0, 120, 17):
+        assert torch.equal(_ball_solve(H[i:i + 1], p[i:i + 1], s[i:i + 1], u0[i:i + 1], R[i:i + 1]).u[0], r.u[i])
+
+
+def test_ball_gradient_matches_finite_differences():
+    H, p, s, u0, lo, _ = _random(4, 120, 2)
+    R = -lo[:, 0] + 0.1
+    r = _ball_solve(H, p, s, u0, R)
+    rc = _ball_solve(H, p, s, u0, R, nonconvex="convexify")
+    nrm = np.linalg.norm(r.u.numpy(), axis=1)
+    proj = u0 * np.minimum(1, R / np.linalg.norm(u0, axis=1))[:, None]
+    idx = np.nonzero((~r.convexified & rc.convexified & r.feasible).numpy() & (nrm >= R * (1 - 1e-12))
+                     & ~np.isclose(r.u.numpy(), proj, rtol=0, atol=1e-9).all(1))[0][:4]
+    assert idx.size >= 3
+    c = np.random.default_rng(7).normal(size=2)
+    for i in idx:
+        sl = slice(i, i + 1)
+        pt = torch.tensor(p[sl]).requires_grad_(True)
+        ut = torch.tensor(u0[sl]).requires_grad_(True)
+        ri = Q.solve(torch.tensor(H[sl]), pt, torch.tensor(s[sl]), ut, bounds=Q.InputBounds("norm", radius=torch.tensor(R[sl])))
+        (ri.u[0] @ torch.tensor(c)).backward()
+        for arr, g in ((p, pt.grad), (u0, ut.grad)):
+            fd = np.zeros(2)
+            for j in range(2):
+                vals = []
+                for h in (1e-6, -1e-6):
+                    a2 = arr.copy()
+                    a2[i, j] += h
+                    args = (a2, u0) if arr is p else (p, a2)
+                    vals.append(float(_ball_solve(H[sl], args[0][sl], s[sl], args[1][sl], R[sl]).u[0].numpy() @ c))
+                fd[j] = (vals[0] - vals[1]) / 2e-6
+            np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6)

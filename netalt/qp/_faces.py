@@ -25,7 +25,7 @@ import torch
 
 from ._common import Problem, convexify, scalar_part
 
-__all__ = ["box_faces", "MAX_M"]
+__all__ = ["box_faces", "ball_sphere", "MAX_M"]
 
 #: largest input dimension enumerated (3^6 = 729 faces per agent)
 MAX_M = 6
@@ -162,3 +162,43 @@ def box_faces(P: Problem):
         u = torch.where(better[:, None], uk[torch.arange(N, device=u.device), j], u)
         best = torch.where(better, vmin, best)
     return u, torch.isfinite(best)
+
+
+def _ball_phi(t: torch.Tensor, u_nom: torch.Tensor, P: Problem) -> torch.Tensor:
+    """``|u(mu)|^2 - r^2`` at ``mu = t`` (N,), ``u(mu)`` the rule's global answer for the target
+    ``u_t / (1 + mu)``: nonincreasing in ``mu`` (the derivative of a concave dual function)."""
+    from ._gtrs import solve_unbounded
+
+    u, _ = solve_unbounded(dataclasses.replace(P, u_nom=u_nom / (1 + t).unsqueeze(-1)))
+    return (u * u).sum(-1) - P.r * P.r
+
+
+def ball_sphere(P: Problem):
+    """Certified global optima of the original rule with a norm bound (no extra rows) where the
+    bound is active: ``(u (N, m), ok (N,))``.
+
+    The ball's multiplier ``mu >= 0`` is bisected (binary exponent, then within the octave) for
+    the smallest ``mu`` with ``|u(mu)| <= r``, ``u(mu)`` the global answer of the rule alone for
+    the target ``u_t / (1 + mu)`` (``min |u - u_t|^2 + mu (|u|^2 - r^2)`` s.t. the rule, a GTRS).
+    Weak duality makes ``D(mu) = |u - u_t|^2 + mu (|u|^2 - r^2)`` a lower bound of the optimum
+    once that inner answer is verified globally optimal (``_gtrs.verify``); the answer is
+    certified where the gap ``mu (r^2 - |u|^2)`` is below 1e-10 of ``|u - u_t|^2`` (``u(mu)``
+    may jump across the sphere: then the agent keeps the convexified answer)."""
+    from ._general import CERT_TOL
+    from ._gtrs import smallest_feasible, solve_unbounded, verify
+
+    N = P.N
+    u = P.project_U(P.u_nom)
+    ok = torch.zeros(N, dtype=torch.bool, device=u.device)
+    if N == 0 or P.kind != "norm" or P.k > 0:
+        return u, ok
+    mu = smallest_feasible(_ball_phi, (P.u_nom, P), exp_lo=-60, exp_hi=60, bisections=52)
+    Pm = dataclasses.replace(P, u_nom=P.u_nom / (1 + mu).unsqueeze(-1))
+    um, _ = solve_unbounded(Pm)
+    inner = verify(dataclasses.replace(Pm, kind="none", r=None), um, CERT_TOL)
+    n2 = (um * um).sum(-1)
+    f = ((um - P.u_nom) ** 2).sum(-1)
+    gap = mu * (P.r * P.r - n2)
+    ok = inner & (n2 <= P.r * P.r * (1 + 1e-12)) & (gap <= 1e-10 * f) & (mu < 2.0 ** 59)
+    um = um * torch.clamp(P.r / torch.clamp(n2.sqrt(), min=1e-300), max=1.0).unsqueeze(-1)
+    return torch.where(ok[:, None], um, u), ok

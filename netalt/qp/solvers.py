@@ -106,6 +106,12 @@ def _indefinite_exact(P: Problem, nonconvex: str):
             uf, okf = _faces.box_faces(Pi.subset(jj))
             ui[jj] = torch.where(okf[:, None], uf, ui[jj])
             oki[jj] = okf
+        if Pi.kind == "norm" and Pi.k == 0 and not bool(oki.all()):
+            # the ball cuts it off: the ball's multiplier around the GTRS (certified or left)
+            jj = (~oki).nonzero().squeeze(-1)
+            uf, okf = _faces.ball_sphere(Pi.subset(jj))
+            ui[jj] = torch.where(okf[:, None], uf, ui[jj])
+            oki[jj] = okf
         u[idx], ok[idx] = ui, oki
     return u, ok
 
