@@ -1,0 +1,65 @@
+"""examples/platoon_pacing_terms.py: the measurement behind docs/platoon.md's "where the 0.1 % goes"."""
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, strategies as st
+
+EX = pathlib.Path(__file__).resolve().parents[1] / "examples"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, EX / f"{name}.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    return m
+
+
+MOD = _load("platoon_pacing_terms")
+
+
+@given(h=st.floats(0.0, 10.0), p=st.floats(-10.0, 10.0), c=st.floats(-5.0, 5.0), lo=st.floats(-3.0, 0.0), w=st.floats(0.0, 5.0))
+def test_box_min_is_the_least_value_on_a_grid(h, p, c, lo, w):
+    hi = lo + w
+    T = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+    arg, least = MOD._box_min(T(h), T(p), T(c), T(lo), T(hi))
+    grid = np.linspace(lo, hi, 20001)
+    vals = h * grid**2 + p * grid + c
+    assert lo <= float(arg) <= hi
+    assert float(least) == pytest.approx(h * float(arg) ** 2 + p * float(arg) + c, abs=1e-12)
+    assert float(least) <= vals.min() + 1e-12
+    assert float(least) >= vals.min() - (abs(p) + 2 * h * max(abs(lo), abs(hi))) * (w / 20000) - 1e-12
+
+
+@pytest.fixture(scope="module")
+def short():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield MOD.measure(1e3, finish=60.0, steps=80)
+    finally:
+        torch.set_num_threads(n)
+
+
+def test_infeasible_rules_apply_the_rules_minimiser(short):
+    """The doc's mechanism: where a helper's rule is infeasible over the power box (and the
+    barrier did not re-solve), the applied input is the rule's minimiser, not the nominal."""
+    s = short[True]["st"]
+    hard = (s["least"] > 1e-9) & (s["barrier_resolved"] == 0)
+    hard[:, 0] = False  # the leader's rule has no benefit term
+    assert hard[:, 2:].mean() > 0.5  # helpers 2 and 3: infeasible most of the time
+    np.testing.assert_allclose(s["u"][hard], s["arg_rule"][hard], atol=1e-8)
+    assert np.abs(s["u"][hard] - s["u_nom"][hard]).max() > 0.1  # and that is not the nominal
+    # the own-part minimiser plus the slope's move is the rule's minimiser (the split the doc reports)
+    assert (s["arg_rule"] >= s["arg_own"] - 1e-12)[:, 1:].all()  # the benefit slope is <= 0: it only pushes up
+    assert (s["slope"][:, 1:] <= 1e-15).all()
+
+
+def test_without_the_rule_the_nominal_is_applied(short):
+    s = short[False]["st"]
+    free = s["barrier_resolved"] == 0
+    lim = np.array([3.0, 4.5, 4.5, 4.5])
+    inside = free & (s["u_nom"] >= 0) & (s["u_nom"] <= lim)
+    np.testing.assert_allclose(s["u"][inside], s["u_nom"][inside], atol=1e-12)
