@@ -9,7 +9,7 @@ batch mixes all of them. An agent with an indefinite H that the solver answers o
 rule (``convexified`` False) is judged against the original problem: the S-lemma SDP of the
 rule alone (cvxpy + Clarabel; its value bounds the whole problem's optimum from below, so an
 answer in U ∩ rows at that value is optimal; not for answers on a face of the box, which are
-not the rule's own optimum) and multistart SLSQP on the whole original problem (an upper
+not the rule's own optimum, nor on the sphere of a norm bound) and multistart SLSQP on the whole original problem (an upper
 bound: no feasible point of it may beat the answer); its feasibility with H as given. Every other agent: the reference is cvxpy + Clarabel on the convexified problem (the
 problem docs/solvers.md says is solved there), refined by SLSQP from Clarabel's point; infeasible
 verdicts are checked against Clarabel's, and infeasible answers against the reference minimum
@@ -285,15 +285,17 @@ def judge_original(counts, record, H, p, s, u0, u, b, i, Ai, bi, m, kind, k, rng
     elif kind == "norm":
         pu = pu * min(1.0, b["radius"][i] / max(np.linalg.norm(pu), 1e-300))
     projected = np.linalg.norm(pu - u0[i]) > 0 and np.linalg.norm(u[i] - pu) <= 1e-12 * (1 + np.linalg.norm(pu))
-    # an answer on a face of the box (the face enumeration of netalt/qp/_faces.py) is not the
-    # rule's own optimum, which the SDP bounds: it is judged by SLSQP below only
+    # an answer on a face of the box or on the sphere of a norm bound (netalt/qp/_faces.py) is
+    # not the rule's own optimum, which the SDP bounds: it is judged by SLSQP below only
     on_face = False
     if kind == "box" and not projected:
         sc = 1e-12 * (np.abs(b["lower"][i]) + np.abs(b["upper"][i]))
         on_face = bool(((np.abs(u[i] - b["lower"][i]) <= sc) | (np.abs(u[i] - b["upper"][i]) <= sc)).any())
+    elif kind == "norm" and not projected:  # on the sphere (_faces.ball_sphere)
+        on_face = bool(np.linalg.norm(u[i]) >= b["radius"][i] * (1 - 1e-12))
     lb = None if projected or on_face else sdp_bound(H[i], p[i], s[i], u0[i], u[i])
     if on_face:
-        counts["original_box_face"] += 1
+        counts["original_on_bound"] += 1
     elif projected:
         counts["original_projected"] += 1
     elif lb is None:
@@ -319,7 +321,7 @@ def collect(args) -> dict:
     counts = dict(problems=0, feasible=0, infeasible=0, suboptimal=0, false_infeasible=0,
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
                   unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0,
-                  original=0, original_projected=0, original_box_face=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
+                  original=0, original_projected=0, original_on_bound=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
                   indefinite_convexified=0, convexified_beaten_by_original=0)
     rng_ref = np.random.default_rng(args.seed + 1000)
     t_solve = 0.0
