@@ -14,7 +14,8 @@ bound: no feasible point of it may beat the answer); its feasibility with H as g
 problem docs/solvers.md says is solved there), refined by SLSQP from Clarabel's point; infeasible
 verdicts are checked against Clarabel's, and infeasible answers against the reference minimum
 of the violation (Clarabel on ``min rule`` over U ∩ rows, within the documented trust ball when
-U is unbounded). Batch independence: every batch is solved again reversed and in chunks of 7.
+U is unbounded). Batch independence: every batch is solved again reversed and in chunks of 7
+(``--qpth-batch``: the same for ``solver='qpth'``, counted in ``batch_dependent_qpth``).
 Prints the counts; exit status 1 if any criterion fails.
 """
 from __future__ import annotations
@@ -315,6 +316,27 @@ def judge_original(counts, record, H, p, s, u0, u, b, i, Ai, bi, m, kind, k, rng
             record(i, ("suboptimal_original", rel, m, kind, k, i))
 
 
+def qpth_batch_dependent(H, p, s, u0, b, A, bb, nonconvex="exact") -> int:
+    """Agents whose ``solver='qpth'`` answer changes (beyond 1e-12 relative) when their batch is
+    solved reversed or in chunks of 7, as the check in :func:`collect` does for ``--solver``."""
+    N = len(s)
+
+    def qsolve(sel):
+        return Q.solve(torch.tensor(H[sel]), torch.tensor(p[sel]), torch.tensor(s[sel]), torch.tensor(u0[sel]),
+                       bounds=_bounds({kk: (v[sel] if kk != "kind" else v) for kk, v in b.items()}, N),
+                       A=None if A is None else torch.tensor(A[sel]), b=None if bb is None else torch.tensor(bb[sel]),
+                       solver="qpth", nonconvex=nonconvex).u.numpy()
+
+    u = qsolve(np.arange(N))
+    rev = np.arange(N)[::-1].copy()
+    alt = np.empty_like(u)
+    alt[rev] = qsolve(rev)
+    parts = [qsolve(np.arange(c0, min(N, c0 + 7))) for c0 in range(0, N, 7)]
+    scale = 1 + np.linalg.norm(u, axis=1)
+    dep = (np.linalg.norm(alt - u, axis=1) > 1e-12 * scale) | (np.linalg.norm(np.concatenate(parts) - u, axis=1) > 1e-12 * scale)
+    return int(dep.sum())
+
+
 def collect(args) -> dict:
     """Run the campaign; the counts (``examples``: the first failures)."""
     rng = np.random.default_rng(args.seed)
@@ -322,7 +344,7 @@ def collect(args) -> dict:
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
                   unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0,
                   original=0, original_projected=0, original_on_bound=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
-                  indefinite_convexified=0, convexified_beaten_by_original=0)
+                  indefinite_convexified=0, convexified_beaten_by_original=0, batch_dependent_qpth=0)
     rng_ref = np.random.default_rng(args.seed + 1000)
     t_solve = 0.0
     examples = []
@@ -359,6 +381,8 @@ def collect(args) -> dict:
             counts["batch_dependent"] += int(dep.sum())
         dep = np.linalg.norm(u_alt - u, axis=1) > 1e-12 * (1 + np.linalg.norm(u, axis=1))
         counts["batch_dependent"] += int(dep.sum())
+        if getattr(args, "qpth_batch", False) and args.solver != "qpth":  # the same check for the qpth layer
+            counts["batch_dependent_qpth"] += qpth_batch_dependent(H, p, s, u0, b, A, bb, getattr(args, "nonconvex", "exact"))
         feas = r.feasible.numpy()
         fb = r.fallback.numpy()
         conv = r.convexified.numpy()
@@ -473,7 +497,7 @@ def run(args) -> int:
     for ex in examples[:20]:
         print("example:", ex)
     bad = sum(counts[c] for c in ("suboptimal", "false_infeasible", "false_feasible", "not_violation_minimiser",
-                                   "batch_dependent", "unbounded_answer", "original_above_sdp",
+                                   "batch_dependent", "batch_dependent_qpth", "unbounded_answer", "original_above_sdp",
                                    "original_below_sdp"))
     return 1 if bad else 0
 
@@ -487,6 +511,8 @@ def main(argv=None) -> int:
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--dump", default="", help="pickle the failing problems to this file")
     ap.add_argument("--nonconvex", default="exact", help="qp.solve's nonconvex option")
+    ap.add_argument("--qpth-batch", action="store_true",
+                    help="also check batch independence of solver='qpth' (reversed, chunks of 7): batch_dependent_qpth")
     ap.add_argument("--original-check", action="store_true",
                     help="also count the convexified answers of indefinite agents that the original problem beats")
     a = ap.parse_args(argv)

@@ -55,3 +55,51 @@ def test_exactly_solved_agents_leave_the_sqp_batch(monkeypatch):
     assert torch.equal(res.u[orig], u_old[orig])  # the exact answers, bit for bit
     torch.testing.assert_close(res.u, u_old, rtol=0, atol=1e-9)
     assert bool((res.solver[orig] == 0).all()) and bool((res.solver[~orig] == 1).all())
+
+
+def _mixed(seed, N, kind, k):
+    """A batch mixing easy and hard agents: PSD, rank-one and indefinite H, scales 1e-3..1e3,
+    the targets inside and far outside U, ``k`` extra rows through 0."""
+    g = torch.Generator().manual_seed(seed)
+    m = 2
+    L = torch.randn(N, m, m, generator=g, dtype=F64)
+    H = L @ L.transpose(-1, -2)
+    H[: N // 4] = H[: N // 4] - 1.5 * torch.eye(m, dtype=F64)  # some indefinite
+    v = torch.randn(N, m, generator=g, dtype=F64)
+    H[N // 4: N // 2] = v[N // 4: N // 2, :, None] * v[N // 4: N // 2, None, :]
+    sc = 10.0 ** torch.randint(-3, 4, (N, 1), generator=g).to(F64)
+    p = torch.randn(N, m, generator=g, dtype=F64) * sc
+    s = torch.randn(N, generator=g, dtype=F64) * sc[:, 0]
+    t = torch.randn(N, m, generator=g, dtype=F64) * 10.0 ** torch.randint(-1, 2, (N, 1), generator=g).to(F64)
+    bounds = {"none": InputBounds(), "box": InputBounds("box", lower=-1.0, upper=1.0),
+              "norm": InputBounds("norm", radius=1.0)}[kind]
+    A = b = None
+    if k:
+        A = torch.randn(N, k, m, generator=g, dtype=F64)
+        b = torch.rand(N, k, generator=g, dtype=F64) * 0.9 + 0.1
+    return H, p, s, t, bounds, A, b
+
+
+@pytest.mark.parametrize("kind,k", [("norm", 0), ("box", 0), ("norm", 2), ("none", 2)])
+def test_qpth_answers_do_not_depend_on_the_batch(kind, k):
+    """Each agent solved in its batch, in the reversed batch and in chunks of 5: the same
+    verdict, fallback and solver, and the same answer to 1e-12 relative (scripts/qp_campaign.py
+    --qpth-batch counts the same). Before, qpth's batch-wide stopping (the batch ran until no
+    agent improved) and a re-solve made only when other agents' QPs were solved changed agents'
+    SQP paths: a verdict flip in the dynamics fuzz (family 57052, scenario 5)."""
+    H, p, s, t, bounds, A, b = _mixed(11 + k, 60, kind, k)
+    N = t.shape[0]
+
+    def run(idx):
+        return solve(H[idx], p[idx], s[idx], t[idx], bounds=bounds, A=None if A is None else A[idx],
+                     b=None if b is None else b[idx], solver="qpth")
+
+    full = run(torch.arange(N))
+    rev = torch.arange(N - 1, -1, -1)
+    alt = [(rev, run(rev))] + [(torch.arange(c, min(N, c + 5)), None) for c in range(0, N, 5)]
+    for idx, r in alt:
+        r = run(idx) if r is None else r
+        for name in ("feasible", "fallback", "solver"):
+            assert torch.equal(getattr(r, name), getattr(full, name)[idx]), name
+        gap = (r.u - full.u[idx]).norm(dim=-1) / (1 + full.u[idx].norm(dim=-1))
+        assert float(gap.max()) <= 1e-12, (idx[gap.argmax()].item(), float(gap.max()))

@@ -28,8 +28,7 @@ __all__ = ["QpthStats", "qp_call", "sqp", "MAX_CALLS"]
 
 #: hard cap on the batched qpth calls of one solve (``max_iter`` can only lower it)
 MAX_CALLS = 8
-_PDIPM_EPS = 1e-14
-_PDIPM_ITERS = 60
+_PDIPM_ITERS = 30
 _STALL = 2  # iterations without halving the violation before an agent is stopped
 
 
@@ -61,8 +60,11 @@ def qp_call(Q, q, G, h, stats: QpthStats) -> torch.Tensor:
     stats.calls += 1
     try:
         with torch.no_grad():
-            x = QPFunction(verbose=-1, eps=_PDIPM_EPS, maxIter=_PDIPM_ITERS, check_Q_spd=False)(
-                Q, q, G, h, e, e)
+            # qpth's stopping rules are batch-wide (every agent's residual below eps, no agent
+            # improved in notImprovedLim iterations): an agent's answer, its best iterate, then
+            # depended on the other agents of the batch. Every call runs _PDIPM_ITERS iterations.
+            x = QPFunction(verbose=-1, eps=0.0, notImprovedLim=_PDIPM_ITERS + 1, maxIter=_PDIPM_ITERS,
+                           check_Q_spd=False)(Q, q, G, h, e, e)
     except Exception as exc:  # qpth raises on singular KKT systems etc.
         stats.errors.append(repr(exc))
         return torch.full_like(q, float("nan"))
@@ -96,10 +98,10 @@ def qp_call(Q, q, G, h, stats: QpthStats) -> torch.Tensor:
 
 
 def sqp(K: Conic, e0: torch.Tensor, max_calls: int, stats: QpthStats, *, hard: int = 0):
-    """The SQP from ``e0: (N, m)``, one batched qpth call per iteration (two where
-    ``_sqp._solve_qps`` re-solves) for the agents still running, at most ``max_calls`` calls; the
-    first ``hard`` linear rows of ``K`` (the box) exact in every QP. Converged agents are
-    polished by Newton on the rows active in their last QP.
+    """The SQP from ``e0: (N, m)``, one batched qpth call per iteration for the agents still
+    running, at most ``max_calls`` iterations (and calls); the first ``hard`` linear rows of ``K``
+    (the box) exact in every QP. Converged agents are polished by Newton on the rows active in
+    their last QP. Whether an agent runs, stops or converges is decided on its own data only.
 
     Returns ``(e (N, m), converged (N,) bool, iterations (N,) long)``.
     """
@@ -112,12 +114,13 @@ def sqp(K: Conic, e0: torch.Tensor, max_calls: int, stats: QpthStats, *, hard: i
     best, stall = values(K, e0).clamp(min=0).amax(-1), torch.zeros(N, dtype=torch.long, device=dev)
     qp, start = functools.partial(qp_call, stats=stats), stats.calls
     while stats.calls - start < max_calls:
-        idx = (alive & ~conv).nonzero().squeeze(-1)
+        # each agent at most max_calls iterations of its own (one that stays where it is because
+        # its QP was not solved still spends one), whatever its batch
+        idx = (alive & ~conv & (its < max_calls)).nonzero().squeeze(-1)
         if idx.numel() == 0:
             break
         Ki = K.subset(idx)
-        retry = stats.calls - start + 2 <= max_calls
-        ei, zi, di, ai, _, zki, acti = _sqp.iterate(Ki, e[idx], z[idx], M[idx], hard, qp, retry)
+        ei, zi, di, ai, _, zki, acti = _sqp.iterate(Ki, e[idx], z[idx], M[idx], hard, qp)
         e[idx], z[idx], zk[idx], act[idx] = ei, zi, zki, acti
         # an agent whose violation has not halved in _STALL iterations is most likely infeasible
         # (the exact solver decides): it would hold every later batched call

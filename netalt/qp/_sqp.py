@@ -114,23 +114,15 @@ def _qp_solved(W, q, G, h, x) -> torch.Tensor:
     return fin & ok & ((z * slack.abs()).sum(-1) <= _QP_TOL * scale * scale)
 
 
-def _solve_qps(W, q, G, h, qp, *, retry: bool = True):
-    """The QPs in one batched qpth call, and once more (a second call) for the agents whose
-    answer is not a KKT point of their QP while others' are: qpth returns the whole batch's
-    current iterates when torch's LU fails on one agent's KKT matrix (a degenerate vertex as
-    that agent converges; measured: 18 of 95 feasible agents of one batch left unconverged).
-    Returns ``(x, solved)``."""
+def _solve_qps(W, q, G, h, qp):
+    """The QPs in one batched qpth call; returns ``(x, solved)``, ``solved`` where ``x`` is its
+    QP's KKT point (:func:`_qp_solved`). qpth returns the whole batch's current iterates when
+    torch's LU fails on one agent's KKT matrix (a degenerate vertex as that agent converges;
+    measured: 18 of 95 feasible agents of one batch left unconverged); such an agent is solved
+    again in the next call (:func:`iterate`). It used to be solved again in a second call of the
+    same iteration, but only where other agents' QPs were solved: its answer depended on them."""
     x = qp(W, q, G, h)
-    ok = _qp_solved(W, q, G, h, x)
-    if retry and bool(ok.any()) and not bool(ok.all()):
-        idx = (~ok).nonzero().squeeze(-1)
-        x2 = qp(W[idx], q[idx], G[idx], h[idx])
-        ok2 = _qp_solved(W[idx], q[idx], G[idx], h[idx], x2)
-        use = ok2 | ~torch.isfinite(x[idx]).all(-1)
-        x, ok = x.clone(), ok.clone()
-        x[idx] = torch.where(use[:, None], x2, x[idx])
-        ok[idx] = ok2
-    return x, ok
+    return x, _qp_solved(W, q, G, h, x)
 
 
 def _merit(K: Conic, e: torch.Tensor, rho: torch.Tensor):
@@ -184,20 +176,21 @@ def _kkt_residual(K: Conic, x: torch.Tensor, zk: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(r, dim=-1)
 
 
-def iterate(K: Conic, e, z, M, hard: int, qp, retry: bool):
+def iterate(K: Conic, e, z, M, hard: int, qp):
     """One SQP iteration for all agents of ``K``: one call of the batched QP solver
-    ``qp(W, q, G, h) -> x`` (two with ``retry``, see :func:`_solve_qps`); ``e: (N, m)``, ``z:
-    (N, Cq)`` the quadratic rows' multipliers, ``M: (N,)`` the slacks' price, the first ``hard``
-    linear rows (the box) exact in the QP.
+    ``qp(W, q, G, h) -> x``; ``e: (N, m)``, ``z: (N, Cq)`` the quadratic rows' multipliers,
+    ``M: (N,)`` the slacks' price, the first ``hard`` linear rows (the box) exact in the QP.
+    Every decision is the agent's own (its QP, its step), never the batch's.
 
     Returns ``(e, z, done, alive, solved, zk, act)``: the new iterate and multipliers, ``done``
-    (converged), ``alive`` (a step was accepted or the agent converged), ``solved`` (the QP's
-    answer is its KKT point), and the multipliers ``zk: (N, C)`` and active rows ``act: (N, C)``
-    of all rows of ``K`` in its order."""
+    (converged), ``alive`` (a step was accepted, the agent converged, or its QP was not solved
+    and it stays where it is for the next call), ``solved`` (the QP's answer is its KKT point),
+    and the multipliers ``zk: (N, C)`` and active rows ``act: (N, C)`` of all rows of ``K`` in
+    its order."""
     N, m = e.shape
     Cq, L = K.Q.shape[1], K.G.shape[1]
     W, q, G, h, jn = _subproblem(K, e, z, M, hard)
-    xt, solved = _solve_qps(W, q, G, h, qp, retry=retry)
+    xt, solved = _solve_qps(W, q, G, h, qp)
     fin = torch.isfinite(xt).all(-1) & (xt.abs() < 1e150).all(-1)
     xt = torch.where(fin[:, None], xt, torch.cat([e, torch.zeros_like(xt[:, m:])], 1))
     zl, act = _qp_multipliers(W, q, G, h, xt)
@@ -229,7 +222,11 @@ def iterate(K: Conic, e, z, M, hard: int, qp, retry: bool):
         e2, z2 = _newton_on_active_set(K, e_new, x, zk, act, M)
         e_new = torch.where(run[:, None], e2, e_new)
         z = torch.where(run[:, None], z2[:, :Cq], z)
-    return e_new, z, done, alive, solved, zk, act
+    # a QP qpth did not solve and whose step is not accepted: the agent stays where it is and is
+    # solved again in the next call (its budget and stall count are its own, see _qpth.sqp)
+    again = ~solved & ~ok & ~done & torch.isfinite(e).all(-1)
+    e_new = torch.where(again[:, None], e, e_new)
+    return e_new, z, done, alive | again, solved, zk, act
 
 
 def _newton_on_active_set(K: Conic, e_acc, x, zk, act, rho):
