@@ -24,8 +24,6 @@ Anything else (another exception type, a message naming nothing, NaN accepted) m
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 import random
@@ -39,6 +37,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # scripts/fuzz_seeds.py
+
+from fuzz_seeds import campaign_args, finish, log_case  # noqa: E402
 
 from netalt import (DoubleIntegrator, GoToGoal, HamiltonFilter, InputBounds, LookaheadGoal, MinNormCLF, Network,  # noqa: E402
                     QuadraticGoal, Repulsion, RuleOptions, SimulationError, SingleIntegrator, Unicycle, simulate)
@@ -193,15 +194,7 @@ def judge(case) -> tuple[str, list[str]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=500)
-    ap.add_argument("--start", type=int, default=0)
-    ap.add_argument("--case", type=int, default=None)
-    ap.add_argument("--out", default=None, help="JSON lines, one per case (appended)")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    seeds = [args.case] if args.case is not None else list(range(args.start, args.start + args.cases))
+    args, seeds = campaign_args(argv, __doc__.splitlines()[0], cases=500)
     counts, fails, t0 = {}, [], time.time()
     for seed in seeds:
         case = draw(seed)
@@ -209,17 +202,15 @@ def main(argv=None) -> int:
         counts[outcome] = counts.get(outcome, 0) + 1
         if errs:
             fails.append((seed, case, errs))
-        if args.out:
-            with open(args.out, "a") as fh:
-                fh.write(json.dumps(dict(seed=seed, outcome=outcome, errors=errs,
-                                         sites=[f"{o}.{nm}" for o, nm, _ in case["mutations"]])) + "\n")
+        log_case(args.out, dict(seed=seed, outcome=outcome, errors=errs, sites=[f"{o}.{nm}" for o, nm, _ in case["mutations"]]))
         if args.verbose:
             print(seed, case["base"], [(o, nm, repr(v)[:60]) for o, nm, v in case["mutations"]], "->", outcome, *errs)
     print(f"netalt fuzz_api: {len(seeds)} cases (seeds {seeds[0]}..{seeds[-1]}) in {time.time() - t0:.0f} s: {counts}")
-    for seed, case, errs in fails[:25]:
-        print(f"FAIL seed {seed} {[(o, nm, repr(v)[:40]) for o, nm, v in case['mutations']]}: {errs[0].splitlines()[0][:300]}")
-    print(f"misbehaving: {len(fails)}")
-    return 1 if fails else 0
+    return finish(fails, _describe, most=25)
+
+
+def _describe(case, errs) -> str:
+    return f"{[(o, nm, repr(v)[:40]) for o, nm, v in case['mutations']]}: {errs[0].splitlines()[0][:300]}"
 
 
 if __name__ == "__main__":

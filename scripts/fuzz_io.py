@@ -31,7 +31,6 @@ Prints counts per category and mode; exit 1 if any case misbehaved.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import io
@@ -46,6 +45,7 @@ import traceback
 import warnings
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # scripts/fuzz_seeds.py
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np  # noqa: E402
@@ -53,6 +53,7 @@ import torch  # noqa: E402
 
 from netalt.cli import main as cli_main  # noqa: E402
 from netalt.scenarios import BUILTIN  # noqa: E402
+from fuzz_seeds import campaign_args, finish, log_case  # noqa: E402
 
 CATEGORIES = ("resume", "fs", "sweep")
 RESUME_MODES = ("extend", "again", "mismatch", "corrupt", "tamper")
@@ -494,15 +495,7 @@ def run_case(case) -> list[str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=200)
-    ap.add_argument("--start", type=int, default=0)
-    ap.add_argument("--case", type=int, default=None, help="run only this seed")
-    ap.add_argument("--out", default=None, help="JSON lines, one per case (appended)")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-    seeds = [args.case] if args.case is not None else list(range(args.start, args.start + args.cases))
+    args, seeds = campaign_args(argv, __doc__.splitlines()[0], cases=200)
     counts, fails, t0 = {}, [], time.time()
     for seed in seeds:
         case = draw(seed)
@@ -513,9 +506,7 @@ def main(argv=None) -> int:
         cell[1] += bool(errs)
         if errs:
             fails.append((seed, case, errs))
-        if args.out:
-            with open(args.out, "a") as fh:
-                fh.write(json.dumps(dict(seed=seed, category=case["category"], mode=case["mode"], errors=errs), default=str) + "\n")
+        log_case(args.out, dict(seed=seed, category=case["category"], mode=case["mode"], errors=errs))
         if args.verbose:
             print(seed, json.dumps(case, default=str), "->", errs or "ok")
     print(f"netalt fuzz_io: {len(seeds)} cases (seeds {seeds[0]}..{seeds[-1]}) in {time.time() - t0:.0f} s")
@@ -523,10 +514,11 @@ def main(argv=None) -> int:
         cells = {k: v for k, v in counts.items() if k.startswith(cat + "/")}
         tot = [sum(v[0] for v in cells.values()), sum(v[1] for v in cells.values())]
         print(f"  {cat}: {tot[0]}/{tot[1]} (" + ", ".join(f"{k.split('/')[1]} {v[0]}/{v[1]}" for k, v in sorted(cells.items())) + ")")
-    for seed, case, errs in fails[:20]:
-        print(f"FAIL seed {seed} {case['category']}/{case['mode']} {case.get('scenario')}: {errs[0][:600]}")
-    print(f"misbehaving: {len(fails)}")
-    return 1 if fails else 0
+    return finish(fails, _describe, most=20)
+
+
+def _describe(case, errs) -> str:
+    return f"{case['category']}/{case['mode']} {case.get('scenario')}: {errs[0][:600]}"
 
 
 if __name__ == "__main__":

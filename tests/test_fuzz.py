@@ -6,11 +6,8 @@ simulation level (qpth returning NaN / garbage) and the fuzz findings as regress
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import pathlib
-import sys
 
 import numpy as np
 import pytest
@@ -22,12 +19,9 @@ from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsi
                     simulate)
 from netalt.metrics import compute_metrics
 from netalt.qp.types import FALLBACK_EXACT, FALLBACK_NONE, SOLVER_QPTH
+from support import load_script
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("netalt_fuzz", _ROOT / "scripts" / "fuzz.py")
-fuzz = importlib.util.module_from_spec(_spec)
-sys.modules["netalt_fuzz"] = fuzz
-_spec.loader.exec_module(fuzz)
+fuzz = load_script("scripts/fuzz.py", "netalt_fuzz")
 
 DT = torch.float64
 _FUZZ = settings(max_examples=25, deadline=None, derandomize=True, database=None,

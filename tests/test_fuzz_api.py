@@ -3,10 +3,7 @@ error naming nothing, or a bare OverflowError, before), a bounded replay, and ch
 invariant can fail."""
 from __future__ import annotations
 
-import importlib.util
 import math
-import pathlib
-import sys
 
 import numpy as np
 import pytest
@@ -15,12 +12,9 @@ import torch
 from netalt import (GoToGoal, HamiltonFilter, InputBounds, LookaheadGoal, MinNormCLF, Network, QuadraticGoal, Repulsion, RuleOptions,
                     SingleIntegrator, simulate)
 from netalt.barriers import PairwiseDistance
+from support import load_script
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("netalt_fuzz_api", _ROOT / "scripts" / "fuzz_api.py")
-fapi = importlib.util.module_from_spec(_spec)
-sys.modules["netalt_fuzz_api"] = fapi
-_spec.loader.exec_module(fapi)
+fapi = load_script("scripts/fuzz_api.py", "netalt_fuzz_api")
 
 F64 = torch.float64
 GOALS = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)

@@ -5,10 +5,10 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from netalt import (CruiseGoal, Drafting, Formation, HamiltonFilter, Network, QuadraticGoal, Repulsion, Rider,
-                    RuleOptions, SingleIntegrator, lie_terms)
+from netalt import Formation, HamiltonFilter, Network, QuadraticGoal, Repulsion, RuleOptions, SingleIntegrator, lie_terms
 from netalt.cclf import a_edges, b_nodes, phi
 from netalt.rule import input_rate, rule_rows
+from support import riders
 
 DT = 0.05
 
@@ -29,14 +29,7 @@ def _single(seed, directed):
 
 def _riders(seed):
     """Four riders in single file, drafting (a directed graph: the wake acts backwards only)."""
-    g = torch.Generator().manual_seed(seed)
-    B, n = 2, 4
-    s = torch.arange(n, dtype=torch.float64) * 2.3 + torch.rand(B, n, generator=g, dtype=torch.float64) * 0.8
-    v = 10.0 + torch.rand(B, n, generator=g, dtype=torch.float64)
-    x = torch.stack([s, v], -1)
-    cert = CruiseGoal(torch.tensor([11.2, 10.5, 10.5, 10.5], dtype=torch.float64), sigma1=0.5, sigma2=0.5)
-    net = Network(Rider(), n=n, couplings=[Drafting(0.30, 3.0, range=10.0, mode="all")], certificate=cert)
-    return net, x, g
+    return riders(seed, 2)
 
 
 def _case(seed, kind):

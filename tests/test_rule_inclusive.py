@@ -3,20 +3,16 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from netalt import CruiseGoal, Drafting, HamiltonFilter, InputBounds, Network, Rider
+from netalt import HamiltonFilter, InputBounds
 from netalt.cclf import phi
+from support import riders
 
 DT = 0.1
 
 
 def _riders(seed):
-    g = torch.Generator().manual_seed(seed)
+    net, x, g = riders(seed, 3)
     B, n = 3, 4
-    s = torch.arange(n, dtype=torch.float64) * 2.3 + torch.rand(B, n, generator=g, dtype=torch.float64) * 0.8
-    v = 10.0 + torch.rand(B, n, generator=g, dtype=torch.float64)
-    x = torch.stack([s, v], -1)
-    net = Network(Rider(), n=n, couplings=[Drafting(0.30, 3.0, range=10.0, mode="all")],
-                  certificate=CruiseGoal([11.2, 10.5, 10.5, 10.5], sigma1=0.5, sigma2=0.5))
     w = torch.exp(torch.randn(B, n, generator=g, dtype=torch.float64) * 3)
     u_prev = torch.rand(B, n, 1, generator=g, dtype=torch.float64) * 4.5
     return net, x, w, u_prev, g
