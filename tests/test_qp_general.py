@@ -108,8 +108,9 @@ def test_bounded_campaign_against_clarabel():
     """A few hundred random problems of every kind (scripts/qp_campaign.py, bounded): no
     suboptimal answer, no false 'feasible', no batch dependence, no unbounded answer; every
     false 'infeasible' an answer the solver itself reports as uncertified (fallback 3, safe
-    input). Measured at seed 11: 1 such false 'infeasible', and 1 certified violation minimiser
-    2.5e-7 (relative) above Clarabel's minimum, which misses the 1e-8 target (docs/solvers.md)."""
+    input), and no certified violation minimiser above the reference minimum (1e-8). Measured
+    at seed 11 (f258501, and already at c2d65e6): 1 such false 'infeasible' (safe), 0 violation
+    minimisers above the minimum (3791d6c had 1 certified, 2.5e-7 above; docs/solvers.md)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     import argparse
 
@@ -122,9 +123,9 @@ def test_bounded_campaign_against_clarabel():
     # a false 'infeasible' only where the solver says it certified nothing (safe input)
     fi = [ex for ex in counts["examples"] if ex[0] == "false_infeasible"]
     assert all(ex[-1] == "safe" for ex in fi), fi
-    # violation minimisers: the 1e-8 target is missed by a few; none by more than 1e-6 relative
+    # a violation minimiser above the minimum only where the solver says it certified nothing
     nv = [ex for ex in counts["examples"] if ex[0] == "not_violation_minimiser"]
-    assert all(ex[1] - ex[2] <= 1e-6 * abs(ex[2]) for ex in nv if ex[-1] == "certified"), nv
+    assert all(ex[-1] == "safe" for ex in nv), nv
     assert counts["safe"] <= 5
     assert counts["feasible"] > 100 and counts["infeasible"] > 10
 
