@@ -338,8 +338,9 @@ def test_fault_injection_general_H_gets_the_exact_answer(monkeypatch):
 
 
 def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch):
-    """If the interior point certifies nothing, the answer is Proj_U(u_t), fallback 3, and it
-    is labelled infeasible (never 'feasible' without a certificate)."""
+    """If the interior point certifies nothing, the answer is Proj_U(u_t): labelled feasible
+    only where Proj_U(u_t) itself meets the rule (then it is the optimum: it minimises the
+    distance over U), else fallback 3 and labelled infeasible (never 'feasible' unchecked)."""
     from netalt.qp import _certify, _general
 
     rng = np.random.default_rng(5)
@@ -358,8 +359,12 @@ def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch)
     monkeypatch.setattr(_general, "certify", never)
     monkeypatch.setattr(_certify, "certify", never)
     r = Q.solve(H, p, s, u0, bounds=b)
-    assert (r.fallback == Q.FALLBACK_SAFE).all() and not r.feasible.any()
-    assert torch.equal(r.u, u0.clamp(-1, 1))
+    proj = u0.clamp(-1, 1)
+    meets = torch.einsum("nk,nkl,nl->n", proj, H, proj) + (p * proj).sum(-1) + s <= 0
+    assert 0 < int(meets.sum()) < N  # both kinds are exercised
+    assert torch.equal(r.feasible, meets)
+    assert (r.fallback[~meets] == Q.FALLBACK_SAFE).all() and (r.fallback[meets] == Q.FALLBACK_NONE).all()
+    assert torch.equal(r.u, proj)
 
 
 # ---------------------------------------------------------------- validation

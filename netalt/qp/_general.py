@@ -270,7 +270,15 @@ def _lexicographic(Pi: Problem, tol: float):
     undecided = okv & ~infeas & ~feas_ok & ~(f_abs <= tol)
     inf_ok = okv & (infeas | undecided) & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
     u_inf = torch.where(s2[:, None], u2s, uvs)
-    ui = torch.where(feas_ok[:, None], u_feas, torch.where(inf_ok[:, None], u_inf, Pi.project_U(Pi.u_nom)))
+    # Proj_U(u_t) minimises the distance over U, so where it also meets the rule and the rows it
+    # is the answer, whatever the stages certified (a box with lower = upper in one coordinate
+    # and a target of 1e-100 left both stages uncertified: "infeasible" with the right point)
+    proj = Pi.project_U(Pi.u_nom)
+    proj_ok = ~feas_ok & (Pi.rule(proj, convex=True) <= tol) & primal_ok(Pi, proj, CERT_TOL, skip_rule=True)
+    feas_ok = feas_ok | proj_ok
+    inf_ok = inf_ok & ~proj_ok
+    ui = torch.where(feas_ok[:, None], torch.where(proj_ok[:, None], proj, u_feas),
+                     torch.where(inf_ok[:, None], u_inf, proj))
     return ui, feas_ok, inf_ok, n_it
 
 
