@@ -94,17 +94,22 @@ def _kkt_violation(H, p, u, u0, R, A, b):
     return np.abs(res).max() / (2 * np.abs(H) @ np.abs(u) + np.abs(p) + np.abs(J / sc) @ z).max()
 
 
-@pytest.mark.parametrize("name", sorted(FAR_ROWS))
-def test_far_violation_minimiser_with_rows_is_certified(name):
-    from netalt.qp._scale import TRUST_FACTOR
-
-    d = FAR_ROWS[name]
+def _solve_with_rows(d):
+    """The recorded problem ``d`` (flat H, p, s, u0, rows A, b) as arrays, and qp.solve's answer."""
     m = len(d["p"])
     H = np.array(d["H"]).reshape(m, m)
     p, s, u0 = np.array(d["p"]), d["s"], np.array(d["u0"])
     A, b = np.array(d["A"]).reshape(-1, m), np.array(d["b"])
     r = Q.solve(torch.tensor(H)[None], torch.tensor(p)[None], torch.tensor([s], dtype=DT), torch.tensor(u0)[None],
                 A=torch.tensor(A)[None], b=torch.tensor(b)[None])
+    return H, p, s, u0, A, b, r
+
+
+@pytest.mark.parametrize("name", sorted(FAR_ROWS))
+def test_far_violation_minimiser_with_rows_is_certified(name):
+    from netalt.qp._scale import TRUST_FACTOR
+
+    H, p, s, u0, A, b, r = _solve_with_rows(FAR_ROWS[name])
     assert int(r.fallback[0]) == int(Q.Fallback.INFEASIBLE) and not bool(r.feasible[0])
     u = r.u[0].numpy()
     g0, grad0 = u0 @ H @ u0 + p @ u0 + s, 2 * H @ u0 + p
@@ -126,13 +131,8 @@ FAR_FEASIBLE = dict(H=[0.9433490846819974, -0.1371910576004622, -0.7711232478959
 def test_far_feasible_set_without_bounds_is_found():
     import cvxpy as cp
 
-    d = FAR_FEASIBLE
-    m = len(d["p"])
-    H = np.array(d["H"]).reshape(m, m)
-    p, s, u0 = np.array(d["p"]), d["s"], np.array(d["u0"])
-    A, b = np.array(d["A"]).reshape(-1, m), np.array(d["b"])
-    r = Q.solve(torch.tensor(H)[None], torch.tensor(p)[None], torch.tensor([s], dtype=DT), torch.tensor(u0)[None],
-                A=torch.tensor(A)[None], b=torch.tensor(b)[None])
+    H, p, s, u0, A, b, r = _solve_with_rows(FAR_FEASIBLE)
+    m = len(p)
     assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Q.Fallback.NONE)
     u = r.u[0].numpy()
     terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
