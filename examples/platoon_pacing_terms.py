@@ -20,14 +20,17 @@ import numpy as np
 import torch
 
 from netalt.edges import scatter_nodes
-from netalt.recorders import Recorder
 
 _spec = importlib.util.spec_from_file_location("platoon_wheel", pathlib.Path(__file__).with_name("platoon_wheel.py"))
 platoon_wheel = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(platoon_wheel)
+_spec = importlib.util.spec_from_file_location("platoon_rule_terms",
+                                               pathlib.Path(__file__).with_name("platoon_rule_terms.py"))
+platoon_rule_terms = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(platoon_rule_terms)
 
 
-class RuleHalves(Recorder):
+class RuleHalves(platoon_rule_terms.PowerBoxRecorder):
     """Per rider ``(B, n)``: the rule's own part and benefit term at the nominal (``own_nom``,
     ``ben_nom``) and at the applied input (``own_u``, ``ben_u``); ``least`` its least value over
     the power box; the benefit slope ``slope`` [per W/kg] and its part through the leader's
@@ -37,18 +40,11 @@ class RuleHalves(Recorder):
 
     fields = ("own_nom", "ben_nom", "own_u", "ben_u", "least", "slope", "slope_leader", "arg_own", "arg_rule")
 
-    def start(self, run):
-        lim = run.filt.bounds
-        self.lower = torch.as_tensor(lim.lower, dtype=torch.float64).reshape(-1).expand(run.n)
-        self.upper = torch.as_tensor(lim.upper, dtype=torch.float64).reshape(-1).expand(run.n)
-
     def step(self, k, s):
         out, t, rows = s.out, s.out.terms, s.out.rows
         B, n = t.V.shape
         e = t.edges
-        both = torch.cat([t.cross_g * rows.r.unsqueeze(-1), (rows.r * t.cross_f).unsqueeze(-1)], -1)
-        agg = scatter_nodes(both, e.src_flat, B, n)
-        slope, state = agg[..., 0], agg[..., 1]
+        slope, state, both = self.benefit(s)
         to_leader = (e.dst == 0).to(both.dtype).unsqueeze(-1)
         slope_leader = scatter_nodes(both[..., :1] * to_leader, e.src_flat, B, n)[..., 0]
         un, ua = out.u_nom[..., 0], out.u[..., 0]

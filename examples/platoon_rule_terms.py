@@ -33,25 +33,37 @@ platoon_wheel = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(platoon_wheel)
 
 
-class RuleTerms(Recorder):
-    """Per rider ``(B, n)``: ``V``; ``own`` = ``b_i(u_nom)``; ``ben_state``, ``ben_slope`` (the
-    benefit term's state part and input slope); ``least`` = the rule's least value over the box
-    ``[lower, upper]``; ``changed``: the applied input differs from the nominal one."""
-
-    fields = ("V", "own", "ben_state", "ben_slope", "least", "changed")
+class PowerBoxRecorder(Recorder):
+    """Base of the platoon's rule recorders: keeps each rider's power box ``[lower, upper]``
+    [W/kg] and splits the benefit term ``sum_j r_ij a_ji`` into its input slope and state part."""
 
     def start(self, run):
         lim = run.filt.bounds  # the box [lower, upper] of power limits [W/kg], per rider
         self.lower = torch.as_tensor(lim.lower, dtype=torch.float64).reshape(-1).expand(run.n)
         self.upper = torch.as_tensor(lim.upper, dtype=torch.float64).reshape(-1).expand(run.n)
 
+    @staticmethod
+    def benefit(s):
+        """``(slope, state, both)``: the benefit's input slope and state part per rider ``(B, n)``,
+        and the per-edge ``[r L_gi L_fj V_j, r L_fi L_fj V_j]`` ``(B, E, 2)`` they sum."""
+        t, rows = s.out.terms, s.out.rows
+        B, n = t.V.shape
+        both = torch.cat([t.cross_g * rows.r.unsqueeze(-1), (rows.r * t.cross_f).unsqueeze(-1)], -1)
+        agg = scatter_nodes(both, t.edges.src_flat, B, n)
+        return agg[..., 0], agg[..., 1], both
+
+
+class RuleTerms(PowerBoxRecorder):
+    """Per rider ``(B, n)``: ``V``; ``own`` = ``b_i(u_nom)``; ``ben_state``, ``ben_slope`` (the
+    benefit term's state part and input slope); ``least`` = the rule's least value over the box
+    ``[lower, upper]``; ``changed``: the applied input differs from the nominal one."""
+
+    fields = ("V", "own", "ben_state", "ben_slope", "least", "changed")
+
     def step(self, k, s):
         out, t, rows = s.out, s.out.terms, s.out.rows
         B, n = t.V.shape
-        e = t.edges
-        both = torch.cat([t.cross_g * rows.r.unsqueeze(-1), (rows.r * t.cross_f).unsqueeze(-1)], -1)
-        agg = scatter_nodes(both, e.src_flat, B, n)
-        slope, state = agg[..., 0], agg[..., 1]
+        slope, state, _ = self.benefit(s)
         un = out.u_nom[..., 0]
         own = rows.value(out.u_nom) - state - slope * un
         # least value of h u^2 + p u + s on [lower, upper] (scalar input): ends and the vertex
