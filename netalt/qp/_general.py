@@ -272,9 +272,11 @@ def _lexicographic(Pi: Problem, tol: float):
     u_inf = torch.where(s2[:, None], u2s, uvs)
     # Proj_U(u_t) minimises the distance over U, so where it also meets the rule and the rows it
     # is the answer, whatever the stages certified (a box with lower = upper in one coordinate
-    # and a target of 1e-100 left both stages uncertified: "infeasible" with the right point)
+    # and a target of 1e-100 left both stages uncertified: "infeasible" with the right point).
+    # The rule must hold at it exactly (<= 0, not to tol): an agent at its goal whose rule is
+    # 7.6e-10 there stays uncertified, as its weight of 1e6 would make Theorem 1's sum 7.6e-4
     proj = Pi.project_U(Pi.u_nom)
-    proj_ok = ~feas_ok & (Pi.rule(proj, convex=True) <= tol) & primal_ok(Pi, proj, CERT_TOL, skip_rule=True)
+    proj_ok = ~feas_ok & (Pi.rule(proj, convex=True) <= 0) & primal_ok(Pi, proj, CERT_TOL, skip_rule=True)
     feas_ok = feas_ok | proj_ok
     inf_ok = inf_ok & ~proj_ok
     ui = torch.where(feas_ok[:, None], torch.where(proj_ok[:, None], proj, u_feas),
