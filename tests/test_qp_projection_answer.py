@@ -50,3 +50,35 @@ def test_random_problems_whose_projection_meets_the_rule():
     assert bool(r.feasible.all()), int((~r.feasible).sum())
     err = (r.u - proj).abs().amax(-1) / (1e-300 + proj.abs().amax(-1).clamp(min=scale.squeeze(-1)))
     assert float(err.max()) <= 1e-9, float(err.max())
+
+
+# campaign seed 13, agent 226: rank-one H (one eigenvalue 1e4, the rest at rounding level), u_t
+# 675 from a small box; every stage was left uncertified and the answer was the safe input,
+# labelled "infeasible", although u = 0 lies in the box and meets the rule (s = -1.25)
+CASE_226 = {'H': [3954.6533944178427, -2135.600472324209, 3110.5383214259127, 1383.8085291071698, -3037.1826859999596, -2135.600472324209, 1153.271582240084, -1679.7596264179344, -747.2872723913089, 1640.145957648773, 3110.5383214259127, -1679.7596264179344, 2446.598395378071, 1088.436591024564, -2388.90041471381, 1383.8085291071698, -747.2872723913089, 1088.436591024564, 484.2209554781074, -1062.768057315947, -3037.1826859999596, 1640.145957648773, -2388.90041471381, -1062.768057315947, 2332.563122006764], 'p': [6.637279578427169, -3.0253611880355264, -0.9847393501444173, 2.632801680810473, -6.036020281784117], 's': -1.2502059676402095, 'u0': [352.78536589515386, 25.0396559261246, 377.4481499017131, -160.4555783787782, -403.2772509631808], 'lower': [-0.14387707244781373, -0.08937904556141134, -0.11708433943754881, -0.2478131461545936, -0.06596969550554907], 'upper': [0.043119005176717004, 0.06162654974289178, 0.06943349823584813, 0.03334008137434229, 0.20397046250364181]}
+
+
+def test_uncertified_agent_solved_from_a_known_feasible_point():
+    import cvxpy as cp
+    import numpy as np
+
+    d = CASE_226
+    m = len(d["p"])
+    H = np.array(d["H"]).reshape(m, m)
+    p, s, u0 = np.array(d["p"]), d["s"], np.array(d["u0"])
+    lo, hi = np.array(d["lower"]), np.array(d["upper"])
+    assert (np.zeros(m) >= lo).all() and (np.zeros(m) <= hi).all() and s < 0  # u = 0 meets the rule
+    r = qp.solve(torch.tensor(H)[None], torch.tensor(p)[None], torch.tensor([s], dtype=D), torch.tensor(u0)[None],
+                 bounds=_box(lo.tolist(), hi.tolist()))
+    assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Fallback.NONE)
+    u = r.u[0].numpy()
+    assert (u >= lo - 1e-12).all() and (u <= hi + 1e-12).all()
+    assert u @ H @ u + p @ u + s <= 1e-9
+    # an independent check: the rule's PSD part (rank one) as a convex constraint in cvxpy
+    ev, V = np.linalg.eigh(H)
+    x = cp.Variable(m)
+    L = V[:, ev > 0] * np.sqrt(ev[ev > 0])
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(x - u0)),
+                      [cp.sum_squares(L.T @ x) + p @ x + s <= 0, x >= lo, x <= hi])
+    prob.solve(solver=cp.CLARABEL)
+    assert np.linalg.norm(u - u0) <= np.linalg.norm(x.value - u0) * (1 + 1e-6)

@@ -224,6 +224,30 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
     return u, ok
 
 
+def _from_known_points(P: Problem, tol: float):
+    """``(u, ok)``: the certified optimum of agents the stages left uncertified, solved in
+    coordinates centred on a known point of ``U`` that meets the rule and the rows exactly
+    (``Proj_U(0)``, then the centre of the box). Why: a rank-one ``H`` with rounding-level
+    eigenvalues and ``u_t`` 675 from a small box left every stage uncertified although ``u = 0``
+    meets the rule (campaign seed 13, agent 226: a false "infeasible" with the safe input)."""
+    u = P.project_U(P.u_nom)
+    ok = torch.zeros(P.N, dtype=torch.bool, device=u.device)
+    zero = P.project_U(torch.zeros_like(P.u_nom))
+    cands = [zero] + ([(0.5 * (P.lo + P.hi)).expand_as(zero)] if P.kind == "box" else [])
+    for c in cands:
+        meets = ~ok & (P.rule(c, convex=True) <= 0) & primal_ok(P, c, CERT_TOL, skip_rule=True)
+        idx = meets.nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            continue
+        Pf = P.subset(idx)
+        Sm = Scaled(Pf, centre=c[idx])
+        e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
+        uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
+        u[idx] = torch.where(okf[:, None], uf, u[idx])
+        ok[idx] = okf
+    return u, ok
+
+
 def _lexicographic(Pi: Problem, tol: float):
     """Stages 2 and 3 of the module docstring for agents ``Pi`` the main problem did not
     certify: ``(u, feas_ok, inf_ok, n_it)`` (neither: the safe input)."""
@@ -279,6 +303,12 @@ def _lexicographic(Pi: Problem, tol: float):
     proj_ok = ~feas_ok & (Pi.rule(proj, convex=True) <= 0) & primal_ok(Pi, proj, CERT_TOL, skip_rule=True)
     feas_ok = feas_ok | proj_ok
     inf_ok = inf_ok & ~proj_ok
+    rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
+    if rest.numel():
+        uk, okk = _from_known_points(Pi.subset(rest), tol)
+        u_feas, feas_ok = u_feas.clone(), feas_ok.clone()
+        u_feas[rest[okk]] = uk[okk]
+        feas_ok[rest[okk]] = True
     ui = torch.where(feas_ok[:, None], torch.where(proj_ok[:, None], proj, u_feas),
                      torch.where(inf_ok[:, None], u_inf, proj))
     return ui, feas_ok, inf_ok, n_it
