@@ -214,14 +214,20 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
         jf = found.nonzero().squeeze(-1)
         if jf.numel() == 0:
             continue
-        Pf = Pj.subset(jf)
-        Sm = Scaled(Pf, centre=ub[jf])
-        e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
-        uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
-        sel = idx[jf]
-        u[sel] = torch.where(okf[:, None], uf, u[sel])
-        ok[sel] = okf
+        _solve_centred(P, idx[jf], ub[jf], u, ok)
     return u, ok
+
+
+def _solve_centred(P: Problem, idx: torch.Tensor, centre: torch.Tensor, u: torch.Tensor, ok: torch.Tensor) -> None:
+    """Solve agents ``idx`` of ``P`` in coordinates centred on ``centre`` ``(len(idx), m)`` (a
+    point meeting their rule, whose distance then sets the scale); write the certified answers
+    into ``u`` ``(N, m)`` and their certificates into ``ok`` ``(N,)`` in place."""
+    Pf = P.subset(idx)
+    Sm = Scaled(Pf, centre=centre)
+    e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
+    uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
+    u[idx] = torch.where(okf[:, None], uf, u[idx])
+    ok[idx] = okf
 
 
 def _from_known_points(P: Problem, tol: float):
@@ -239,12 +245,7 @@ def _from_known_points(P: Problem, tol: float):
         idx = meets.nonzero().squeeze(-1)
         if idx.numel() == 0:
             continue
-        Pf = P.subset(idx)
-        Sm = Scaled(Pf, centre=c[idx])
-        e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
-        uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
-        u[idx] = torch.where(okf[:, None], uf, u[idx])
-        ok[idx] = okf
+        _solve_centred(P, idx, c[idx], u, ok)
     return u, ok
 
 
