@@ -9,29 +9,18 @@ from netalt.qp import _gtrs
 from netalt.qp._common import validate
 from netalt.qp.types import InputBounds
 
+from support import load_script
+
 DT = torch.float64
+BENCH = load_script("benchmarks/multiplier_search.py", "netalt_multiplier_search")
 
 
 def _problems(seed, N, m):
     """Indefinite rules of three shapes (random; rank one minus a small rank one, the unicycle's;
     ``u_t`` and ``p`` almost orthogonal to the negative eigenvector, the near-hard case), every
-    coefficient scaled by 1e-6 .. 1e12, as a validated Problem of the agents with an indefinite H."""
-    g = torch.Generator().manual_seed(seed)
-    M = torch.randn(N, m, m, generator=g, dtype=DT)
-    H = (M + M.transpose(1, 2)) / 2
-    kind = torch.randint(0, 3, (N,), generator=g)
-    v, w = torch.randn(N, m, generator=g, dtype=DT), torch.randn(N, m, generator=g, dtype=DT)
-    H = torch.where((kind == 1)[:, None, None], v[:, :, None] * v[:, None, :] - 0.1 * w[:, :, None] * w[:, None, :], H)
-    sc = 10.0 ** torch.randint(-6, 13, (N, 4), generator=g).to(DT)
-    H = H * sc[:, 0, None, None]
-    p = torch.randn(N, m, generator=g, dtype=DT) * sc[:, 1:2]
-    s = torch.randn(N, generator=g, dtype=DT) * 3 * sc[:, 2]
-    t = torch.randn(N, m, generator=g, dtype=DT) * sc[:, 3:4]
-    e0 = torch.linalg.eigh(H)[1][:, :, 0]
-    eps = 10.0 ** -torch.randint(0, 16, (N, 1), generator=g).to(DT)
-    near = (kind == 2)[:, None]
-    t = torch.where(near, t - (1 - eps) * (t * e0).sum(-1, keepdim=True) * e0, t)
-    p = torch.where(near, p - (1 - eps) * (p * e0).sum(-1, keepdim=True) * e0, p)
+    coefficient scaled by 1e-6 .. 1e12 (benchmarks/multiplier_search.py's generator), as a
+    validated Problem of the agents with an indefinite H."""
+    H, p, s, t = BENCH.indefinite(seed, N, m)
     P = validate(H, p, s, t, InputBounds(), None, None, 1e-9, 50)
     return P.subset((torch.linalg.eigvalsh(P.H)[:, 0] < 0).nonzero().squeeze(-1))
 
