@@ -29,9 +29,9 @@ import torch
 from .cclf import q_c
 from .edges import scatter_nodes
 from .qp.types import FALLBACK_NONE
-from .team import capability, shifted_rows
+from .capability import capability, least_values, rule_problem, shifted_rows
 
-__all__ = ["MONITOR_FIELDS", "Theorem1Monitor", "monitor_step", "theorem1_scale", "rule_scale", "exact_accounting",
+__all__ = ["MONITOR_FIELDS", "Theorem1Monitor", "monitor_step", "step_capability", "theorem1_scale", "rule_scale", "exact_accounting",
            "undirected"]
 
 #: Per-step fields of the monitor, ``(B,)`` except ``rule_residual`` and ``sigma2`` ``(B, n)``.
@@ -73,7 +73,7 @@ def rule_scale(rows, u: torch.Tensor) -> torch.Tensor:
 
 
 def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected, *, bounds, exact: bool,
-                 tol: float = 1e-9, on_command: bool = False) -> dict:
+                 tol: float = 1e-9, on_command: bool = False, reuse_team: bool = True) -> dict:
     """The monitor's fields for one step (see the module docstring).
 
     Parameters
@@ -85,6 +85,8 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
     exact : bool, the rule has exact accounting (:func:`exact_accounting`)
     tol : float
     on_command : bool, ``U`` bounds the command ``u + u_N`` (``out.command``), not ``u``
+    reuse_team : bool, take the team rule's capabilities where they are the rule's own
+        (:func:`step_capability`)
 
     Returns
     -------
@@ -92,14 +94,7 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
     """
     w = out.weights
     sum_w = (w * parts.phi2).sum(-1)
-    with torch.no_grad():
-        # the rule as given, an indefinite H included (the team rule's own capability is that of
-        # the convexified rule, which is higher: it called rules infeasible that the QP meets)
-        if on_command and out.command is not None:
-            c = out.command - out.u
-            mcap, _ = capability(shifted_rows(out.rows, c), out.command, bounds=bounds, tol=tol)
-        else:
-            mcap, _ = capability(out.rows, out.u, bounds=bounds, tol=tol)
+    mcap = step_capability(out, bounds=bounds, tol=tol, on_command=on_command, reuse_team=reuse_team)
     deficit = mcap > tol
     wm = w * mcap
     bound = wm.sum(-1).clamp(min=0)
@@ -118,6 +113,45 @@ def monitor_step(out, parts, lhs, feasible, fallback, sigma1, sigma2, undirected
         consistency_checked=checked, consistency_violation=checked & (sum_w > slack + tol * scale),
         undirected=undirected, sigma2=sigma2.expand_as(w),
     )
+
+
+def step_capability(out, *, bounds, tol: float = 1e-9, on_command: bool = False,
+                    reuse_team: bool = True) -> torch.Tensor:
+    """Every agent's capability ``m_i = min_{u in U_i} l_i(u)`` of the rule as given, ``(B, n)``.
+
+    An indefinite ``H`` is taken as it is (the team rule's own capability is that of the
+    convexified rule, which is higher: it called rules infeasible that the QP meets).  With the
+    team rule on (``out.team`` set) and ``reuse_team``, its capability is taken for every agent
+    whose ``H`` is PSD (there the convexified rule is the rule, bit for bit) and only the
+    agents with an indefinite ``H`` are solved here: one capability solve per step saved where
+    no row is indefinite.
+
+    Parameters
+    ----------
+    out : FilterOutput with ``rows`` (``H: (B, n, m, m)``), ``u, command: (B, n, m)``, ``team``
+    bounds : InputBounds, the input set ``U``
+    tol : float
+    on_command : bool, ``U`` bounds the command ``u + u_N``: the rows are shifted into it
+    reuse_team : bool
+
+    Returns
+    -------
+    m : (B, n), ``-inf`` where the rule is unbounded below on ``U``
+    """
+    rows, target = out.rows, out.u
+    if on_command and out.command is not None:
+        rows, target = shifted_rows(out.rows, out.command - out.u), out.command
+    team = getattr(out, "team", None) if reuse_team else None
+    indefinite = getattr(team, "indefinite", None)
+    with torch.no_grad():
+        if indefinite is None:
+            return capability(rows, target, bounds=bounds, tol=tol)[0]
+        mcap = team.capability.to(rows.s.dtype).clone()
+        if bool(indefinite.any()):
+            idx = indefinite.reshape(-1).nonzero().squeeze(-1)
+            _, f = least_values(rule_problem(rows, target.detach(), bounds, tol).subset(idx), convex=False)
+            mcap.view(-1)[idx] = f
+    return mcap
 
 
 def undirected(edges) -> torch.Tensor:

@@ -79,6 +79,9 @@ class TeamResult:
     repaired : (B, n) bool, agent ``i``'s rule is feasible but the paper filter's input violated it
         (a solver fallback); the team applied ``argmin_U l_i`` instead and counted it like ``D``
     iterations : int, bisection iterations run (0 when no budget was binding)
+    indefinite : (B, n) bool, agent ``i``'s ``H`` had a negative eigenvalue, so ``capability`` is
+        that of its PSD part (higher than the rule's own least value); elsewhere it is the rule's
+        own (the monitor reuses it there)
     """
 
     u: torch.Tensor
@@ -92,6 +95,7 @@ class TeamResult:
     moved: torch.Tensor
     repaired: torch.Tensor | None = None
     iterations: int = 0
+    indefinite: torch.Tensor | None = None
 
 
 def connected_components(edges: EdgeIndex) -> torch.Tensor:
@@ -257,7 +261,9 @@ def _team(rows, weights, target, u_own, *, bounds, mode, edges, tol) -> TeamResu
     lim = give_up[gid]
     u = torch.where(lim.unsqueeze(-1), u_min, u)
     price = torch.where(lim, torch.full_like(price, float("inf")), price)
-    return _result(u, u_paper, mcap, deficit, repaired, wm, total, feasible_g, price, gid, G, B, n, iters)
+    res = _result(u, u_paper, mcap, deficit, repaired, wm, total, feasible_g, price, gid, G, B, n, iters)
+    res.indefinite = P.convexified.reshape(B, n)
+    return res
 
 
 def _result(u, u_paper, mcap, deficit, repaired, wm, total, feasible_g, price, gid, G, B, n, iters) -> TeamResult:

@@ -16,7 +16,7 @@ MODULES = [
     ("netalt.sweep", ["sweep", "plan", "expand_grid", "build_batch", "run_batch", "load_sweep"]),
     ("netalt.scenarios", ["load_scenario", "build", "Built", "validate_spec", "apply_overrides", "register", "get_builtin"]),
     ("netalt.rule", ["rule_rows", "input_rate", "RuleRows"]),
-    ("netalt.monitor", ["Theorem1Monitor", "monitor_step", "theorem1_scale", "rule_scale", "MONITOR_FIELDS"]),
+    ("netalt.monitor", ["Theorem1Monitor", "monitor_step", "step_capability", "theorem1_scale", "rule_scale", "MONITOR_FIELDS"]),
     ("netalt.team", ["team_inputs", "connected_components", "TeamResult"]),
     ("netalt.capability", ["capability", "shifted_rows"]),
     ("netalt.sigma2", ["adapt_sigma2"]),

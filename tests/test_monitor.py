@@ -2,6 +2,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, RuleOptions,
@@ -117,3 +118,108 @@ def test_monitor_capability_in_command_mode_matches_the_team_rule():
         t = team(x, u_prev, k * 0.01)
         torch.testing.assert_close(mon["team_bound"], t.team.bound, rtol=1e-10, atol=1e-10)
         x, u_prev = s.x_new, s.out.u
+
+
+def _monitor_both_ways(filt, x0, steps):
+    """The monitor's fields on every step of a run of ``filt``, with the team rule's capability
+    reused and computed again; also the number of agent-steps with an indefinite ``H``."""
+    from netalt.integrators import INTEGRATORS
+    from netalt.monitor import monitor_step, undirected
+    from netalt.step import take_step
+
+    x, u_prev = x0, torch.zeros(x0.shape[0], x0.shape[1], filt.net.m, dtype=torch.float64)
+    pairs, indefinite = [], 0
+    for k in range(steps):
+        s = take_step(filt, x, u_prev, k, k * filt.dt, integrate=INTEGRATORS["rk4"])
+        und = undirected(s.out.terms.edges)
+        args = (s.out, s.parts, s.lhs, s.feasible, s.fallback, s.sigma1, s.sigma2, und)
+        kw = dict(bounds=filt.bounds, exact=True, on_command=filt.bounds_on == "command")
+        pairs.append((monitor_step(*args, reuse_team=True, **kw), monitor_step(*args, reuse_team=False, **kw)))
+        indefinite += int(s.out.team.indefinite.sum())
+        x, u_prev = s.x_new, s.out.u
+    return pairs, indefinite
+
+
+def _assert_same_monitor(pairs, *, exact=True):
+    for k, (a, b) in enumerate(pairs):
+        for name in MONITOR_FIELDS:
+            if exact or a[name].dtype == torch.bool or not a[name].is_floating_point():
+                assert torch.equal(a[name], b[name]), (k, name, a[name], b[name])
+            else:
+                torch.testing.assert_close(a[name], b[name], rtol=1e-12, atol=1e-12)
+
+
+def test_monitor_reusing_the_team_capability_changes_nothing_psd():
+    """Single integrators (H = h I, PSD), the team rule on, a run with infeasible rules, U on
+    the input: every monitor field is bit for bit the same whether the team rule's capability
+    is reused or the capability is solved again."""
+    net, x0 = _scene(n=6, seed=3)
+    w = [1e4, 1.0, 1.0, 30.0, 1.0, 1.0]
+    filt = HamiltonFilter(net, weights=w, dt=0.01, bounds=InputBounds("norm", radius=0.3),
+                          rule=RuleOptions(team="global"), bounds_on="input")
+    pairs, indefinite = _monitor_both_ways(filt, x0, 40)
+    assert indefinite == 0
+    assert sum(int(a["deficit_agents"].sum()) for a, _ in pairs) > 0, "the run should have infeasible rules"
+    _assert_same_monitor(pairs)
+
+
+def test_monitor_reusing_the_team_capability_changes_nothing_indefinite():
+    """Unicycles (indefinite L_g^2 V on some agent-steps), box and ball: the same fields either
+    way; the indefinite agents are solved on the rule as given, not the team's convexified rule."""
+    from netalt import Unicycle
+
+    g = torch.Generator().manual_seed(2)
+    n, B = 5, 2
+    ang = torch.rand(B, n, generator=g, dtype=torch.float64) * 6.28
+    x0 = torch.stack([torch.cos(ang), torch.sin(ang), ang + 3.14], -1)
+    w = torch.exp(torch.rand(B, n, generator=g, dtype=torch.float64) * 6.9)
+    net = Network(Unicycle(), n=n, couplings=[Repulsion(0.1, 0.5)], certificate=QuadraticGoal(-x0[..., :2]))
+    for bounds in (InputBounds("norm", radius=1.0), InputBounds("box", lower=[-0.6, -0.9], upper=[0.7, 0.5])):
+        filt = HamiltonFilter(net, weights=w, dt=0.01, bounds=bounds, rule=RuleOptions(team="global"),
+                              bounds_on="input")
+        pairs, indefinite = _monitor_both_ways(filt, x0, 20)
+        assert indefinite > 0
+        assert sum(int(a["deficit_agents"].sum()) for a, _ in pairs) > 0
+        _assert_same_monitor(pairs)
+
+
+def test_monitor_reusing_the_team_capability_in_command_mode():
+    """bounds_on="command": the team rule works in the command with the exact u_N, the monitor
+    shifts the rows by command - u (equal to round-off): verdicts identical, values to 1e-12."""
+    net, x0 = _scene(n=6, seed=5)
+    filt = HamiltonFilter(net, weights=[1e3, 1.0, 1.0, 30.0, 1.0, 1.0], dt=0.01, bounds=InputBounds("norm", radius=0.4),
+                          bounds_on="command", rule=RuleOptions(team="global"))
+    pairs, _ = _monitor_both_ways(filt, x0, 30)
+    assert sum(int(a["deficit_agents"].sum()) for a, _ in pairs) > 0
+    _assert_same_monitor(pairs, exact=False)
+
+
+def test_monitor_keeps_the_saddle_rule_feasible_next_to_psd_rules():
+    """One batch: the saddle l(u) = u_1^2 - u_2^2 + 0.5 on |u| <= 1 (least value -0.5, the
+    convexified rule's is 0.5) between two PSD rules, one of them infeasible (least value 0.25).
+    With the team's capability reused the monitor still gives -0.5 for the saddle (and counts one
+    deficit, not two), and the same as without reuse; the team's own value there is 0.5."""
+    import types
+
+    from netalt.monitor import step_capability
+    from netalt.rule import RuleRows
+    from netalt.team import team_inputs
+
+    F = torch.float64
+    H = torch.stack([torch.eye(2, dtype=F), torch.diag(torch.tensor([1.0, -1.0], dtype=F)),
+                     torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=F)])[None]
+    p = torch.tensor([[[0.0, 0.0], [0.0, 0.0], [0.3, -0.2]]], dtype=F)
+    s = torch.tensor([[0.25, 0.5, -0.1]], dtype=F)
+    rows = RuleRows(H=H, p=p, s=s, r=None)
+    u = torch.tensor([[[0.1, 0.0], [0.3, 0.1], [0.0, 0.2]]], dtype=F)
+    bounds = InputBounds("norm", radius=1.0)
+    team = team_inputs(rows, torch.ones(1, 3, dtype=F), u, u, bounds=bounds)
+    assert team.indefinite.tolist() == [[False, True, False]]
+    assert float(team.capability[0, 1]) == pytest.approx(0.5, abs=1e-12)
+    out = types.SimpleNamespace(rows=rows, u=u, command=None, team=team)
+    reused = step_capability(out, bounds=bounds, reuse_team=True)
+    again = step_capability(out, bounds=bounds, reuse_team=False)
+    assert torch.equal(reused, again)
+    assert float(reused[0, 0]) == pytest.approx(0.25, abs=1e-12)
+    assert float(reused[0, 1]) == pytest.approx(-0.5, abs=1e-12)
+    assert int((reused > 1e-9).sum()) == 1
