@@ -32,3 +32,17 @@ def riders(seed: int, B: int):
     cert = CruiseGoal(torch.tensor([11.2, 10.5, 10.5, 10.5], dtype=torch.float64), sigma1=0.5, sigma2=0.5)
     net = Network(Rider(), n=n, couplings=[Drafting(0.30, 3.0, range=10.0, mode="all")], certificate=cert)
     return net, x, g
+
+
+def cli_run_rejected(scenario: str, sets, out, capsys) -> str:
+    """``netalt run scenario --out out --quiet --set steps=2 --set s ...`` for every ``s`` in
+    ``sets``: asserts exit status 2 and a single line on stderr, and returns that line."""
+    from netalt.cli import main as cli_main
+
+    argv = ["run", scenario, "--out", str(out), "--quiet", "--set", "steps=2"]
+    for s in sets:
+        argv += ["--set", s]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]

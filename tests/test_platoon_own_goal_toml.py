@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from netalt import CruiseGoal
-from netalt.cli import main as cli_main
 from netalt.nominal import OwnGoalCLF
 from netalt.scenarios import ScenarioError, apply_overrides, build, get_builtin, load_scenario
 from netalt.simulate import simulate
+from support import cli_run_rejected
 
 PACE = [14.0, 11.16, 11.16, 11.16]  # the leader's own speed, the domestiques pace it (docs/platoon.md)
 TOML = """
@@ -85,12 +85,7 @@ _BAD = [
 @pytest.mark.parametrize("sets, match, scenario", [c + ("platoon",) * (3 - len(c)) for c in _BAD], ids=[c[0][0] for c in _BAD])
 def test_bad_own_goal_is_exit_2_naming_the_field(sets, match, scenario, tmp_path, capsys):
     """Found at build time or when the spec is read: one line, exit 2, the field and the value."""
-    argv = ["run", scenario, "--out", str(tmp_path / "o"), "--quiet", "--set", "steps=2"]
-    for s in sets:
-        argv += ["--set", s]
-    assert cli_main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert re.search(match, err[0]), err[0]
+    line = cli_run_rejected(scenario, sets, tmp_path / "o", capsys)
+    assert re.search(match, line), line
     with pytest.raises(ScenarioError, match=match):
         build(apply_overrides(get_builtin(scenario), sets))

@@ -90,6 +90,18 @@ def test_box_faces_batch_independent():
         assert torch.equal(ri.u[0], r.u[i])
 
 
+def _central_difference(f, x, h=1e-6):
+    """Central differences ``(f(x + h e_j) - f(x - h e_j)) / 2h`` of a scalar ``f`` at ``x``
+    (a number or an array ``(k,)``): ``(k,)``."""
+    x = np.atleast_1d(np.asarray(x, dtype=float))
+    fd = np.zeros_like(x)
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e[j] = h
+        fd[j] = (f(x + e) - f(x - e)) / (2 * h)
+    return fd
+
+
 def test_box_face_gradient_matches_finite_differences():
     H, p, s, u0, lo, hi = _random(0, 150, 2)
     r = _solve(H, p, s, u0, lo, hi)
@@ -106,21 +118,12 @@ def test_box_face_gradient_matches_finite_differences():
         ri = Q.solve(torch.tensor(H[sl]), pt, st, ut, bounds=Q.InputBounds("box", lower=torch.tensor(lo[sl]), upper=torch.tensor(hi[sl])))
         assert not bool(ri.convexified[0])
         (ri.u[0] @ torch.tensor(c)).backward()
-        for name, arr, g in (("p", p, pt.grad), ("s", s, st.grad), ("u0", u0, ut.grad)):
-            flat = np.atleast_1d(arr[i]).astype(float)
-            fd = np.zeros_like(flat)
-            for j in range(flat.size):
-                vals = []
-                for h in (1e-6, -1e-6):
-                    a2 = [p.copy(), s.copy(), u0.copy()]
-                    k = ("p", "s", "u0").index(name)
-                    if name == "s":
-                        a2[k][i] += h
-                    else:
-                        a2[k][i, j] += h
-                    rr = _solve(H[sl], a2[0][sl], a2[1][sl], a2[2][sl], lo[sl], hi[sl])
-                    vals.append(float(rr.u[0].numpy() @ c))
-                fd[j] = (vals[0] - vals[1]) / 2e-6
+        for k, (name, g) in enumerate((("p", pt.grad), ("s", st.grad), ("u0", ut.grad))):
+            def value(v, k=k, i=i, sl=sl):
+                a2 = [p.copy(), s.copy(), u0.copy()]
+                a2[k][i] = v if a2[k].ndim > 1 else v[0]
+                return float(_solve(H[sl], a2[0][sl], a2[1][sl], a2[2][sl], lo[sl], hi[sl]).u[0].numpy() @ c)
+            fd = _central_difference(value, (p, s, u0)[k][i])
             np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6, err_msg=f"{name} agent {i}")
 
 
@@ -192,13 +195,9 @@ def test_ball_gradient_matches_finite_differences():
         ri = Q.solve(torch.tensor(H[sl]), pt, torch.tensor(s[sl]), ut, bounds=Q.InputBounds("norm", radius=torch.tensor(R[sl])))
         (ri.u[0] @ torch.tensor(c)).backward()
         for arr, g in ((p, pt.grad), (u0, ut.grad)):
-            fd = np.zeros(2)
-            for j in range(2):
-                vals = []
-                for h in (1e-6, -1e-6):
-                    a2 = arr.copy()
-                    a2[i, j] += h
-                    args = (a2, u0) if arr is p else (p, a2)
-                    vals.append(float(_ball_solve(H[sl], args[0][sl], s[sl], args[1][sl], R[sl]).u[0].numpy() @ c))
-                fd[j] = (vals[0] - vals[1]) / 2e-6
-            np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6)
+            def value(v, arr=arr, i=i, sl=sl):
+                a2 = arr.copy()
+                a2[i] = v
+                args = (a2, u0) if arr is p else (p, a2)
+                return float(_ball_solve(H[sl], args[0][sl], s[sl], args[1][sl], R[sl]).u[0].numpy() @ c)
+            np.testing.assert_allclose(g.numpy().ravel(), _central_difference(value, arr[i]), rtol=1e-4, atol=1e-6)

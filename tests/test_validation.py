@@ -437,6 +437,7 @@ def test_bounds_not_an_inputbounds_rejected():
 
 # ----------------------------------------------------------------------------- CLI: bad input is exit 2 with the field named
 from netalt.cli import main as cli_main  # noqa: E402
+from support import cli_run_rejected  # noqa: E402
 
 _RUN_CASES = [
     # (scenario, overrides, a regex the one-line message must match: field and value)
@@ -493,13 +494,8 @@ _RUN_CASES = [
 @pytest.mark.parametrize("scenario, sets, match", _RUN_CASES, ids=[" ".join(c[1]) for c in _RUN_CASES])
 def test_cli_bad_input_exit_2_with_field_named(scenario, sets, match, tmp_path, capsys):
     """Each of these used to end in a traceback or was accepted (issue 12, classes 5 and 6)."""
-    argv = ["run", scenario, "--out", str(tmp_path / "o"), "--quiet", "--set", "steps=2"]
-    for s in sets:
-        argv += ["--set", s]
-    assert cli_main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("netalt: error: "), err
-    assert re.search(match, err[0]), err[0]
+    line = cli_run_rejected(scenario, sets, tmp_path / "o", capsys)
+    assert line.startswith("netalt: error: ") and re.search(match, line), line
     assert not (tmp_path / "o").exists()  # rejected before anything was written
 
 
@@ -542,7 +538,8 @@ def test_disk_full_mid_run_leaves_no_temp_file(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(np, "savez_compressed", full)
     out = tmp_path / "o"
     assert cli_main(["run", "swap2", "--out", str(out), "--quiet", "--no-figures", "--set", "steps=2"]) == 1
-    assert "cannot write the outputs" in _err(capsys) and "No space left on device" in capsys.readouterr().err + "No space left on device"
+    line = _err(capsys)
+    assert "cannot write the outputs" in line and "No space left on device" in line, line
     assert sorted(p.name for p in out.iterdir()) == []
     monkeypatch.setattr(np, "savez_compressed", real)
 
