@@ -90,16 +90,28 @@ def test_box_faces_batch_independent():
         assert torch.equal(ri.u[0], r.u[i])
 
 
-def _central_difference(f, x, h=1e-6):
-    """Central differences ``(f(x + h e_j) - f(x - h e_j)) / 2h`` of a scalar ``f`` at ``x``
-    (a number or an array ``(k,)``): ``(k,)``."""
-    x = np.atleast_1d(np.asarray(x, dtype=float))
-    fd = np.zeros_like(x)
-    for j in range(x.size):
-        e = np.zeros_like(x)
-        e[j] = h
-        fd[j] = (f(x + e) - f(x - e)) / (2 * h)
-    return fd
+def _gradient_matches_fd(solve_one, data: dict, i: int, c: np.ndarray):
+    """The derivative of ``c.u`` at agent ``i`` with respect to each array of ``data`` (name ->
+    numpy array with the agents first) against central differences (step 1e-6) of
+    ``solve_one(**arrays of agent i)``, a one-agent ``QPResult``. Returns the differentiated
+    result (for the caller's checks)."""
+    leaves = {k: torch.tensor(v[i:i + 1]).requires_grad_(True) for k, v in data.items()}
+    res = solve_one(**leaves)
+    (res.u[0] @ torch.tensor(c)).backward()
+    for name, arr in data.items():
+        x = np.atleast_1d(arr[i]).astype(float)
+        fd = np.zeros_like(x)
+        for j in range(x.size):
+            vals = []
+            for h in (1e-6, -1e-6):
+                args = {k: torch.tensor(v[i:i + 1]) for k, v in data.items()}
+                xj = x.copy()
+                xj[j] += h
+                args[name] = torch.tensor(xj.reshape(arr[i:i + 1].shape))
+                vals.append(float(solve_one(**args).u[0].detach().numpy() @ c))
+            fd[j] = (vals[0] - vals[1]) / 2e-6
+        np.testing.assert_allclose(leaves[name].grad.numpy().ravel(), fd, rtol=1e-4, atol=1e-6, err_msg=f"{name} agent {i}")
+    return res
 
 
 def test_box_face_gradient_matches_finite_differences():
@@ -111,20 +123,10 @@ def test_box_face_gradient_matches_finite_differences():
     assert idx.size >= 3
     c = np.random.default_rng(3).normal(size=2)
     for i in idx:
-        sl = slice(i, i + 1)
-        pt = torch.tensor(p[sl]).requires_grad_(True)
-        st = torch.tensor(s[sl]).requires_grad_(True)
-        ut = torch.tensor(u0[sl]).requires_grad_(True)
-        ri = Q.solve(torch.tensor(H[sl]), pt, st, ut, bounds=Q.InputBounds("box", lower=torch.tensor(lo[sl]), upper=torch.tensor(hi[sl])))
+        box = Q.InputBounds("box", lower=torch.tensor(lo[i:i + 1]), upper=torch.tensor(hi[i:i + 1]))
+        Hi = torch.tensor(H[i:i + 1])
+        ri = _gradient_matches_fd(lambda p, s, u0: Q.solve(Hi, p, s, u0, bounds=box), dict(p=p, s=s, u0=u0), i, c)
         assert not bool(ri.convexified[0])
-        (ri.u[0] @ torch.tensor(c)).backward()
-        for k, (name, g) in enumerate((("p", pt.grad), ("s", st.grad), ("u0", ut.grad))):
-            def value(v, k=k, i=i, sl=sl):
-                a2 = [p.copy(), s.copy(), u0.copy()]
-                a2[k][i] = v if a2[k].ndim > 1 else v[0]
-                return float(_solve(H[sl], a2[0][sl], a2[1][sl], a2[2][sl], lo[sl], hi[sl]).u[0].numpy() @ c)
-            fd = _central_difference(value, (p, s, u0)[k][i])
-            np.testing.assert_allclose(g.numpy().ravel(), fd, rtol=1e-4, atol=1e-6, err_msg=f"{name} agent {i}")
 
 
 # ---- the norm bound (netalt/qp/_faces.py::ball_sphere) -----------------------------------
@@ -189,15 +191,6 @@ def test_ball_gradient_matches_finite_differences():
     assert idx.size >= 3
     c = np.random.default_rng(7).normal(size=2)
     for i in idx:
-        sl = slice(i, i + 1)
-        pt = torch.tensor(p[sl]).requires_grad_(True)
-        ut = torch.tensor(u0[sl]).requires_grad_(True)
-        ri = Q.solve(torch.tensor(H[sl]), pt, torch.tensor(s[sl]), ut, bounds=Q.InputBounds("norm", radius=torch.tensor(R[sl])))
-        (ri.u[0] @ torch.tensor(c)).backward()
-        for arr, g in ((p, pt.grad), (u0, ut.grad)):
-            def value(v, arr=arr, i=i, sl=sl):
-                a2 = arr.copy()
-                a2[i] = v
-                args = (a2, u0) if arr is p else (p, a2)
-                return float(_ball_solve(H[sl], args[0][sl], s[sl], args[1][sl], R[sl]).u[0].numpy() @ c)
-            np.testing.assert_allclose(g.numpy().ravel(), _central_difference(value, arr[i]), rtol=1e-4, atol=1e-6)
+        ball = Q.InputBounds("norm", radius=torch.tensor(R[i:i + 1]))
+        Hi, si = torch.tensor(H[i:i + 1]), torch.tensor(s[i:i + 1])
+        _gradient_matches_fd(lambda p, u0: Q.solve(Hi, p, si, u0, bounds=ball), dict(p=p, u0=u0), i, c)

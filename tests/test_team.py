@@ -42,16 +42,22 @@ def _paper(rows, u_nom, bounds):
     return res.u.reshape(B, n, m), res.feasible.reshape(B, n)
 
 
-def _cvx_team(rows, w, u_nom, deficit, mcap, r, b):
-    """The team QP of scenario b by cvxpy + Clarabel (an independent solver): its optimal value."""
-    idx = [i for i in range(w.shape[1]) if not bool(deficit[b, i])]
-    beta = -float(sum(float(w[b, i] * mcap[b, i]) for i in range(w.shape[1]) if bool(deficit[b, i])))
-    m = u_nom.shape[-1]
-    U = cp.Variable((len(idx), m))
+def _cvx_team(rows, w, u_nom, fixed, mcap, r, b):
+    """The team QP of scenario b by cvxpy + Clarabel (an independent solver), the agents
+    ``fixed`` (B, n) bool accounted at their capability ``mcap``: ``(status, value, the other
+    agents, their inputs)``. ``H = h I`` is posed as ``h |u|^2``, a general PSD ``H`` as a
+    quadratic form."""
+    idx = [i for i in range(w.shape[1]) if not bool(fixed[b, i])]
+    beta = -float(sum(float(w[b, i] * mcap[b, i]) for i in range(w.shape[1]) if bool(fixed[b, i])))
+    U = cp.Variable((len(idx), u_nom.shape[-1]))
     cons, spend, obj = [], 0, 0
     for k, i in enumerate(idx):
-        h, p, s = float(rows.H[b, i, 0, 0]), rows.p[b, i].numpy(), float(rows.s[b, i])
-        li = h * cp.sum_squares(U[k]) + p @ U[k] + s
+        H = rows.H[b, i]
+        if torch.equal(H, H[0, 0] * torch.eye(H.shape[0], dtype=H.dtype)):
+            quad = float(H[0, 0]) * cp.sum_squares(U[k])
+        else:
+            quad = cp.quad_form(U[k], cp.psd_wrap(H.numpy()))
+        li = quad + rows.p[b, i].numpy() @ U[k] + float(rows.s[b, i])
         cons += [li <= 0, cp.norm(U[k]) <= r]
         spend = spend + float(w[b, i]) * li
         obj = obj + cp.sum_squares(U[k] - u_nom[b, i].numpy())
@@ -219,25 +225,6 @@ def _general_rows(seed, B, n, m, deficit_frac, r):
     return RuleRows(H=H, p=p, s=s, r=torch.zeros(0)), w, u_nom
 
 
-def _cvx_team_general(rows, w, u_nom, fixed, mcap, r, b):
-    idx = [i for i in range(w.shape[1]) if not bool(fixed[b, i])]
-    beta = -float(sum(float(w[b, i] * mcap[b, i]) for i in range(w.shape[1]) if bool(fixed[b, i])))
-    U = cp.Variable((len(idx), u_nom.shape[-1]))
-    cons, spend, obj = [], 0, 0
-    for k, i in enumerate(idx):
-        li = cp.quad_form(U[k], cp.psd_wrap(rows.H[b, i].numpy())) + rows.p[b, i].numpy() @ U[k] + float(rows.s[b, i])
-        cons += [li <= 0, cp.norm(U[k]) <= r]
-        spend = spend + float(w[b, i]) * li
-        obj = obj + cp.sum_squares(U[k] - u_nom[b, i].numpy())
-    cons.append(spend <= beta)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    try:
-        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    except cp.error.SolverError:
-        return "error", None, idx
-    return prob.status, prob.value, idx
-
-
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 100_000), n=st.integers(2, 6), m=st.sampled_from([2, 3]),
        frac=st.sampled_from([0.0, 0.3, 0.6]), r=st.sampled_from([0.5, 1.0, 2.0]))
@@ -261,7 +248,7 @@ def test_team_rule_with_non_scalar_H(seed, n, m, frac, r):
         if not bool(fixed[b].any()):
             assert torch.equal(u[b], u_own[b])
         elif bool(res.budget_feasible[b]) and bool((res.price[b] > 0).any()) and bool(torch.isfinite(res.price[b]).all()):
-            status, val, idx = _cvx_team_general(rows, w, u_nom, fixed, res.capability, r, b)
+            status, val, idx, _ = _cvx_team(rows, w, u_nom, fixed, res.capability, r, b)
             if status != cp.OPTIMAL:
                 continue
             ours = float(((u[b, idx] - u_nom[b, idx]) ** 2).sum())
@@ -282,7 +269,7 @@ def test_team_rule_non_scalar_H_matches_clarabel_where_the_budget_binds():
         for b in range(2):
             if not (bool(res.budget_feasible[b]) and bool((res.price[b] > 0).any()) and bool(torch.isfinite(res.price[b]).all())):
                 continue
-            status, val, idx = _cvx_team_general(rows, w, u_nom, fixed, res.capability, r, b)
+            status, val, idx, _ = _cvx_team(rows, w, u_nom, fixed, res.capability, r, b)
             if status != cp.OPTIMAL:
                 continue
             compared += 1
