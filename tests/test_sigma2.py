@@ -39,13 +39,9 @@ def _cap_at(net, x, w, u_prev, u_nom, sig2, bounds):
     return capability(rows, u_nom, bounds=bounds)[0]
 
 
-@settings(max_examples=12, deadline=None)
-@given(seed=st.integers(0, 100_000), radius=st.sampled_from([0.3, 1.0]))
-def test_adapted_sigma2_is_the_nearest_feasible_value(seed, radius):
-    """Against a grid of sigma2 in [lo, hi] evaluated with fresh rows: feasible agents keep
-    sigma2 = 1; an infeasible agent gets a value where its rule is feasible whenever some grid
-    value is, no farther from 1 than the nearest feasible grid value (up to the grid step and
-    the margin); where no grid value is feasible, the endpoint with the smaller capability."""
+def _adapted(seed, radius):
+    """The scene of ``seed`` in a ball of ``radius`` with ``u_nom = 0``, and the adapted sigma2
+    (B, n): ``((net, x, w, u_prev, u_nom, sigma2 of the certificate, bounds), sigma2)``."""
     net, x, w, u_prev = _scene(seed, radius=radius)
     bounds = InputBounds("norm", radius=radius)
     terms = lie_terms(net, x)
@@ -53,6 +49,17 @@ def test_adapted_sigma2_is_the_nearest_feasible_value(seed, radius):
     s1, s2 = net.certificate.gains(*w.shape)
     rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=0.01)
     got = adapt_sigma2(rows, terms, s1, s2, lo=LO, hi=HI, target=u_nom, bounds=bounds)
+    return (net, x, w, u_prev, u_nom, s2, bounds), got
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 100_000), radius=st.sampled_from([0.3, 1.0]))
+def test_adapted_sigma2_is_the_nearest_feasible_value(seed, radius):
+    """Against a grid of sigma2 in [lo, hi] evaluated with fresh rows: feasible agents keep
+    sigma2 = 1; an infeasible agent gets a value where its rule is feasible whenever some grid
+    value is, no farther from 1 than the nearest feasible grid value (up to the grid step and
+    the margin); where no grid value is feasible, the endpoint with the smaller capability."""
+    (net, x, w, u_prev, u_nom, s2, bounds), got = _adapted(seed, radius)
     m_got = _cap_at(net, x, w, u_prev, u_nom, got, bounds)
     m0 = _cap_at(net, x, w, u_prev, u_nom, s2, bounds)
     grid = torch.linspace(LO, HI, 241, dtype=torch.float64)
@@ -81,13 +88,7 @@ def test_adaptation_makes_infeasible_rules_feasible_on_fixed_scenes():
     chosen sigma2, from fresh rows), the rest cannot be (no grid value is feasible either)."""
     fixed = 0
     for seed in range(12):
-        net, x, w, u_prev = _scene(seed)
-        bounds = InputBounds("norm", radius=0.3)
-        terms = lie_terms(net, x)
-        u_nom = torch.zeros_like(u_prev)
-        s1, s2 = net.certificate.gains(*w.shape)
-        rows = rule_rows(terms, w, s1, s2, u_prev=u_prev, u_nom=u_nom, dt=0.01)
-        got = adapt_sigma2(rows, terms, s1, s2, lo=LO, hi=HI, target=u_nom, bounds=bounds)
+        (net, x, w, u_prev, u_nom, s2, bounds), got = _adapted(seed, 0.3)
         m0 = _cap_at(net, x, w, u_prev, u_nom, s2, bounds)
         fixed += int(((m0 > 0) & (_cap_at(net, x, w, u_prev, u_nom, got, bounds) <= 0)).sum())
     assert fixed >= 30, fixed
