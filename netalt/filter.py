@@ -11,6 +11,7 @@ import torch
 
 from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
 from .barriers.rows import support_fn
+from .barriers.sampled import degree_one_agents, held_deviation, with_held_margin
 from .capability import batch_bounds
 from .checks import is_choice
 from .edges import EdgeIndex
@@ -243,11 +244,26 @@ class HamiltonFilter:
         # The shares split around the inputs chosen without the barriers (in u, not the command);
         # the capacity of U is known for the input itself only (no induced command shift).
         u_ref = v if c is None else v - c
-        brows = barrier_rows(bt, self.barriers, w, self.net.input_mask(), u_ref,
+        B, n, _ = v.shape
+        u_n = None if terms.induced is None else terms.induced * mask
+        # The sampled-data margin (netalt.barriers.sampled) is taken at the command the robot would
+        # receive without the barriers (not iterated: see there); what the answer's turn exceeds it by is reported.
+        dev = held_deviation(self.net, x, _command(v, c, u_n), self.dt)
+        btm = with_held_margin(bt, dev, self.dt)
+        brows = barrier_rows(btm, self.barriers, w, self.net.input_mask(), u_ref,
                              support=support_fn(self.bounds, self.net.n) if c is None else None)
         if c is not None:
             brows = dataclasses.replace(brows, b=brows.b + torch.einsum("bnkm,bnm->bnk", brows.A, c))
-        return enforce(bt, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
+        v_new, bout = enforce(btm, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
+        dev_new = held_deviation(self.net, x, _command(v_new, c, u_n), self.dt)
+        uncovered = torch.where(degree_one_agents(bt, B, n), (dev_new - dev).clamp(min=0), torch.zeros_like(dev))
+        return v_new, dataclasses.replace(bout, held_dev=dev, uncovered=uncovered)
+
+
+def _command(v: torch.Tensor, c: torch.Tensor | None, u_n: torch.Tensor | None) -> torch.Tensor:
+    """The command ``u + u_N`` the robots receive, from the QP's variable ``v`` (the command
+    itself where the bounds limit it, ``c`` given; else ``u``)."""
+    return v if c is not None or u_n is None else v + u_n
 
 
 def _shift(u: torch.Tensor, c: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:

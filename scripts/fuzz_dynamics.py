@@ -23,7 +23,8 @@ one :func:`netalt.simulate` call. Invariants, per scenario (``check_scenario``):
   (agents re-solved for a barrier are skipped: their QP has the barrier's rows);
 * **barriers** (on in a third of the families): the smallest distance between two agents
   over the run is at least ``D - BARRIER_TOL * D`` (minus, for unicycles, the look-ahead
-  points' turn within a held step, :func:`turn_allowance`) unless a violated row was reported
+  points' turn within a held step that the rows' sampled-data margin did not cover,
+  :func:`turn_allowance`) unless a violated row was reported
   (``barrier_violated``: ``U`` excludes the rows), which is counted apart.
 """
 from __future__ import annotations
@@ -289,7 +290,11 @@ def turn_allowance(fam, traj, b, T) -> float:
     at the sample (the barrier's relative-degree-one model). With ``(v, omega)`` held over
     ``dt`` the point moves at the constant speed ``s = |(v, l omega)|`` while its direction
     turns at ``omega``: ``|y(t + dt) - y(t) - dt y'(t)| <= s min(2 dt, |omega| dt^2 / 2)``
-    (the Euler step of the same input too). 0 for single and double integrators."""
+    (the Euler step of the same input too). 0 for single and double integrators.
+
+    Less, per agent and step, the deviation the barrier rows' sampled-data margin allowed for
+    (``barrier_held_dev``, netalt.barriers.sampled; absent in runs before it): what is left is
+    the turn of an answer that turns more than the command the margin was taken at."""
     team = fam.get("team")
     if team not in ("uni", "mixed"):
         return 0.0
@@ -297,6 +302,8 @@ def turn_allowance(fam, traj, b, T) -> float:
     uni = np.arange(v.shape[1]) >= (fam["n_si"] if team == "mixed" else 0)
     dt, l = fam["dt"], fam["lookahead"]
     eps = np.hypot(v[..., 0], l * v[..., 1]) * np.minimum(2 * dt, np.abs(v[..., 1]) * dt**2 / 2) * uni
+    if "barrier_held_dev" in traj.steps:
+        eps = np.clip(eps - np.asarray(traj.steps["barrier_held_dev"])[:T, b], 0.0, None)
     return float(np.sort(eps, axis=-1)[:, -2:].sum(-1).max())
 
 

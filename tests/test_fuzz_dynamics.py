@@ -166,10 +166,11 @@ def test_turn_allowance_bounds_the_exact_arc():
 def test_stress_family_57033_shortfall_is_the_look_ahead_turn():
     """Campaign finding (--stress family 57033, scenario 3: five unicycles, no bounds): closest
     approach 0.9723 D, 0.0277 D below D, beyond BARRIER_TOL = 0.02 with no row reported. The
-    rows held at every sample: the straight-line prediction the barrier sees keeps every pair
+    rows held at every sample: the straight-line prediction the barrier sees kept every pair
     >= 1.027 D; the held (v, omega) turned two look-ahead points (omega dt = 0.61 rad) and
-    moved them 0.031 off that line. The check allows that turn (and is the same for single and
-    double integrators)."""
+    moved them 0.031 off that line. The rows' sampled-data margin (netalt.barriers.sampled) now
+    allows for that turn: the closest approach is above D itself (1.164 D), and the check's
+    allowance is only the turn the margin did not cover (below 0.02 D here, 0.137 D before)."""
     fam = fd.draw_family(57033, stress=True)
     filt, x0, _ = fd.build(fam, only=3)
     traj = simulate(filt, x0, steps=fam["steps"], integrator=fam["integrator"], progress=False)
@@ -177,8 +178,9 @@ def test_stress_family_57033_shortfall_is_the_look_ahead_turn():
     y = filt.net.output(torch.as_tensor(traj.x[:, 0])).numpy()
     iu = np.triu_indices(fam["n"], 1)
     closest = np.linalg.norm(y[:, :, None] - y[:, None], axis=-1)[:, iu[0], iu[1]].min()
-    assert closest < D * (1 - fd.BARRIER_TOL)  # the finding: below the old tolerance
+    assert closest >= D  # 0.9723 D before the margin
     assert not traj.steps["barrier_violated"].any()
+    assert (traj.steps["barrier_held_dev"] > 0).any()
     turn = fd.turn_allowance(fam, traj, 0, traj.T)
-    assert D * (1 - fd.BARRIER_TOL) - turn <= closest
+    assert turn < 0.02 * D
     assert fd._check_barrier(fam, filt, traj, 0, traj.T, {}) == []

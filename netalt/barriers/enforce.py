@@ -40,6 +40,11 @@ class BarrierOutput:
     rule_relaxed : (B, n) bool, rule, bounds and rows had no common point: the barrier held, the rule gave
     violated : (B, n) bool, a row still fails at the applied input (the bounds exclude it)
     qp : QPResult of the re-solved agents (``None`` if none)
+    held_dev : (B, n) the deviation of each output within the held step off its straight line that
+        the rows' sampled-data margin allowed for (``None`` where not computed)
+    uncovered : (B, n) how much farther the agent's output ends, within the step under its applied
+        command, from the straight line its rows assumed than the sampled-data margin allowed for
+        (:mod:`netalt.barriers.sampled`; 0 where covered; ``None`` where not computed)
     """
 
     terms: list[BarrierTerms]
@@ -49,6 +54,8 @@ class BarrierOutput:
     rule_relaxed: torch.Tensor
     violated: torch.Tensor
     qp: QPResult | None = None
+    held_dev: torch.Tensor | None = None
+    uncovered: torch.Tensor | None = None
 
 
 def _normalised_residual(rows: BarrierRows, u: torch.Tensor) -> torch.Tensor:

@@ -39,7 +39,11 @@ class BarrierTerms:
     Lfh : (K,) ``L_f h`` along the coupled drift
     degree : (K,) int8, the relative degree used (1 or 2)
     c_a, c_b : (K, m) the input coefficients (``L_g h`` or ``L_g L_f h``); ``c_b = 0`` for one-agent constraints
-    d : (K,) the drift part with the class-K terms
+    d : (K,) the drift part with the class-K terms, less the sampled-data margin where one was
+        applied (:func:`netalt.barriers.sampled.with_held_margin`)
+    hy_a, hy_b : (K, p) ``dh/dy_a``, ``dh/dy_b``, the gradients in the two outputs (zero for ``b`` of a
+        one-agent constraint); ``None`` if not computed
+    margin : (K,) the sampled-data margin taken off ``d`` (``None``: none applied)
     """
 
     index: BarrierIndex
@@ -49,6 +53,9 @@ class BarrierTerms:
     c_a: torch.Tensor
     c_b: torch.Tensor
     d: torch.Tensor
+    hy_a: torch.Tensor | None = None
+    hy_b: torch.Tensor | None = None
+    margin: torch.Tensor | None = None
 
     def value(self, u: torch.Tensor) -> torch.Tensor:
         """The centralized constraint's left-hand side ``c_a u_a + c_b u_b + d`` at ``u: (B, n, m) -> (K,)``."""
@@ -97,7 +104,9 @@ def barrier_terms(net: Network, barrier: Barrier, x: torch.Tensor, *, edges: lis
     K = idx.num
     if K == 0:
         z = X.new_zeros(0)
-        return BarrierTerms(idx, z, z, torch.zeros(0, dtype=torch.int8), X.new_zeros(0, m), X.new_zeros(0, m), z)
+        p = net.p
+        return BarrierTerms(idx, z, z, torch.zeros(0, dtype=torch.int8), X.new_zeros(0, m), X.new_zeros(0, m), z,
+                            X.new_zeros(0, p), X.new_zeros(0, p))
     pair = idx.pairwise.to(X.dtype).unsqueeze(-1)
     fa = idx.batch * n + idx.a
     fb = idx.batch * n + idx.b.clamp(min=0)
@@ -112,6 +121,7 @@ def barrier_terms(net: Network, barrier: Barrier, x: torch.Tensor, *, edges: lis
         if not isinstance(h, torch.Tensor) or tuple(h.shape) != (K,):
             got = tuple(h.shape) if isinstance(h, torch.Tensor) else type(h).__name__
             raise ValueError(f"Invalid shape for h() of {barrier!r}: got {got}, expected (K,) = ({K},)")
+        hy_a, hy_b = _output_gradients(h, ya, yb, pair)
         ha, hb = torch.autograd.grad(h.sum(), (xa, xb), create_graph=True, allow_unused=True)
         ha = torch.zeros_like(xa) if ha is None else ha
         hb = torch.zeros_like(xb) if hb is None else hb * pair
@@ -138,7 +148,19 @@ def barrier_terms(net: Network, barrier: Barrier, x: torch.Tensor, *, edges: lis
             two = (degree == 2).unsqueeze(-1)
             c_a, c_b = torch.where(two, c2a, c_a), torch.where(two, c2b, c_b)
             dd = torch.where(degree == 2, Lf2h + (a1 + a2) * Lfh_ + a1 * a2 * h_, dd)
-    return BarrierTerms(idx, h_, Lfh_, degree, c_a, c_b, dd)
+    return BarrierTerms(idx, h_, Lfh_, degree, c_a, c_b, dd, hy_a, hy_b)
+
+
+def _output_gradients(h: torch.Tensor, ya: torch.Tensor, yb: torch.Tensor, pair: torch.Tensor):
+    """``dh/dy_a, dh/dy_b: (K, p)`` (zeros where ``h`` does not read an output); the graph is kept."""
+    outs = [y for y in (ya, yb) if y.requires_grad]
+    got = torch.autograd.grad(h.sum(), outs, retain_graph=True, allow_unused=True) if outs and h.requires_grad else []
+    it = iter(got)
+    res = []
+    for y in (ya, yb):
+        gy = next(it) if y.requires_grad else None
+        res.append(torch.zeros_like(y).detach() if gy is None else gy.detach())
+    return res[0], res[1] * pair
 
 
 def _output_degree_one(x: torch.Tensor, y: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
