@@ -248,15 +248,19 @@ class HamiltonFilter:
         u_n = None if terms.induced is None else terms.induced * mask
         # The sampled-data margin (netalt.barriers.sampled) is taken at the command the robot would
         # receive without the barriers (not iterated: see there); what the answer's turn exceeds it by is reported.
-        dev = held_deviation(self.net, x, _command(v, c, u_n), self.dt)
+        watch = degree_one_agents(bt, B, n)
+        dev = (held_deviation(self.net, x, _command(v, c, u_n), self.dt) if bool(watch.any())
+               else v.new_zeros(B, n))  # only degree-two rows (double integrators, riders): no margin
         btm = with_held_margin(bt, dev, self.dt)
         brows = barrier_rows(btm, self.barriers, w, self.net.input_mask(), u_ref,
                              support=support_fn(self.bounds, self.net.n) if c is None else None)
         if c is not None:
             brows = dataclasses.replace(brows, b=brows.b + torch.einsum("bnkm,bnm->bnk", brows.A, c))
         v_new, bout = enforce(btm, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
-        dev_new = held_deviation(self.net, x, _command(v_new, c, u_n), self.dt)
-        uncovered = torch.where(degree_one_agents(bt, B, n), (dev_new - dev).clamp(min=0), torch.zeros_like(dev))
+        # Only re-solved agents have a new command (the others keep the one the margin was taken at).
+        dev_new = (held_deviation(self.net, x, _command(v_new, c, u_n), self.dt) if bool((bout.resolved & watch).any())
+                   else dev)
+        uncovered = torch.where(watch, (dev_new - dev).clamp(min=0), torch.zeros_like(dev))
         return v_new, dataclasses.replace(bout, held_dev=dev, uncovered=uncovered)
 
 
