@@ -29,6 +29,7 @@ import torch
 
 from .edges import EdgeIndex
 from .network import Network
+from .neighbors import _keep, _prepare, _sq_dist, _within, radius_edges
 from .ops import gather_rows
 
 __all__ = ["euler", "rk4", "dopri5", "implicit_euler", "held_command_step", "INTEGRATORS", "HOLDS_COMMAND",
@@ -90,7 +91,7 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
     # scenario of a batch (a sweep) gets the step it gets alone, whatever its batch mates do.
     for b in torch.nonzero(active.any(-1)).reshape(-1).tolist():
         sl = slice(b, b + 1)
-        field = _Field(net, u[sl], active[sl], vel[sl], [_into(e, active, b) for e in edges])
+        field = _Field(net, u[sl], active[sl], vel[sl], [_into(e, active, b) for e in edges], x0=x[sl])
         try:
             guarded = _guarded_step(field, x[sl], dt)
         except RuntimeError as err:
@@ -136,9 +137,11 @@ class _Field:
     ``pairs`` (one EdgeIndex per coupling, at the start of the step): the pairs into the active
     agents whose distances :meth:`scale` measures; without them it searches afresh."""
 
-    def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None, pairs=None):
+    def __init__(self, net: Network, u: torch.Tensor, active: torch.Tensor | None = None, vel=None, pairs=None,
+                 x0: torch.Tensor | None = None):
         self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
         self.sens = None
+        self.local = None if active is None or x0 is None else _LocalEdges(net, x0, active)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if self.active is None:
@@ -146,7 +149,7 @@ class _Field:
         # The couplings summed over the edges into the active agents only (their slopes are the
         # same, bit for bit; the others' are replaced by vel): a close pair in a team of 10^5
         # does not pay for every edge of the team at every substep.
-        edges = [_into(e, self.active) for e in self.net.edges(x)]
+        edges = self.local(x) if self.local is not None else [_into(e, self.active) for e in self.net.edges(x)]
         return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, edges), self.vel)
 
     def scale(self, x: torch.Tensor) -> torch.Tensor:
@@ -166,6 +169,67 @@ class _Field:
         B, n, d = x.shape
         act = torch.ones(B, n, dtype=torch.bool, device=x.device) if self.active is None else self.active
         return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
+
+
+class _LocalEdges:
+    """The edges into the active agents of one scenario (``active: (1, n)``), as
+    ``_into(e, active)`` of :meth:`Network.edges` gives them (the same pairs in the same
+    order, so the same field bit for bit), without the whole team's neighbour query.
+
+    For a :class:`~netalt.couplings.Repulsion` (a radius search on the outputs) the candidates
+    are the pairs into the active agents within ``1.5 delta`` of outputs ``y_c`` (at first the
+    step's start ``x0``); a query at ``x`` where no agent's output moved by ``delta / 4`` from
+    ``y_c`` re-tests only them with the exact test of :func:`~netalt.neighbors.radius_edges`
+    (a pair within ``delta`` at ``x`` was within ``1.5 delta`` at ``y_c``: none is missed);
+    elsewhere the candidates are found again at ``x`` (the active agents against the team:
+    ``K n`` distances). Other couplings answer by their own :meth:`edges`. Why: a guard's trial
+    substeps near a singular pair move the pair far, and the team's Verlet list rebuilt at each
+    of them (16 full searches per step of the benchmark's 512 unicycles, ``benchmarks/general.py``)."""
+
+    def __init__(self, net: Network, x0: torch.Tensor, active: torch.Tensor):
+        from .couplings.repulsion import Repulsion
+
+        self.net, self.active = net, active
+        with torch.no_grad():
+            y0 = net.output(x0.detach())
+            self.cand = [(y0, _candidates(y0, 1.5 * c.delta, active)) if type(c) is Repulsion else None
+                         for c in net.couplings]
+
+    def __call__(self, x: torch.Tensor) -> list[EdgeIndex]:
+        with torch.no_grad():
+            xd = x.detach()
+            y = self.net.output(xd)
+            out = []
+            for i, c in enumerate(self.net.couplings):
+                if self.cand[i] is None:
+                    out.append(_into(c.edges(xd, y), self.active))
+                    continue
+                if not _within(y, self.cand[i][0], 0.25 * c.delta):
+                    _prepare(y, "auto")  # non-finite outputs: the neighbour search's own error
+                    self.cand[i] = (y, _candidates(y, 1.5 * c.delta, self.active))
+                cand = self.cand[i][1]
+                yf = y.reshape(-1, y.shape[-1])
+                ok = _keep(_sq_dist(yf.index_select(0, cand.dst), yf.index_select(0, cand.src)),
+                           c.delta * c.delta, c.cutoff == "smooth")
+                keep = ok.nonzero().squeeze(-1)
+                out.append(EdgeIndex(cand.batch.index_select(0, keep), cand.src.index_select(0, keep),
+                                     cand.dst.index_select(0, keep), 1, cand.num_agents))
+            return out
+
+
+def _candidates(y: torch.Tensor, radius: float, active: torch.Tensor) -> EdgeIndex:
+    """The pairs ``src -> dst`` of one scenario (``y: (1, n, p)``) with ``dst`` in ``active: (1,
+    n)``, ``src != dst`` and ``|y_dst - y_src| <= radius`` (a superset is enough: rounding
+    margin 1e-9), sorted by (dst, src) as :func:`~netalt.neighbors.radius_edges` sorts."""
+    n = y.shape[1]
+    dst_all = active.reshape(-1).nonzero().squeeze(-1)
+    if dst_all.numel() * n > 2**22:  # many active agents in a large team: the grid search
+        return _into(radius_edges(y, radius), active)
+    yf = y.reshape(n, -1)
+    d2 = _sq_dist(yf.index_select(0, dst_all).unsqueeze(1), yf.unsqueeze(0))  # (K, n)
+    near = (d2 <= (radius * (1 + 1e-9)) ** 2) & (dst_all.unsqueeze(1) != torch.arange(n, device=y.device))
+    k, src = near.nonzero().unbind(-1)  # row-major: (dst, src) order, dst ascending
+    return EdgeIndex(torch.zeros_like(src), src, dst_all.index_select(0, k), 1, n)
 
 
 def _output_sensitivity(net: Network, x: torch.Tensor) -> torch.Tensor:
