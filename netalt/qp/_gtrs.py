@@ -89,15 +89,20 @@ def scaled_eig(P: Problem, eig=None):
     return _ld(d1, -ec), V, a1, _ld(q1, -ec), _ld(P.s, -ec), es, ec
 
 
-def _y_of(rho, d, a, q):
-    """``y(lam)`` (scaled units) at ``lam |d_0| = rho / (1 + rho)``: then ``1 + lam d_0 =
-    1 / (1 + rho)`` and every ``1 + lam d_i`` come without cancellation, however close the
-    multiplier is to the end of its interval."""
+def _y_den(rho, d, a, q):
+    """``(y(lam), 1 + lam d)`` (scaled units, ``(N, m)`` each) at ``lam |d_0| = rho / (1 +
+    rho)``: then ``1 + lam d_0 = 1 / (1 + rho)`` and every ``1 + lam d_i`` come without
+    cancellation, however close the multiplier is to the end of its interval."""
     mu, nu = rho / (1 + rho), 1 / (1 + rho)
     dn = -d[:, 0]  # |d_0|
     lam = mu / dn
     den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - d[:, :1]) / dn.unsqueeze(-1)  # 1 + lam d_i > 0
-    return (a - 0.5 * lam.unsqueeze(-1) * q) / den
+    return (a - 0.5 * lam.unsqueeze(-1) * q) / den, den
+
+
+def _y_of(rho, d, a, q):
+    """``y(lam)`` of :func:`_y_den`."""
+    return _y_den(rho, d, a, q)[0]
 
 
 def _g(y, d, q, s):
@@ -135,35 +140,66 @@ def _g_and_slope(rho, d, a, q, s):
     """The rule's value at ``y(rho)`` (the same numbers as :func:`_g_at`) and its derivative
     in ``rho``: ``dphi/dlam = -sum_i grad_i^2 / (2 (1 + lam d_i))`` times ``dlam/drho = 1 /
     (|d_0| (1 + rho)^2)``, a sum of non-negative terms (no cancellation). Each ``(N,)``."""
-    y = _y_of(rho, d, a, q)
-    mu, nu = rho / (1 + rho), 1 / (1 + rho)
+    y, den = _y_den(rho, d, a, q)
     dn = -d[:, 0]
-    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - d[:, :1]) / dn.unsqueeze(-1)
     grad = 2 * d * y + q
     slope = -_sum(grad * grad / den) / (2 * dn * (1 + rho) * (1 + rho))
     size = _sum(d.abs() * y * y) + _sum((q * y).abs()) + s.abs()
     return _g(y, d, q, s), slope, size
 
 
+_GRID = 32  # exponents per level of the bracket's grid (two levels cover 2^-1000 .. 2^60)
+_GRID_ROWS = 2**16  # rows of one grid evaluation (agents times exponents): chunks bound the memory
+
+
+def _values_at(g_at, args, k: torch.Tensor) -> torch.Tensor:
+    """``g_at(2^k[i, j], *args[i])``: ``k: (N, K)`` exponents -> ``(N, K)``; each agent's rows
+    repeated ``K`` times (``g_at`` works row by row: the same numbers as one call per
+    exponent), in chunks of at most :data:`_GRID_ROWS` rows."""
+    N, K = k.shape
+    per = max(1, _GRID_ROWS // K)
+    out = []
+    for i in range(0, N, per):
+        sl = slice(i, min(N, i + per))
+        kk = k[sl]
+        rep = [a[sl].repeat_interleave(K, 0) for a in args]
+        out.append(g_at(torch.ldexp(torch.ones_like(kk), kk).reshape(-1), *rep).reshape(kk.shape))
+    return torch.cat(out, 0) if len(out) > 1 else out[0]
+
+
 def _exponent_bracket(g_at, args, one, exp_lo: int, exp_hi: int):
-    """Per agent, ``2^k`` infeasible and ``2^(k+1)`` feasible, ``k`` in ``[exp_lo, exp_hi)``, by
-    bisection of the binary exponent (powers of two, exact; as :func:`smallest_feasible`), with
-    the rule's values at both ends (one more evaluation for the end never tried, ``2^exp_lo``
-    or ``2^exp_hi``). Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
-    klo = torch.full_like(one, float(exp_lo))
-    khi = torch.full_like(one, float(exp_hi))
-    flo = fhi = torch.full_like(one, float("nan"))
-    while bool((khi - klo > 1).any()):
-        kmid = torch.floor(0.5 * (klo + khi))
-        live = khi - klo > 1
-        val = g_at(torch.ldexp(one, kmid), *args)
-        ok, no = live & (val <= 0), live & ~(val <= 0)
-        khi, fhi = torch.where(ok, kmid, khi), torch.where(ok, val, fhi)
-        klo, flo = torch.where(no, kmid, klo), torch.where(no, val, flo)
-    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
-    untried = torch.isnan(flo)
-    v0 = g_at(torch.where(untried, lo, hi), *args)
-    return lo, hi, torch.where(untried, v0, flo), torch.where(torch.isnan(fhi), v0, fhi)
+    """Per agent, ``2^k`` infeasible and ``2^(k+1)`` feasible, ``k`` in ``[exp_lo, exp_hi)``
+    (``k + 1`` the smallest exponent found feasible), with the rule's values at both ends; where
+    ``2^exp_lo`` is feasible, ``lo = 2^exp_lo`` with its value (``<= 0``), where none is,
+    ``hi = 2^exp_hi`` with its value (``> 0``). Found on a grid of exponents, every
+    :data:`_GRID`-th one, then every one in the interval where the first feasible lies: two
+    batched evaluations in place of the ~11 in sequence of a bisection of the exponent (the
+    same bracket where ``g(2^k)`` decreases with ``k``, which it does up to the rounding of
+    ``g`` at its root). Exponents are exact powers of two and only an agent's own values
+    decide: no dependence on the batch. Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
+    N = one.shape[0]
+    coarse = torch.tensor(list(range(exp_lo, exp_hi, _GRID)) + [exp_hi], dtype=one.dtype, device=one.device)
+    vc = _values_at(g_at, args, coarse.expand(N, -1))
+    feas = vc <= 0
+    j = torch.where(feas.any(1), feas.to(torch.int8).argmax(1), torch.full_like(feas[:, 0], coarse.numel() - 1,
+                                                                                dtype=torch.long))
+    jm = (j - 1).clamp(min=0)
+    base = coarse[jm]  # the last coarse exponent before the first feasible one (infeasible)
+    kf = torch.minimum(base.unsqueeze(1) + torch.arange(1, _GRID + 1, dtype=one.dtype, device=one.device),
+                       coarse[j].unsqueeze(1))
+    vf = _values_at(g_at, args, kf)
+    ff = vf <= 0
+    i = torch.where(ff.any(1), ff.to(torch.int8).argmax(1), torch.full_like(j, _GRID - 1))
+    rows = torch.arange(N, device=one.device)
+    khi, fhi = kf[rows, i], vf[rows, i]
+    prev = (i - 1).clamp(min=0)
+    klo = torch.where(i > 0, kf[rows, prev], base)
+    flo = torch.where(i > 0, vf[rows, prev], vc[rows, jm])
+    low = j == 0  # 2^exp_lo itself feasible
+    klo = torch.where(low, coarse[0].expand(N), klo)
+    flo = torch.where(low, vc[:, 0], flo)
+    khi = torch.where(low, klo + 1, khi)
+    return torch.ldexp(one, klo), torch.ldexp(one, khi), flo, torch.where(low, flo, fhi)
 
 
 def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:

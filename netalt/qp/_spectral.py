@@ -98,8 +98,11 @@ def polish(P: Problem, u: torch.Tensor, active: torch.Tensor, iters: int = 2) ->
     from ``u`` (agents ``active``): the eigenbasis root carries the rounding of ``V`` (``eps |H+|
     |u|``), which at ``|u| ~ 4e7`` put the answer 1e-6 (relative distance) behind Clarabel's on
     the matrix-form rule. A step is kept where it makes the KKT residuals smaller."""
+    if not bool(active.any()):  # no step is taken where no agent is active
+        return u
     m = u.shape[-1]
     eye = torch.eye(m, dtype=u.dtype, device=u.device)
+    res = _residual(P, u)
     for _ in range(iters):
         r = 2 * (u - P.u_nom)
         G = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
@@ -113,8 +116,10 @@ def polish(P: Problem, u: torch.Tensor, active: torch.Tensor, iters: int = 2) ->
         step = sol.squeeze(-1)[:, :m]
         good = active & (info == 0) & torch.isfinite(step).all(-1)
         un = u + torch.where(good.unsqueeze(-1), step, torch.zeros_like(step))
-        better = _residual(P, un) <= _residual(P, u)
-        u = torch.where((good & better).unsqueeze(-1), un, u)
+        res_n = _residual(P, un)
+        keep = good & (res_n <= res)
+        u = torch.where(keep.unsqueeze(-1), un, u)
+        res = torch.where(keep, res_n, res)  # the residual of the point kept (row by row the same numbers)
     return u
 
 
@@ -155,7 +160,14 @@ def solve_convex_unbounded(P: Problem, tol: float):
     u = _ld(fixed_sum(V * y.unsqueeze(-2)), es)
     u = torch.where(inactive.unsqueeze(-1), P.u_nom, u)
     u = polish(P, u, found & ~inactive)
-    feas = found & (certificate(P, u, CERT_TOL)[0] | kkt_ok(P, u, CERT_TOL))
+    feas = found & certificate(P, u, CERT_TOL)[0]
+    # the matrix-form check for the agents the general certificate rejects (computed for
+    # those only: the same verdicts, row by row)
+    redo = (found & ~feas).nonzero().squeeze(-1)
+    if redo.numel():
+        feas[redo] = kkt_ok(P.subset(redo), u[redo], CERT_TOL)
+    if bool(found.all()):  # the infeasible verdict below needs ~found
+        return u, feas, torch.zeros_like(feas)
     # infeasible: the rule's least value exceeds tol at its (closed-form) minimiser, whose
     # gradient vanishes there, within the trust ball of docs/solvers.md
     gv = P.rule(u, convex=True)
