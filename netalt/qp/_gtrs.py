@@ -43,6 +43,12 @@ _EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last 
 _EXP_HI = 60  # 1 + lam d_0 = 9e-19: beyond float64's resolution of the interval's end
 _BISECTIONS = 56  # within an octave: rho to 2^-56 relative
 _SECOND_ORDER_TOL = 1e-9
+#: Newton stops at a feasible point whose rule value is within ``_STOP`` of the size of its
+#: terms (an ulp): with ``2^-48`` the value left (-6e-12 against terms of 4e3) failed the
+#: certificate's complementarity against a tiny objective (``|u - u_t| ~ 1e-4``) for 2 of the
+#: 467 indefinite rules of one step of the benchmark's 512 unicycles, which then fell back to
+#: the convexified rule (and its bisection)
+_STOP = 2.0**-52
 
 
 def _sum(x: torch.Tensor) -> torch.Tensor:
@@ -144,8 +150,8 @@ def _g_and_slope(rho, d, a, q, s):
     dn = -d[:, 0]
     grad = 2 * d * y + q
     slope = -_sum(grad * grad / den) / (2 * dn * (1 + rho) * (1 + rho))
-    size = _sum(d.abs() * y * y) + _sum((q * y).abs()) + s.abs()
-    return _g(y, d, q, s), slope, size
+    dyy, qy = d * y * y, q * y  # the terms of g (|d| y y = |d y y|: a sign is exact)
+    return _sum(dyy) + _sum(qy) + s, slope, _sum(dyy.abs()) + _sum(qy.abs()) + s.abs()
 
 
 _GRID = 32  # exponents per level of the bracket's grid (two levels cover 2^-1000 .. 2^60)
@@ -208,17 +214,18 @@ def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     return (mid == lo) | (mid == hi)
 
 
-def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, max_steps: int) -> torch.Tensor:
+def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, max_steps: int,
+                             stop: float = 2.0**-48) -> torch.Tensor:
     """:func:`smallest_feasible` (the same answer: the smallest double ``t`` with ``g_at(t,
     *args) <= 0``, up to the rounding of ``g`` near its root), with Newton steps
-    within the octave instead of bisections: the exponent is bisected (~11 evaluations),
-    then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
+    within the octave instead of bisections: the exponent is bracketed (two batched
+    evaluations on a grid, :func:`_exponent_bracket`), then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
     ulp and ``2^-50`` of g's size over its slope towards the root (so that the other end
     closes in once Newton has converged, where g is rounding noise), a
     bisection where it leaves the bracket, where the step did not halve in two steps (rounding
     noise in ``g`` near its root, a kink), in the last 8 ulps and after ``max_steps``, until
     ``lo`` and ``hi`` are adjacent doubles or a feasible point's ``g`` is within its rounding
-    (``2^-48`` of the size of its terms) of 0. ``g_slope(t, *args)``: ``(g, dg/dt, size of
+    (``stop`` times the size of its terms) of 0. ``g_slope(t, *args)``: ``(g, dg/dt, size of
     g's terms)``, with ``g`` the same numbers as ``g_at`` (:func:`_g_and_slope`). (Measured
     against the bisection on the indefinite rules: answers within 1e-14 relative, 4-6 Newton
     steps on the unicycles' rules; the eigenbasis solve of a convexified rule keeps the
@@ -232,18 +239,23 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
     hi = torch.where(low_ok, lo, hi)
     done = low_ok | ~(fhi <= 0) | _adjacent(lo, hi)  # ~(fhi <= 0): none feasible, 2^exp_hi
     t = (lo * fhi - hi * flo) / (fhi - flo)  # the first point: false position
+    # (every later point lies strictly inside its agent's bracket: Newton's where it does, else
+    # the midpoint of a bracket that is not closed)
+    t = torch.where(torch.isfinite(t) & (t > lo) & (t < hi), t, 0.5 * (lo + hi))
     steps = [hi - lo] * 2  # the last two step lengths
     for it in range(4 * max_steps):
         if bool(done.all()):
             break
-        t = torch.where(torch.isfinite(t) & (t > lo) & (t < hi), t, 0.5 * (lo + hi))
         f, fp, size = g_slope(t, *args)
-        ok, no = (f <= 0) & ~done, ~(f <= 0) & ~done
+        feas, live = f <= 0, ~done
+        ok, no = feas & live, live & ~feas
         hi, lo = torch.where(ok, t, hi), torch.where(no, t, lo)
-        # closed, or a feasible point whose value is within the rounding of g of 0 (the root
-        # is then within that rounding over the slope of it: bisecting on would be choosing
-        # between doubles whose g differ by rounding only)
-        done = done | _adjacent(lo, hi) | ok & (f >= -(2.0**-48) * size)
+        mid = 0.5 * (lo + hi)
+        # closed (adjacent doubles: the midpoint rounds to an end), or a feasible point whose
+        # value is within the rounding of g of 0 (the root is then within that rounding over
+        # the slope of it: bisecting on would be choosing between doubles whose g differ by
+        # rounding only)
+        done = done | (mid == lo) | (mid == hi) | ok & (f >= -stop * size)
         tiny = hi * 2.0**-52
         # Newton, at least an ulp, and a quarter of g's rounding over its slope, towards the
         # root: past it once Newton has converged, into the band where g rounds to about 0
@@ -252,9 +264,12 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
         nt = t - f / fp
         nt = torch.where(ok, torch.minimum(nt, t - push), torch.maximum(nt, t + push))
         step = (nt - t).abs()
-        mid = 0.5 * (lo + hi)
-        slow = (step > 0.5 * steps[0]) & (it >= 2)
-        bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | slow | (hi - lo <= 8 * tiny) | (it >= max_steps)
+        if it >= max_steps:
+            bisect = torch.ones_like(done)
+        else:
+            bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | (hi - lo <= 8 * tiny)
+            if it >= 2:  # slow: the step did not halve in two steps
+                bisect = bisect | (step > 0.5 * steps[0])
         t = torch.where(bisect, mid, nt)
         steps = [steps[1], torch.where(bisect, 0.5 * (hi - lo), step)]
     return hi
@@ -277,7 +292,7 @@ def solve_unbounded(P: Problem):
     # rounded in every code path: transcendental functions may round differently in torch's
     # vectorised and scalar loops, i.e. for another batch size)
     hi = smallest_feasible_newton(_g_at, _g_and_slope, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI,
-                                  max_steps=_BISECTIONS)
+                                  max_steps=_BISECTIONS, stop=_STOP)
     y = _y_of(hi, d, a, q)
     gy = _g(y, d, q, s)
     hard = (gy > 0) & ~inactive
