@@ -221,6 +221,23 @@ def test_user_barrier_and_errors():
         HamiltonFilter(net, weights=[1.0], dt=0.05, barriers=[CircularObstacles([[0.0, 0.0, 0.0]], 0.1)])
 
 
+class _DetachedCircle(_Circle):
+    """The same barrier written with ``torch.tensor([...])``, which takes h off the graph."""
+
+    def h(self, x_a, y_a, x_b, y_b, index):
+        return torch.tensor([1.0 - float(v) for v in (y_a * y_a).sum(-1).detach()], dtype=torch.float64)
+
+
+def test_a_barrier_off_the_autograd_graph_is_a_clear_error():
+    """h() not differentiable in the states (here built with torch.tensor([...])): a ValueError
+    naming the barrier (before: a bare StopIteration from the output gradients, which a
+    generator driving the run would have taken for its end)."""
+    net = Network(SingleIntegrator(), n=2, certificate=QuadraticGoal(torch.zeros(2, 2, dtype=torch.float64)))
+    f = HamiltonFilter(net, weights=[1.0, 1.0], dt=0.05, barriers=[_DetachedCircle()])
+    with pytest.raises(ValueError, match=r"h\(\) of _DetachedCircle\(.*not on the autograd graph"):
+        f(torch.zeros(1, 2, 2, dtype=torch.float64), torch.zeros(1, 2, 2, dtype=torch.float64))
+
+
 def test_barriers_from_toml_tables():
     from netalt.scenarios import ScenarioError
 

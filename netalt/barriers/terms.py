@@ -121,6 +121,9 @@ def barrier_terms(net: Network, barrier: Barrier, x: torch.Tensor, *, edges: lis
         if not isinstance(h, torch.Tensor) or tuple(h.shape) != (K,):
             got = tuple(h.shape) if isinstance(h, torch.Tensor) else type(h).__name__
             raise ValueError(f"Invalid shape for h() of {barrier!r}: got {got}, expected (K,) = ({K},)")
+        if not h.requires_grad:  # its Lie derivatives are taken by autograd
+            raise ValueError(f"Invalid value for h() of {barrier!r}: it is not on the autograd graph of the states "
+                             "(a constant, a detached tensor, or one built with torch.tensor([...]) from them)")
         hy_a, hy_b = _output_gradients(h, ya, yb, pair)
         ha, hb = torch.autograd.grad(h.sum(), (xa, xb), create_graph=True, allow_unused=True)
         ha = torch.zeros_like(xa) if ha is None else ha
