@@ -18,6 +18,7 @@ from ._common import Problem
 from ._certify import primal_ok, refine, restore, term_sizes
 from ._ipm import jacobian
 from ._ipm import Conic, certify, ipm, polish, values
+from ._one_row import DIVERGED
 from ._scale import TRUST_FACTOR, Scaled
 from .types import Fallback
 
@@ -29,10 +30,11 @@ _SLACK = 1e-12  # relative loosening of the violation level in stage 2
 _PRIMAL_GUARD = 1e-8  # relative primal residual above which a point is no candidate at all
 
 
-def _certified_solve(K: Conic, tol: float):
+def _certified_solve(K: Conic, tol: float, *, diverged: float = DIVERGED):
     """Interior point + polish + certificate; the certified one of the two answers. Agents
     whose start ``e = 0`` meets every constraint and minimises the objective there (the main
-    problem with a feasible target) are answered by it without iterating."""
+    problem with a feasible target) are answered by it without iterating. ``diverged``: the
+    interior point's multiplier cap (see :func:`netalt.qp._ipm.ipm`)."""
     N, m = K.phi.shape
     zero = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
     trivial = (values(K, zero) <= 0).all(-1) & (K.phi == 0).all(-1)
@@ -45,7 +47,7 @@ def _certified_solve(K: Conic, tol: float):
     ok = trivial.clone()
     idx = (~trivial).nonzero().squeeze(-1)
     Ki = K.subset(idx)
-    e, z, w, done, it = ipm(Ki, zero[idx])
+    e, z, w, done, it = ipm(Ki, zero[idx], diverged=diverged)
     ep, zp, okp = polish(Ki, e, z, z > w)
     # the primal test at tol belongs to the caller (untranslated coordinates), but a point
     # that leaves the feasible set by more than rounding is never an answer: a Newton polish
@@ -224,22 +226,30 @@ def _solve_centred(P: Problem, idx: torch.Tensor, centre: torch.Tensor, u: torch
     into ``u`` ``(N, m)`` and their certificates into ``ok`` ``(N,)`` in place."""
     Pf = P.subset(idx)
     Sm = Scaled(Pf, centre=centre)
-    e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL)
+    # the centre meets the rule, so the problem is feasible and a growing multiplier is no
+    # sign of infeasibility: no cap. A rank-one rule of 2e3 .. 2e5 with |p| ~ 1e-5 .. 1e-4
+    # whose feasible set is a slab 1e-5 thin has its optimum at a multiplier of 4e11 (rows
+    # normalised), beyond the cap of 1e10, and the search stopped there uncertified
+    # (campaign seed 13 agents 56 and 197, false "infeasible" answers)
+    e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL, diverged=float("inf"))
     uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
     u[idx] = torch.where(okf[:, None], uf, u[idx])
     ok[idx] = okf
 
 
-def _from_known_points(P: Problem, tol: float):
+def _from_known_points(P: Problem, tol: float, extra=()):
     """``(u, ok)``: the certified optimum of agents the stages left uncertified, solved in
     coordinates centred on a known point of ``U`` that meets the rule and the rows exactly
-    (``Proj_U(0)``, then the centre of the box). Why: a rank-one ``H`` with rounding-level
-    eigenvalues and ``u_t`` 675 from a small box left every stage uncertified although ``u = 0``
-    meets the rule (campaign seed 13, agent 226: a false "infeasible" with the safe input)."""
+    (``Proj_U(0)``, then the centre of the box, then the points ``extra``, each ``(N, m)``:
+    the stage-1 violation minimiser, a phase-1 point). Why: a rank-one ``H`` with
+    rounding-level eigenvalues and ``u_t`` 675 from a small box left every stage uncertified
+    although ``u = 0`` meets the rule (campaign seed 13, agent 226: a false "infeasible" with
+    the safe input); with ``s > 0`` neither ``0`` nor the centre meets it, but the violation
+    minimiser does (seed 13 agents 56 and 197)."""
     u = P.project_U(P.u_nom)
     ok = torch.zeros(P.N, dtype=torch.bool, device=u.device)
     zero = P.project_U(torch.zeros_like(P.u_nom))
-    cands = [zero] + ([(0.5 * (P.lo + P.hi)).expand_as(zero)] if P.kind == "box" else [])
+    cands = [zero] + ([(0.5 * (P.lo + P.hi)).expand_as(zero)] if P.kind == "box" else []) + list(extra)
     for c in cands:
         meets = ~ok & (P.rule(c, convex=True) <= 0) & primal_ok(P, c, CERT_TOL, skip_rule=True)
         idx = meets.nonzero().squeeze(-1)
@@ -306,7 +316,7 @@ def _lexicographic(Pi: Problem, tol: float):
     inf_ok = inf_ok & ~proj_ok
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rest.numel():
-        uk, okk = _from_known_points(Pi.subset(rest), tol)
+        uk, okk = _from_known_points(Pi.subset(rest), tol, extra=[_snap(Pi, uvs)[rest]])
         u_feas, feas_ok = u_feas.clone(), feas_ok.clone()
         u_feas[rest[okk]] = uk[okk]
         feas_ok[rest[okk]] = True

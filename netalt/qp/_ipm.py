@@ -177,13 +177,18 @@ def _step(K: Conic, e, w, z, J, rd, rp, mu):
     return de, dw, dz, _backtrack(K, e, w, de, dw, rp, alpha)
 
 
-def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS, one_row: bool = True):
+def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS, one_row: bool = True,
+        diverged: float = _DIVERGED):
     """Mehrotra predictor-corrector from ``e0: (N, m)`` (infeasible start through slacks
     ``w``); only the agents still running are computed at each iteration (the working set
     is compacted when an agent stops, and only then). Problems with one constraint, a
     curved row (the rule without bounds), are first solved by Newton on its multiplier
     (:func:`netalt.qp._one_row.one_row_dual`, 3-7 steps where the interior point takes 8-14; ``one_row=False``
     skips it); the agents it leaves go through the interior point from ``e0``.
+    An agent whose largest multiplier passes ``diverged`` is stopped as most likely
+    infeasible; a caller that knows the problem is feasible (a start meeting the rule)
+    passes a larger cap, and the agents the one-row Newton stopped at its own cap
+    (``DIVERGED``) then go through the interior point too.
 
     Returns
     -------
@@ -202,7 +207,7 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS, one_row: bool
     Ka, ea, wa, za = K, e, w, z
     if one_row and K.Q.shape[1] == 1 and K.G.shape[1] == 0 and N:  # one curved row: Newton on its multiplier
         ed, zd, wd, dd, sd, itd = one_row_dual(K)
-        fin = dd | sd
+        fin = dd | (sd & (diverged <= _DIVERGED))
         e, z, w = torch.where(fin[:, None], ed, e), torch.where(fin[:, None], zd, z), torch.where(fin[:, None], wd, w)
         done, iters = dd, torch.where(fin, itd, iters)
         act = (~fin).nonzero().squeeze(-1)
@@ -224,7 +229,7 @@ def ipm(K: Conic, e0: torch.Tensor, *, max_iters: int = MAX_ITERS, one_row: bool
         conv = (res <= _EPS) | ((since >= _STALL) & (res <= _STALL_RES))
         # multipliers beyond 1e10 (rows are normalised): most likely infeasible, stop it (the
         # violation problem decides; a feasible one is solved there too)
-        stop = conv | (za.amax(-1) > _DIVERGED)
+        stop = conv | (za.amax(-1) > diverged)
         if bool(stop.any()):
             fi = stop.nonzero().squeeze(-1)
             ids = act[fi]
