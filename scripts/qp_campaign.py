@@ -148,7 +148,7 @@ def mat_rule(Hi, pi, si, x, original=False):
     return g, t, Hc
 
 
-def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4, original=False):
+def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=8, original=False):
     """``x`` moved along the rule's gradient (projected onto the extra rows active at ``x``,
     so that they stay active) until the matrix-form rule is <= 0: Clarabel's points meet the
     rule to its own 1e-12 slack, which can put them 1e-2 beyond the boundary as the float64
@@ -166,8 +166,44 @@ def pull_back(Hi, pi, si, x, Ai=None, bi=None, iters=4, original=False):
         gd = float((2 * Hc @ x + pi) @ d)
         if not gd > 0:
             break
-        x = x - (g / gd) * (1 + 1e-12) * d
+        # the rule along -d is the quadratic g - a gd + a^2 q: its smaller root, or where it
+        # has none its minimiser along the line (then the next gradient points elsewhere),
+        # not the Newton step g / gd, which on a rule whose curvature dominates (rank-one H
+        # of 563, |p| ~ 1e-5, |x| ~ 2e4) overshot and raised a violation of 1.2e-3 to 4.4e-3
+        # (that point, 1.3e-3 closer than the optimum, then passed FEAS_TOL and judged a
+        # certified answer "suboptimal": seed 1 agent 117)
+        q = float(d @ Hc @ d)
+        disc = gd * gd - 4 * g * q
+        a = 2 * g / (gd + np.sqrt(disc)) * (1 + 1e-12) if disc >= 0 else gd / (2 * q)
+        x = x - a * d
     return x
+
+
+def toward_feasible(Hi, pi, si, cands):
+    """Candidates (in U ∩ rows) still outside the matrix-form rule after ``pull_back`` moved
+    along the segment to a candidate meeting it (``g <= 0``) as far as needed, by bisection:
+    the convexified rule is convex along the segment and U ∩ rows contains it. Why: across a
+    rank-one rule's thin slab the gradient points along the curvature, and no step along it
+    reaches the rule (SLSQP's point of seed 1 agent 117 stayed 1.2e-3 outside, within
+    FEAS_TOL of terms 7e10, and beat the optimum by 1.3e-3)."""
+    anchors = [c for c in cands if mat_rule(Hi, pi, si, c)[0] <= 0]
+    if not anchors:
+        return cands
+    out = []
+    for c in cands:
+        if mat_rule(Hi, pi, si, c)[0] <= 0:
+            out.append(c)
+            continue
+        a = min(anchors, key=lambda y: float(np.linalg.norm(y - c)))
+        lo, hi = 0.0, 1.0  # fraction of the way from c to a
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if mat_rule(Hi, pi, si, c + mid * (a - c))[0] <= 0:
+                hi = mid
+            else:
+                lo = mid
+        out.append(c + hi * (a - c))
+    return out
 
 
 def rounding_floor(Hi, pi, si, ui, x, fr, original=False):
@@ -421,7 +457,7 @@ def collect(args) -> dict:
                 y = refine(H[i], p[i], s[i], u0[i], b, i, Ai, bi, x)
                 if y is not None:
                     cand.append(y)
-                cand = [pull_back(H[i], p[i], s[i], c, Ai, bi) for c in cand]
+                cand = toward_feasible(H[i], p[i], s[i], [pull_back(H[i], p[i], s[i], c, Ai, bi) for c in cand])
                 cand = [c for c in cand if feasible_rel(H[i], p[i], s[i], c, b, i, Ai, bi)]
                 if not cand:
                     ref_feasible = None  # the reference could not produce a feasible point

@@ -85,3 +85,71 @@ def test_thin_slab_rule_far_target_is_solved_not_infeasible(name):
     assert f <= fr * (1 + 1e-8), (f, fr)
     # and the same point: Clarabel's is "optimal_inaccurate" here, 2.4e-6 away at |u_t| ~ 48
     assert np.linalg.norm(u - x) <= 1e-7 * np.linalg.norm(u0), np.linalg.norm(u - x)
+
+
+# No bounds, rows, rank-one H (563 / 4.2, the rest at rounding level), |p| ~ 1e-5 .. 1e-4 and
+# s = 1.8 / 631: the feasible set lies 2.2e4 / 5e7 from u_t, beyond the trust ball. The larger
+# balls of the far-feasible search found points meeting the rule, but the solve centred there
+# (1e8 away: 5e3 times the optimal distance, or never certified) stopped uncertified, and the
+# trust ball's violation minimiser was returned as a certified "infeasible" (campaign
+# --problems 4000 --seed 1, agents 117 and 167 of their batches).
+FAR = {
+    "s1_117": {'H': [107.38450359932676, -149.08420076287044, -90.34228170878227, -27.374987517956875, -127.24617117666682, -40.420351813428354, -149.08420076287044, 206.97678130574513, 125.4241199819853, 38.005280075008336, 176.6585782320244, 56.116438058356735, -90.34228170878227, 125.4241199819853, 76.00470822868473, 23.030500223285134, 107.0518469377963, 34.00552861818813, -27.374987517956875, 38.005280075008336, 23.030500223285134, 6.978566892709395, 32.43822181891519, 10.304155527808984, -127.24617117666682, 176.6585782320244, 107.0518469377963, 32.43822181891519, 150.78142130763737, 47.896436017094416, -40.420351813428354, 56.116438058356735, 34.00552861818813, 10.304155527808984, 47.896436017094416, 15.21453083042015], 'p': [2.8206422618637518e-05, -1.7291501763329543e-05, 2.3843374353931767e-05, 6.459091980492198e-05, -1.9123681618385217e-06, 3.185525091235845e-05], 's': 1.785446771629392, 'u0': [-0.03662501594900099, -0.03855914080638973, 0.0017739431522857123, -0.01407921902588573, -0.021835703292470747, 0.009667562487154226], 'A': [[-0.14339636323168334, -0.3702631904389854, -0.29494779732185816, 0.7386298174527456, -1.0381299470986496, -0.021727896474492473]], 'b': [0.8772118002100169]},
+    "s1_167": {'H': [1.8760409255736021, 1.8372823487548202, 0.720536426205361, 0.6330319654387515, 1.8372823487548202, 1.7993245152761963, 0.7056503082933689, 0.6199536696901123, 0.720536426205361, 0.7056503082933689, 0.2767384945667194, 0.24313040501050553, 0.6330319654387515, 0.6199536696901123, 0.24313040501050553, 0.21360379925865694], 'p': [-5.4055726356526096e-06, 2.4488469016028405e-06, -1.1533767395692542e-05, -7.322184340327128e-06], 's': 631.0999382597658, 'u0': [-885.2854436200481, 675.077969805942, 1335.5406583415404, 592.3582562151026], 'A': [[0.6322307773240824, 1.3430486511576933, -0.8154496844110357, 0.7184217534464928], [0.366422116586215, -1.0134561908911361, -1.2102466738887057, -0.9065579163995512], [1.171757208939878, -1.7266943207171572, -0.4076995156986342, 0.012664176649859964]], 'b': [1.5280682011160545, -0.19421281072115842, 0.061065617700257036]},
+}
+
+
+def _far_reference(H, p, s, u0, A, bb):
+    """Clarabel on the problem with the rule by its top eigenpair (the rest is at rounding
+    level) divided by its largest coefficient: the optimal point."""
+    import cvxpy as cp
+
+    ev, V = np.linalg.eigh(H)
+    c = max(np.abs(H).max(), np.abs(p).max(), abs(s))
+    x = cp.Variable(len(p))
+    pr = cp.Problem(cp.Minimize(cp.sum_squares(x - u0) / max(1.0, float(u0 @ u0))),
+                    [ev[-1] / c * cp.square(V[:, -1] @ x) + (p / c) @ x + s / c <= 0, A @ x <= bb])
+    pr.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    assert pr.status in ("optimal", "optimal_inaccurate"), pr.status
+    return np.asarray(x.value)
+
+
+def _solve_far(name):
+    d = FAR[name]
+    m = len(d["p"])
+    H, p, u0, A, bb = np.array(d["H"]).reshape(m, m), np.array(d["p"]), np.array(d["u0"]), np.array(d["A"]), np.array(d["b"])
+    r = Q.solve(torch.tensor(H)[None], torch.tensor(p)[None], torch.tensor([d["s"]], dtype=D), torch.tensor(u0)[None],
+                A=torch.tensor(A)[None], b=torch.tensor(bb)[None])
+    return H, p, d["s"], u0, A, bb, r
+
+
+def test_far_feasible_set_solved_from_the_segment_point():
+    H, p, s, u0, A, bb, r = _solve_far("s1_117")
+    assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Q.Fallback.NONE), (r.feasible, r.fallback)
+    u = r.u[0].numpy()
+    terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
+    assert u @ H @ u + p @ u + s <= 1e-12 * terms
+    assert (A @ u <= bb).all()
+    x = _far_reference(H, p, s, u0, A, bb)
+    f, fr = float((u - u0) @ (u - u0)), float((x - u0) @ (x - u0))
+    # the rule is known to m eps terms (|u| ~ 2e4 along H's null directions: terms 7e10), and
+    # its multiplier turns that into a band of the optimal distance; ours lies 1.3e-6 above
+    # Clarabel's, inside that band (1e-4), and may not leave it on either side
+    grad = 2 * H @ u + p
+    band = len(p) * np.finfo(float).eps * terms * 2 * np.linalg.norm(u - u0) / np.linalg.norm(grad)
+    assert abs(f - fr) <= band, (f, fr, band)
+
+
+def test_far_feasible_set_is_never_certified_infeasible():
+    H, p, s, u0, A, bb, r = _solve_far("s1_167")
+    x = _far_reference(H, p, s, u0, A, bb)
+    V = np.linalg.eigh(H)[1][:, -1]
+    lam = np.linalg.eigvalsh(H)[-1]
+    # the reference meets the rule (in the eigenbasis of its top eigenpair, free of the matrix
+    # form's 1e15 terms) and the rows: the problem is feasible, 5e7 from u_t
+    assert lam * (V @ x) ** 2 + p @ x + s <= 1e-9 * abs(s) and (A @ x <= bb + 1e-6).all()
+    assert int(r.fallback[0]) != int(Q.Fallback.INFEASIBLE), "a feasible agent certified infeasible"
+    if bool(r.feasible[0]):
+        u = r.u[0].numpy()
+        terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
+        assert u @ H @ u + p @ u + s <= 1e-12 * terms

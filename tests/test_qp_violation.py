@@ -105,7 +105,7 @@ def _solve_with_rows(d):
     return H, p, s, u0, A, b, r
 
 
-@pytest.mark.parametrize("name", sorted(FAR_ROWS))
+@pytest.mark.parametrize("name", ["s12_216"])
 def test_far_violation_minimiser_with_rows_is_certified(name):
     from netalt.qp._scale import TRUST_FACTOR
 
@@ -118,6 +118,39 @@ def test_far_violation_minimiser_with_rows_is_certified(name):
     assert (A @ u - b <= 1e-9 * (np.abs(b) + np.abs(A) @ np.abs(u))).all()
     assert u @ H @ u + p @ u + s < g0  # it reduces the violation (the safe input u0 did not)
     assert _kkt_violation(H, p, u, u0, R, A, b) <= 1e-8
+
+
+def test_far_rows_case_is_feasible_far_away():
+    """s12_183 is feasible: along the null space of its rank-one H (``v.u = 0``) the rows leave
+    a direction in which ``p.u`` decreases without bound (an LP, independent of netalt), so the
+    rule holds 8.5e6 from u_t. The trust ball's violation minimiser had been certified as
+    "infeasible" (Clarabel, scaled by the rule's largest coefficient, says "infeasible" too);
+    the far-feasible search finds the point now, from a point of its larger ball that meets the
+    rule without being a certified minimiser there."""
+    from scipy.optimize import linprog, nnls
+
+    H, p, s, u0, A, b, r = _solve_with_rows(FAR_ROWS["s12_183"])
+    ev, V = np.linalg.eigh(H)
+    v = V[:, -1]
+    lp = linprog(p, A_ub=A, b_ub=b, A_eq=v[None], b_eq=[0.0], bounds=[(-1e8, 1e8)] * len(p), method="highs")
+    assert lp.status == 0
+    x = lp.x
+    rest = np.abs(ev[:-1]).max() * float(x @ x)  # the rounding-level eigenvalues' share, at most
+    assert p @ x + s + rest < 0, (p @ x + s, rest)  # strictly feasible: the problem is feasible
+    assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Q.Fallback.NONE), (r.feasible, r.fallback)
+    u = r.u[0].numpy()
+    terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
+    assert u @ H @ u + p @ u + s <= 1e-12 * terms
+    assert (A @ u - b <= 1e-12 * (np.abs(b) + np.abs(A) @ np.abs(u))).all()
+    # KKT (convex: optimality) to the rounding of the gradient: nonnegative multipliers of the
+    # rule and the active rows (NNLS) cancel 2 (u - u_t), up to the rule gradient's rounding
+    # (m eps |H| |u|, 3e-7 at |u| = 8.5e6) times its multiplier (2e10): 2e4 of a gradient of 1.7e7
+    act = [2 * H @ u + p] + [a for a, bi in zip(A, b) if a @ u - bi >= -1e-9 * (abs(bi) + np.abs(a) @ np.abs(u))]
+    J = np.array(act).T
+    sc = np.abs(J).max(0)
+    z, res = nnls(J / sc, -2 * (u - u0))
+    band = len(p) * np.finfo(float).eps * (2 * np.abs(H) @ np.abs(u)).max() * z[0] / sc[0]
+    assert res <= band + 1e-9 * np.linalg.norm(2 * (u - u0)), (res, band)
 
 
 # Rank-one rule, |p| ~ 1e-4, s = 10, three rows, no bounds: feasible, but only ~7e4 from u_t

@@ -195,15 +195,37 @@ def _stage1(Pi: Problem, Si: Scaled):
 _FAR_FACTORS = (1e4, 1e8)
 
 
+def _boundary_point(P: Problem, a: torch.Tensor, b: torch.Tensor, halvings: int = 60) -> torch.Tensor:
+    """``(N, m)``: the point of the segment from ``a`` (rule violated) to ``b`` (rule met) where
+    the convexified rule is met first, by bisection (the rule is convex along the segment, so
+    the met part is an interval ending at ``b``); the end of the last bracket that meets it."""
+    lo = torch.zeros_like(a[:, 0])
+    hi = torch.ones_like(lo)
+    d = b - a
+    for _ in range(halvings):
+        mid = 0.5 * (lo + hi)
+        met = P.rule(a + mid[:, None] * d, convex=True) <= 0
+        hi = torch.where(met, mid, hi)
+        lo = torch.where(met, lo, mid)
+    return a + hi[:, None] * d
+
+
 def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
-    """``(u, ok)``: the certified optimum of agents without bounds whose violation minimiser
-    ``uv`` lies on the trust ball (radius ``R``) with the rule still violated, found from a
-    point meeting the rule in a larger ball. Why: with a rank-deficient ``H+`` and ``|p| ~
-    1e-4`` the feasible set lay 7e4 from u_t (2000 trust radii): the trust ball decided the
-    verdict (false "infeasible", campaign seed 12 agent 228). The main problem is then solved
-    in coordinates centred on that point (its distance sets the scale)."""
+    """``(u, ok, met, centre)``: the certified optimum of agents without bounds whose violation
+    minimiser ``uv`` lies on the trust ball (radius ``R``) with the rule still violated, found
+    from a point meeting the rule in a larger ball; ``met`` (N,) marks the agents where such a
+    point was found (feasible, whether or not the optimum was certified) and ``centre`` holds
+    it. Why: with a rank-deficient ``H+`` and ``|p| ~ 1e-4`` the feasible set lay 7e4 from u_t
+    (2000 trust radii): the trust ball decided the verdict (false "infeasible", campaign seed
+    12 agent 228). The main problem is then solved in coordinates centred on the point of the
+    segment from ``uv`` to it where the rule is first met (its distance sets the scale: the
+    larger ball's point itself lay 5e3 times farther than the optimum, and the solve centred
+    there stopped uncertified, seed 1 agent 117). The larger ball's violation minimiser need
+    not be certified: any point meeting the rule and the rows will do."""
     u = uv.clone()
     ok = torch.zeros(P.N, dtype=torch.bool, device=uv.device)
+    met = torch.zeros_like(ok)
+    centre = uv.clone()
     cand = (uv - P.u_nom).norm(dim=-1) >= R * (1 - 1e-6)
     for factor in _FAR_FACTORS:
         idx = (cand & ~ok).nonzero().squeeze(-1)
@@ -211,13 +233,18 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
             break
         Pj = P.subset(idx)
         Sb = Scaled(Pj, trust=True, trust_factor=TRUST_FACTOR * factor)
-        ub, okb, _ = _violation_minimiser(Pj, Sb)
-        found = okb & (Pj.rule(ub, convex=True) <= 0)
+        ub, _, _ = _violation_minimiser(Pj, Sb)
+        found = (Pj.rule(ub, convex=True) <= 0) & primal_ok(Pj, ub, CERT_TOL, skip_rule=True)
         jf = found.nonzero().squeeze(-1)
         if jf.numel() == 0:
             continue
-        _solve_centred(P, idx[jf], ub[jf], u, ok)
-    return u, ok
+        c = _boundary_point(Pj.subset(jf), uv[idx[jf]], ub[jf])
+        c = torch.where(primal_ok(Pj.subset(jf), c, CERT_TOL, skip_rule=True)[:, None], c, ub[jf])
+        keep = ~met[idx[jf]]
+        centre[idx[jf]] = torch.where(keep[:, None], c, centre[idx[jf]])
+        met[idx[jf]] = True
+        _solve_centred(P, idx[jf], c, u, ok)
+    return u, ok, met, centre
 
 
 def _solve_centred(P: Problem, idx: torch.Tensor, centre: torch.Tensor, u: torch.Tensor, ok: torch.Tensor) -> None:
@@ -270,10 +297,11 @@ def _lexicographic(Pi: Problem, tol: float):
     # (both judged in untranslated coordinates, free of the translation's cancellation)
     f_abs = Pi.rule(uv, convex=True)
     infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
-    far_u, far_ok = uv, torch.zeros_like(infeas)
+    far_u, far_ok, far_met, far_c = uv, torch.zeros_like(infeas), torch.zeros_like(infeas), uv
     if Si.trust and bool(infeas.any()):
-        far_u, far_ok = _far_feasible(Pi, uv, Si.trust_radius(), tol)
-        infeas = infeas & ~far_ok
+        far_u, far_ok, far_met, far_c = _far_feasible(Pi, uv, Si.trust_radius(), tol)
+        # a point meeting the rule was found: never "infeasible", certified optimum or not
+        infeas = infeas & ~far_ok & ~far_met
     # the least violation where it is positive: infeasible agents, and those whose least
     # violation is within tol (a rule ball of radius ~1e-6, or empty by 1e-11: the rule is
     # met to tol only at its violation minimiser; level 0 left stage 2 empty, and the
@@ -302,7 +330,7 @@ def _lexicographic(Pi: Problem, tol: float):
     # (|u| ~ 1e9 at the trust ball: 4e7 against terms of 3e18) is not "feasible to
     # rounding" unless stage 2 certifies a point: it is reported infeasible with the
     # certified minimiser (before: the unverified safe input)
-    undecided = okv & ~infeas & ~feas_ok & ~(f_abs <= tol)
+    undecided = okv & ~infeas & ~feas_ok & ~(f_abs <= tol) & ~far_met
     inf_ok = okv & (infeas | undecided) & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
     u_inf = torch.where(s2[:, None], u2s, uvs)
     # Proj_U(u_t) minimises the distance over U, so where it also meets the rule and the rows it
@@ -316,7 +344,7 @@ def _lexicographic(Pi: Problem, tol: float):
     inf_ok = inf_ok & ~proj_ok
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rest.numel():
-        uk, okk = _from_known_points(Pi.subset(rest), tol, extra=[_snap(Pi, uvs)[rest]])
+        uk, okk = _from_known_points(Pi.subset(rest), tol, extra=[_snap(Pi, uvs)[rest], far_c[rest]])
         u_feas, feas_ok = u_feas.clone(), feas_ok.clone()
         u_feas[rest[okk]] = uk[okk]
         feas_ok[rest[okk]] = True
