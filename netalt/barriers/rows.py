@@ -98,7 +98,9 @@ def barrier_rows(terms: list[BarrierTerms], barriers: list[Barrier], weights: to
         fa, fb = i.batch * n + i.a, i.batch * n + bb
         ca = t.c_a * mask[i.a]
         cb = t.c_b * mask[bb] * pair.unsqueeze(-1).to(ca.dtype)
-        tiny = AUTHORITY_TOL * (1.0 + t.d.abs())
+        # authority against the constraint's own size, not its sampled-data margin (a large margin
+        # must not make an agent's input count as unable to move the constraint)
+        tiny = AUTHORITY_TOL * (1.0 + (t.d if t.margin is None else t.d + t.margin).abs())
         act_a = torch.linalg.vector_norm(ca, dim=-1) > tiny
         act_b = pair & (torch.linalg.vector_norm(cb, dim=-1) > tiny)
         ua, ub = (ca * uf[fa]).sum(-1), (cb * uf[fb]).sum(-1)

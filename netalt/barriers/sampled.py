@@ -44,7 +44,11 @@ import torch
 from ..network import Network
 from .terms import BarrierTerms
 
-__all__ = ["held_deviation", "with_held_margin", "degree_one_agents"]
+__all__ = ["held_deviation", "with_held_margin", "degree_one_agents", "MARGIN_MAX"]
+
+#: the largest margin taken off a row, relative to ``1 + |d|`` (a deviation that overflows, from a
+#: turn of 1e160 rad/s, still gives a finite row of the constraint's own scale)
+MARGIN_MAX = 1e6
 
 
 def _along(out: torch.Tensor, z: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -103,7 +107,11 @@ def with_held_margin(terms: list[BarrierTerms], dev: torch.Tensor, dt: float) ->
             continue
         da = flat[i.batch * n + i.a]
         db = flat[i.batch * n + i.b.clamp(min=0)] * i.pairwise.to(dev.dtype)
-        mu = (torch.linalg.vector_norm(t.hy_a, dim=-1) * da + torch.linalg.vector_norm(t.hy_b, dim=-1) * db) / dt
-        mu = torch.where(t.degree == 1, mu, torch.zeros_like(mu))
+        na, nb = torch.linalg.vector_norm(t.hy_a, dim=-1), torch.linalg.vector_norm(t.hy_b, dim=-1)
+        # an output h does not read adds nothing, whatever its deviation (no 0 * inf)
+        mu = (torch.where(na > 0, na * da, 0.0) + torch.where(nb > 0, nb * db, 0.0)) / dt
+        # at most MARGIN_MAX (1 + |d|): a deviation that overflows asks for a row no input meets
+        # (reported violated), with numbers the solvers can take
+        mu = torch.where(t.degree == 1, torch.minimum(mu, MARGIN_MAX * (1.0 + t.d.abs())), torch.zeros_like(mu))
         out.append(dataclasses.replace(t, d=t.d - mu, margin=mu))
     return out
