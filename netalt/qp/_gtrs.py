@@ -220,7 +220,7 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
     *args) <= 0``, up to the rounding of ``g`` near its root), with Newton steps
     within the octave instead of bisections: the exponent is bracketed (two batched
     evaluations on a grid, :func:`_exponent_bracket`), then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
-    ulp and ``2^-50`` of g's size over its slope towards the root (so that the other end
+    ulp and a quarter of ``stop`` times g's size over its slope towards the root (so that the other end
     closes in once Newton has converged, where g is rounding noise), a
     bisection where it leaves the bracket, where the step did not halve in two steps (rounding
     noise in ``g`` near its root, a kink), in the last 8 ulps and after ``max_steps``, until
@@ -257,9 +257,11 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, m
         # rounding only)
         done = done | (mid == lo) | (mid == hi) | ok & (f >= -stop * size)
         tiny = hi * 2.0**-52
-        # Newton, at least an ulp, and a quarter of g's rounding over its slope, towards the
-        # root: past it once Newton has converged, into the band where g rounds to about 0
-        push = torch.maximum(tiny, 2.0**-50 * size / fp.abs())
+        # Newton, at least an ulp, and a quarter of the stopping band (g's rounding) over its
+        # slope, towards the root: past it once Newton has converged, into the band where g
+        # rounds to about 0 (with a push wider than the band, 2^-50 for a band of 2^-52, the
+        # steps jumped over it: 9 steps on the benchmark's 512 unicycles instead of 7)
+        push = torch.maximum(tiny, (0.25 * stop) * size / fp.abs())
         push = torch.where(torch.isfinite(push), push, tiny)
         nt = t - f / fp
         nt = torch.where(ok, torch.minimum(nt, t - push), torch.maximum(nt, t + push))
