@@ -419,7 +419,7 @@ def summarise(rows, fams) -> dict:
             if not r["barrier_reported"]:
                 bar["worst_shortfall"] = max(bar["worst_shortfall"], r["barrier_shortfall"])
                 turn = r.get("barrier_turn", 0.0)
-                bar["turned"] += turn > 0.01  # the look-ahead points' turn allows more than 0.01 D
+                bar["turned"] += turn > 0.01  # the turn the rows' margin did not cover allows more than 0.01 D
                 bar["worst_net"] = max(bar["worst_net"], r["barrier_shortfall"] - turn)
         if r["status"] != "pass":
             summ["failures"].append(dict(family=r["family"], b=r["b"], errors=r["errors"][:3]))
@@ -466,8 +466,8 @@ def main(argv=None) -> int:
     bar = summ["barrier"]
     print(f"  barriers: {bar['cases']} cases, {bar['reported']} with a reported violated row, worst unreported "
           f"shortfall {bar['worst_shortfall']:.3g} D (tolerance {BARRIER_TOL} D; {bar['turned']} cases whose "
-          f"look-ahead points turned by more than 0.01 D within a step, worst shortfall net of the turn "
-          f"{bar['worst_net']:.3g} D)")
+          f"look-ahead points turned, beyond the rows' sampled-data margin, by more than 0.01 D within a step, "
+          f"worst shortfall net of that turn {bar['worst_net']:.3g} D)")
     for f in summ["failures"][:20]:
         print(f"  FAIL family {f['family']} scenario {f['b']}: {f['errors']}")
     return 1 if summ["failures"] else 0
