@@ -1,14 +1,19 @@
-"""Where the rule costs the pacing design's leader its 0.01-0.1 %: the rule's halves at the applied input.
+"""What the rule does to the pacing design's riders: the rule's halves at the applied input.
 
 Runs the pacing design of ``examples/platoon_wheel.py --headline`` (domestiques' own goal the
 leader's draft speed, 0.5 m wheel-holding barrier) with and without the rule at one ratio, and
 records for every rider ``i`` and step its rule ``b_i(u) + sum_j r_ij a_ji(u) <= 0`` split as in
 ``examples/platoon_rule_terms.py``: the own part ``b_i`` and the benefit term (state part + input
-slope times ``u``), at the nominal and at the *applied* input.  It prints, per rider, how often and
+slope times ``u``; with the receiver's accounting the state part is in the receiver's own part and
+the benefit is the slope term), at the nominal and at the *applied* input.  It prints, per rider, how often and
 by how much the filter moved the input off its nominal, which half of the rule was positive at the
 nominal there, how much of the move each half absorbed, and the leader's wheel gap::
 
     python examples/platoon_pacing_terms.py --quick --ratio 1e3     # 300 m (docs/platoon.md)
+    python examples/platoon_pacing_terms.py --ratio 1e3 --rule cross_drift=source   # the paper's accounting
+
+The rule is the headline's (``platoon_wheel.HEADLINE_RULE``, the receiver's accounting) unless
+``--rule KEY=VALUE`` options replace its keys.
 """
 from __future__ import annotations
 
@@ -40,11 +45,18 @@ class RuleHalves(platoon_rule_terms.PowerBoxRecorder):
 
     fields = ("own_nom", "ben_nom", "own_u", "ben_u", "least", "slope", "slope_leader", "arg_own", "arg_rule")
 
+    def start(self, run):
+        super().start(run)
+        # the receiver's accounting moves the benefit's state part into the receiver's own part
+        self.receiver = run.filt.rule.cross_drift == "receiver"
+
     def step(self, k, s):
         out, t, rows = s.out, s.out.terms, s.out.rows
         B, n = t.V.shape
         e = t.edges
         slope, state, both = self.benefit(s)
+        if self.receiver:
+            state = torch.zeros_like(state)
         to_leader = (e.dst == 0).to(both.dtype).unsqueeze(-1)
         slope_leader = scatter_nodes(both[..., :1] * to_leader, e.src_flat, B, n)[..., 0]
         un, ua = out.u_nom[..., 0], out.u[..., 0]
@@ -72,12 +84,15 @@ def _gap(x: np.ndarray) -> np.ndarray:
     return ahead - platoon_wheel.BIKE
 
 
-def measure(ratio: float, *, finish: float, steps: int) -> dict:
-    """The pacing design at ``ratio`` with and without the rule: the two runs' per-step records."""
+def measure(ratio: float, *, finish: float, steps: int, rule_opts: dict | None = None) -> dict:
+    """The pacing design at ``ratio`` with and without the rule (built with ``rule_opts``, default
+    ``platoon_wheel.HEADLINE_RULE``): the two runs' per-step records."""
     mk = dict(platoon_wheel.PACING, helper_speed=platoon_wheel.leader_goal())
+    opts = platoon_wheel.HEADLINE_RULE if rule_opts is None else rule_opts
     out = {}
     for rule in (False, True):
-        res = platoon_wheel.run_one(ratio, rule=rule, finish=finish, steps=steps, recorders=[RuleHalves()], **mk)
+        res = platoon_wheel.run_one(ratio, rule=rule, finish=finish, steps=steps, recorders=[RuleHalves()],
+                                    rule_opts=opts, **mk)
         tr = res["_trajectory"]
         x = np.asarray(tr.x[:, 0])
         k = int(np.searchsorted(np.asarray(tr.t), res["leader_arrival_s"]))  # steps before the leader's finish
@@ -137,10 +152,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ratio", type=float, default=1e3, help="w_leader / w_helper")
     ap.add_argument("--quick", action="store_true", help="300 m course")
+    ap.add_argument("--rule", action="append", default=[], metavar="KEY=VALUE",
+                    help="replace a key of the headline's rule options, e.g. cross_drift=source (the paper's accounting)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
-    print(report(measure(args.ratio, finish=finish, steps=steps)))
+    opts = dict(platoon_wheel.HEADLINE_RULE, **dict(platoon_wheel._rule_opt(kv) for kv in args.rule))
+    print(report(measure(args.ratio, finish=finish, steps=steps, rule_opts=opts)))
 
 
 if __name__ == "__main__":

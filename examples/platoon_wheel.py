@@ -18,6 +18,7 @@ helpers' arrivals and how often the barrier changed an input or relaxed the rule
     python examples/platoon_wheel.py --ratios 1e3 1e4 --brake 20   # baseline + rule at these ratios
     python examples/platoon_wheel.py --study --rule cross_drift=receiver   # the sweep with a rule option
     python examples/platoon_wheel.py --headline --out results/platoon_headline  # the pacing design, docs/platoon.md
+    python examples/platoon_wheel.py --headline --rule cross_drift=source       # ... with the paper's accounting
 """
 from __future__ import annotations
 
@@ -157,6 +158,10 @@ def study(out: str, *, finish: float, steps: int, rule_opts: dict | None = None,
 #: The pacing design (docs/platoon.md, "A goal that pulls the leader"): the domestiques' own goal is
 #: the leader's draft speed, and the leader holds the wheel within 0.5 m.
 PACING = dict(helper_speed=None, max_gap=0.5)
+#: The headline's rule options: the receiver's accounting of the drift-only cross terms, whose
+#: rules do not depend on the frame the road is written in (docs/platoon.md, "Why the receiver's
+#: accounting"); ``--rule cross_drift=source`` gives the paper's accounting.
+HEADLINE_RULE = {"cross_drift": "receiver"}
 #: The same pace in the domestiques' *nominal* only (their certificate keeps 10.5 m/s).
 PACE_NOMINAL = dict(pace=None, max_gap=0.5)
 DESIGNS = {"pacing": PACING, "pace-nominal": PACE_NOMINAL}
@@ -173,19 +178,23 @@ def headline(out: str | None, *, finish: float, steps: int, ratios=RATIOS, model
              rule_kw: dict | None = None) -> tuple[dict, list[dict]]:
     """The paper's no-rule baseline (default model and nominal), then ``w_L/w_h`` in ``ratios``
     with and without the rule for the design ``model_kw`` (default :data:`PACING`, the
-    domestiques' target the leader's draft speed); prints the table (and writes it and the figure
+    domestiques' target the leader's draft speed), the rule run with ``rule_kw`` (its
+    ``rule_opts`` default :data:`HEADLINE_RULE`); prints the table (and writes it and the figure
     to ``out``)."""
     mk = dict(PACING if model_kw is None else model_kw)
     for key in ("helper_speed", "pace"):
         if key in mk and mk[key] is None:
             mk[key] = leader_goal()
+    rk = dict(rule_kw or {})
+    if rk.get("rule_opts") is None:
+        rk["rule_opts"] = HEADLINE_RULE
     base = dict(run_one(1.0, rule=False, finish=finish, steps=steps), label="baseline (10.5 m/s domestiques, no rule)")
     rows = []
     for r in ratios:
         rows += [run_one(r, rule=False, finish=finish, steps=steps, **mk),
-                 run_one(r, rule=True, finish=finish, steps=steps, **mk, **(rule_kw or {}))]
+                 run_one(r, rule=True, finish=finish, steps=steps, **mk, **rk)]
     tb = base["leader_arrival_s"]
-    lines = [f"design {mk}, {finish:g} m; no-rule baseline (paper's nominal, 10.5 m/s domestiques, 1 m barrier): "
+    lines = [f"design {mk}, rule {rk}, {finish:g} m; no-rule baseline (paper's nominal, 10.5 m/s domestiques, 1 m barrier): "
              f"{tb:.2f} s, gap {base['gap_at_finish_m']:.2f} m",
              "| w_L/w_h | rule | leader arrival [s] | gain vs baseline [%] | vs same w without rule [%] | "
              "gap at finish [m] | largest gap [m] | barrier violated steps | helpers [s] |", "|---|---|---|---|---|---|---|---|---|"]
@@ -276,11 +285,14 @@ def _rule_opt(kv: str) -> tuple[str, object]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="300 m course")
+    ap.add_argument("--finish", type=float, default=None,
+                    help="course length [m] (steps: 1.08 per metre, e.g. 540 for the 500 m of tests/test_platoon_pacing.py)")
     ap.add_argument("--horizon", type=float, default=None, help="look-ahead benefit terms [s] (default: one-step)")
     ap.add_argument("--study", action="store_true", help="the w_L/w_h sweep with and without the rule")
     ap.add_argument("--design", default="pacing", choices=sorted(DESIGNS), help="with --headline: the design")
     ap.add_argument("--headline", action="store_true",
-                    help="the pacing design (domestiques at the leader's draft speed, 0.5 m barrier) over --ratios, against the baseline")
+                    help="the pacing design (domestiques at the leader's draft speed, 0.5 m barrier) over --ratios, against the "
+                         "baseline; the rule with HEADLINE_RULE (receiver's accounting) updated by --rule")
     ap.add_argument("--out", default="results/platoon_wheel")
     ap.add_argument("--ratios", type=float, nargs="+", default=None,
                     help="run the no-rule baseline and the rule at these w_L/w_h (with --brake, --max-gap, ...)")
@@ -298,6 +310,8 @@ def main(argv=None):
     rule_opts = dict(_rule_opt(kv) for kv in args.rule) or None
     torch.set_num_threads(1)
     finish, steps = (300.0, 340) if args.quick else (1000.0, 1100)
+    if args.finish:
+        finish, steps = args.finish, int(round(1.08 * args.finish))
     rule_kw = dict(objective=args.objective)
     if args.line_following:
         if not args.horizon:
@@ -305,7 +319,8 @@ def main(argv=None):
         rule_kw.update(horizon_policy=line_policy(args.brake), horizon_substeps=max(4, round(args.horizon / 0.2)))
     if args.headline:
         return headline(args.out, finish=finish, steps=steps, ratios=tuple(args.ratios) if args.ratios else RATIOS,
-                        rule_kw=dict(rule_kw, rule_opts=rule_opts), model_kw=DESIGNS[args.design])
+                        rule_kw=dict(rule_kw, rule_opts=dict(HEADLINE_RULE, **(rule_opts or {}))),
+                        model_kw=DESIGNS[args.design])
     if args.study:
         if args.horizon:
             rule_kw["horizon"] = args.horizon

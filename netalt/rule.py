@@ -80,7 +80,11 @@ class RuleOptions:
         ``L_fj L_fi V_i`` to its own rule and ``j`` keeps only ``r_ji L_gj L_fi V_i u_j``.
         Since ``w_j r_ji = w_i``, ``sum_i w_i l_i(u_i)`` is the same for every ``u`` (so is
         Theorem 1's ``sum_i w_i phi2_i <= 0`` when every rule holds); only who is responsible
-        changes (docs/platoon.md, "Drift to the receiver").  Needs ``accounting="out"``.
+        changes (docs/platoon.md, "Drift to the receiver").  Where the dynamics depend on
+        positions only through their differences (riders' gaps), every ``"receiver"`` rule is
+        the same in any frame moving at constant speed, while the source's ``L_fj L_fi V_i``
+        holds ``j``'s speed in the frame (docs/platoon.md, "Why the receiver's accounting").
+        Needs ``accounting="out"``.
     sigma2_range : (lo, hi) or None
         Beyond the paper: adaptive ``sigma2_i`` (:mod:`netalt.sigma2`).  ``phi2_i`` is affine in
         ``sigma2_i`` with slope ``phi1_i``; on each step every agent whose rule is infeasible at

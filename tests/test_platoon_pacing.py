@@ -66,8 +66,10 @@ def test_own_goal_rejects_a_non_certificate():
         OwnGoalCLF([11.0, 11.0])
 
 
-# ---- the headline on the 300 m course (examples/platoon_wheel.py --headline --quick) ----
-KW = dict(finish=300.0, steps=340)
+# ---- the headline on a short course (examples/platoon_wheel.py --headline, finish 500 m) ----
+KW = dict(finish=500.0, steps=540)
+#: float rounding of an arrival time interpolated between 0.1 s steps (about 50 s of course)
+ROUND = 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -85,13 +87,16 @@ def runs(pw):
     try:
         goal = pw.leader_goal()
         pacing = dict(helper_speed=goal, max_gap=0.5)
+        rule = dict(rule_opts=pw.HEADLINE_RULE)
+        paper = dict(rule_opts={"cross_drift": "source"})
         return {
             "base": pw.run_one(1.0, rule=False, **KW),  # the paper's nominal: domestiques at 10.5 m/s
             "off": pw.run_one(1e3, rule=False, **KW, **pacing),
-            "on": pw.run_one(1e3, rule=True, **KW, **pacing),
+            "on": pw.run_one(1e3, rule=True, **KW, **pacing, **rule),
             "equal_off": pw.run_one(1.0, rule=False, **KW, **pacing),
-            "equal_on": pw.run_one(1.0, rule=True, **KW, **pacing),
-            "nominal_only": pw.run_one(1e3, rule=True, **KW, pace=goal, max_gap=0.5),
+            "equal_on": pw.run_one(1.0, rule=True, **KW, **pacing, **rule),
+            "paper_on": pw.run_one(1e3, rule=True, **KW, **pacing, **paper),
+            "nominal_only": pw.run_one(1e3, rule=True, **KW, pace=goal, max_gap=0.5, **paper),
         }
     finally:
         torch.set_num_threads(n)
@@ -102,23 +107,33 @@ def _t(r):
 
 
 def test_pacing_headline_on_the_short_course(runs, pw):
-    """Domestiques whose goal is the leader's draft speed get it home >= 4.5 % sooner than the
-    paper's no-rule baseline on 300 m (the acceleration from 10.5 m/s takes most of the course;
-    5.5 % on 1000 m, docs/platoon.md), in the wheel, and the rule at w = 1e3 keeps that gain
-    (within 0.2 % of the same nominal without the rule); equal weights change nothing (0.1 %)."""
+    """The issue's done-when on 500 m, the headline's rule (receiver's accounting) at w = 1e3:
+    the leader >= 5 % sooner than the paper's no-rule baseline, under 3 m behind the wheel it
+    follows at the finish (never more than the barrier's 0.5 m on the way), never slower than
+    the same design without the rule (to float rounding, no slack), and equal weights change
+    nothing (within 0.1 %)."""
     base = _t(runs["base"])
-    assert 28.0 < base < 29.5  # the paper's nominal, 10.5 m/s domestiques
-    for key in ("off", "on"):
-        assert (base - _t(runs[key])) / base >= 0.045, key
-        assert runs[key]["gap_at_finish_m"] < 3.0 and pw.largest_gap(runs[key]) <= 0.5 + 0.02
-    assert abs(_t(runs["on"]) - _t(runs["off"])) / _t(runs["off"]) <= 0.002
+    assert 46.0 < base < 50.0  # the paper's nominal, 10.5 m/s domestiques
+    on, off = _t(runs["on"]), _t(runs["off"])
+    assert (base - on) / base >= 0.05
+    assert runs["on"]["gap_at_finish_m"] < 3.0 and pw.largest_gap(runs["on"]) <= 0.5 + 0.02
+    assert runs["on"]["barrier_violated_steps"] == 0
+    assert on <= off + ROUND, (on, off)
     assert abs(_t(runs["equal_on"]) - _t(runs["equal_off"])) / _t(runs["equal_off"]) <= 0.001
+    assert _t(runs["equal_on"]) <= _t(runs["equal_off"]) + ROUND
+
+
+def test_the_papers_accounting_costs_the_leader_time(runs):
+    """The same design with the paper's accounting (``cross_drift = "source"``): the helpers'
+    rules are infeasible and their violation minimisers stretch the line; the leader arrives
+    later than without the rule (docs/platoon.md, "Why the receiver's accounting")."""
+    assert _t(runs["paper_on"]) > _t(runs["off"]) + 1e-3
 
 
 def test_the_altruism_is_in_the_goal_not_the_rule(runs, pw):
-    """The same pace in the domestiques' nominal only (their certificate keeps 10.5 m/s): the rule
-    at w = 1e3 judges the pacing against their own goal and the leader is dropped (gap > 3 m) and
-    arrives later than the paper's baseline."""
+    """The same pace in the domestiques' nominal only (their certificate keeps 10.5 m/s), the
+    paper's accounting: the rule at w = 1e3 judges the pacing against their own goal and the
+    leader is dropped (gap > 3 m) and arrives later than the paper's baseline."""
     r = runs["nominal_only"]
     assert pw.largest_gap(r) > 3.0 and r["gap_at_finish_m"] > 3.0
     assert _t(r) > _t(runs["base"])
