@@ -38,13 +38,23 @@ def short():
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        yield MOD.measure(1e3, finish=60.0, steps=80)
+        yield MOD.measure(1e3, finish=60.0, steps=80, rule_opts={"cross_drift": "source"})
+    finally:
+        torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def receiver():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield MOD.measure(1e3, finish=60.0, steps=80)  # the headline's rule: the receiver's accounting
     finally:
         torch.set_num_threads(n)
 
 
 def test_infeasible_rules_apply_the_rules_minimiser(short):
-    """The doc's mechanism: where a helper's rule is infeasible over the power box (and the
+    """The doc's mechanism, the paper's accounting: where a helper's rule is infeasible over the power box (and the
     barrier did not re-solve), the applied input is the rule's minimiser, not the nominal."""
     s = short[True]["st"]
     hard = (s["least"] > 1e-9) & (s["barrier_resolved"] == 0)
@@ -63,3 +73,23 @@ def test_without_the_rule_the_nominal_is_applied(short):
     lim = np.array([3.0, 4.5, 4.5, 4.5])
     inside = free & (s["u_nom"] >= 0) & (s["u_nom"] <= lim)
     np.testing.assert_allclose(s["u"][inside], s["u_nom"][inside], atol=1e-12)
+
+
+def test_receiver_accounting_helpers_rules_are_met_at_the_nominal(receiver, short):
+    """The headline's rule (docs/platoon.md, "Why the receiver's accounting"): without the
+    frame-dependent state part the front two helpers' rules are feasible almost always and their
+    nominal is applied where it meets the rule; the leader's rule carries the drift and is the
+    one that is infeasible."""
+    s, p = receiver[True]["st"], short[True]["st"]
+    hard = s["least"] > 1e-9
+    assert hard[:, 2:].mean() < 0.2 < 0.5 < ((p["least"] > 1e-9)[:, 2:]).mean()
+    assert hard[:, 0].mean() > 0.5
+    free = ~hard & (s["barrier_resolved"] == 0)
+    lim = np.array([3.0, 4.5, 4.5, 4.5])
+    rule_at_nom = s["own_nom"] + s["ben_nom"]
+    met = free & (rule_at_nom <= 0) & (s["u_nom"] >= 0) & (s["u_nom"] <= lim)
+    assert met[:, 2:].mean() > 0.5
+    np.testing.assert_allclose(s["u"][met], s["u_nom"][met], atol=1e-8)
+    # where the leader's rule is infeasible it applies its rule's minimiser over its box
+    lead = hard[:, 0] & (s["barrier_resolved"][:, 0] == 0)
+    np.testing.assert_allclose(s["u"][lead, 0], s["arg_rule"][lead, 0], atol=1e-8)
