@@ -82,15 +82,19 @@ def _trust_region(V, z, d, r, u0):
     monotonically to the root (Moré and Sorensen's secular equation)."""
     inside = u0.norm(dim=-1) <= r
     nu = torch.zeros_like(r)
+    # an agent whose step fell below 1e-15 nu stops there (stepping on while other agents
+    # converge moved its answer in the last bits with its batch mates)
+    live = ~inside
     for _ in range(_TRUST_ITERS):
+        if not bool(live.any()):
+            break
         q = z / (d + nu.unsqueeze(-1))
         norm = q.norm(dim=-1).clamp(min=1e-300)
         psi = 1 / norm - 1 / r
         dpsi = ((q * q) / (d + nu.unsqueeze(-1))).sum(-1) / norm ** 3
-        step = torch.where(inside | (psi >= 0), torch.zeros_like(nu), -psi / dpsi.clamp(min=1e-300))
+        step = torch.where(~live | (psi >= 0), torch.zeros_like(nu), -psi / dpsi.clamp(min=1e-300))
         nu = nu + step
-        if bool((step <= 1e-15 * nu).all()):
-            break
+        live = live & (step > 1e-15 * nu)
     u = (V @ (z / (d + nu.unsqueeze(-1))).unsqueeze(-1)).squeeze(-1)
     u = u * (r / u.norm(dim=-1).clamp(min=1e-300)).clamp(max=1.0).unsqueeze(-1)  # round-off of |u| = r
     return torch.where(inside.unsqueeze(-1), u0, u)

@@ -146,14 +146,18 @@ def _price_bisection(L: Lagrangian, w: torch.Tensor, u_own: torch.Tensor, gid: t
         hi = torch.where(ok, hi, hi * 4)
         ok = ok | meets(hi) | (hi >= _MU_MAX)
     met = meets(hi) | ~todo
+    # A group whose bracket has closed stops there: bisecting it on while other groups close
+    # theirs moved its price (and inputs) in the last bits with its batch mates.
+    live = todo & met & ~((hi - lo) <= 1e-15 * hi)
     it = 0
     for it in range(1, _BISECTION_ITERS + 1):
-        mid = 0.5 * (lo + hi)
-        okm = meets(mid) & met
-        hi = torch.where(okm, mid, hi)
-        lo = torch.where(okm | ~met, lo, mid)
-        if bool((((hi - lo) <= 1e-15 * hi) | ~todo | ~met).all()):
+        if not bool(live.any()):
             break
+        mid = 0.5 * (lo + hi)
+        okm = meets(mid)
+        hi = torch.where(live & okm, mid, hi)
+        lo = torch.where(live & ~okm, mid, lo)
+        live = live & ~((hi - lo) <= 1e-15 * hi)
     return inputs(hi), hi[gid], met, it
 
 

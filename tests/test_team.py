@@ -468,3 +468,24 @@ def test_team_rule_meets_the_bound_on_the_degenerate_rows_with_the_solver():
     size = 1 + (res.u ** 2).sum(-1) + rows.p.norm(dim=-1) * res.u.norm(dim=-1) + rows.s.abs()
     assert bool((lval[~res.deficit] <= TOL * size[~res.deficit]).all()), lval
     assert float((w * lval).sum()) <= float(res.bound[0]) + 1e-9
+
+
+@pytest.mark.parametrize("kind", ["scalar", "general"])
+def test_team_inputs_of_a_scenario_do_not_depend_on_its_batch(kind):
+    """Each scenario of a batch gets, bit for bit, the inputs and price it gets alone: a group
+    whose price bracket has closed (and an agent whose trust-region multiplier has converged)
+    stops there.  Before: bisecting on while the batch mates closed theirs moved 2 of 36
+    scalar and 7 of 36 non-scalar scenarios in the last bits (up to 4e-16)."""
+    r = 1.0
+    bounds = InputBounds("norm", radius=r)
+    for seed in range(6):
+        B, n, m = 6, 5, 2
+        rows, w, u_nom = _rows(seed, B, n, m, 0.4) if kind == "scalar" else _general_rows(seed, B, n, m, 0.4, r)
+        u_own, _ = _paper(rows, u_nom, bounds)
+        res = team_inputs(rows, w, u_nom, u_own, bounds=bounds)
+        assert bool((res.price > 0).any()), "some budget should bind"
+        for b in range(B):
+            one = RuleRows(H=rows.H[b:b + 1], p=rows.p[b:b + 1], s=rows.s[b:b + 1], r=rows.r)
+            alone = team_inputs(one, w[b:b + 1], u_nom[b:b + 1], u_own[b:b + 1], bounds=bounds)
+            assert torch.equal(alone.u[0], res.u[b]), (seed, b)
+            assert torch.equal(alone.price[0], res.price[b]), (seed, b)
