@@ -76,7 +76,10 @@ def held_deviation(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float) ->
         F = net.f(z) + net.g_times(z, U)
         ydot = _along(net.output(z), z, F)
         yddot = _along(ydot, z, F.detach())
-    return torch.linalg.vector_norm(yddot.detach(), dim=-1) * (dt * dt / 2)
+    dev = torch.linalg.vector_norm(yddot.detach(), dim=-1) * (dt * dt / 2)
+    # from finite states and inputs a NaN is an overflow (inf - inf in y''): the deviation is
+    # unbounded, as where it overflows to inf (a NaN margin dropped the constraint's rows)
+    return torch.where(torch.isnan(dev), torch.full_like(dev, float("inf")), dev)
 
 
 def degree_one_agents(terms: list[BarrierTerms], B: int, n: int) -> torch.Tensor:
