@@ -73,30 +73,6 @@ def qp_call(Q, q, G, h, stats: QpthStats) -> torch.Tensor:
     return x
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def sqp(K: Conic, e0: torch.Tensor, max_calls: int, stats: QpthStats, *, hard: int = 0):
     """The SQP from ``e0: (N, m)``, one batched qpth call per iteration for the agents still
     running, at most ``max_calls`` iterations (and calls); the first ``hard`` linear rows of ``K``
