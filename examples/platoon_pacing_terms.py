@@ -78,6 +78,10 @@ def _box_min(h, p, c, lo, hi):
     return cand.gather(-1, i)[..., 0], val.gather(-1, i)[..., 0]
 
 
+#: The Theorem 1 monitor's fields kept per step (netalt.monitor, recorded by every run)
+MONITOR = ("sum_w_phi2_positive", "bound_holds", "residual_alarm", "deficit_agents")
+
+
 def _gap(x: np.ndarray) -> np.ndarray:
     """The leader's wheel gap to the nearest rider ahead, ``x: (T+1, n, 2) -> (T+1,)`` [m]."""
     ahead = np.where(x[:, 1:, 0] > x[:, :1, 0], x[:, 1:, 0] - x[:, :1, 0], np.inf).min(1)
@@ -96,7 +100,7 @@ def measure(ratio: float, *, finish: float, steps: int, rule_opts: dict | None =
         tr = res["_trajectory"]
         x = np.asarray(tr.x[:, 0])
         k = int(np.searchsorted(np.asarray(tr.t), res["leader_arrival_s"]))  # steps before the leader's finish
-        st = {f: np.asarray(tr.steps[f])[:k, 0] for f in RuleHalves.fields + ("u", "u_nom", "barrier_resolved")}
+        st = {f: np.asarray(tr.steps[f])[:k, 0] for f in RuleHalves.fields + ("u", "u_nom", "barrier_resolved") + MONITOR}
         st["u"], st["u_nom"] = st["u"][..., 0], st["u_nom"][..., 0]
         out[rule] = dict(res=res, st=st, x=x[: k + 1], t=np.asarray(tr.t)[: k + 1], k=k)
     return out
@@ -143,6 +147,11 @@ def report(m: dict, dt: float = 0.1) -> str:
     lines.append(f"rule's run, where a rule is infeasible: max |u - rule minimiser over U| = "
                  f"{np.abs(st['u'] - st['arg_rule'])[hard & (st['barrier_resolved'] == 0)].max():.2e} W/kg "
                  f"(the applied input is the minimiser where the barrier did not re-solve)")
+    mon = on["st"]
+    lines.append(f"Theorem 1 monitor, rule's run ({on['k']} steps to the leader's finish): sum_i w_i phi2_i > 0 on "
+                 f"{int(mon['sum_w_phi2_positive'].sum())}, team bound met on {int(mon['bound_holds'].sum())}, "
+                 f"residual alarms {int(mon['residual_alarm'].sum())}, infeasible rules per step (mean) "
+                 f"{mon['deficit_agents'].mean():.2f}, steps with one or more {int((mon['deficit_agents'] > 0).sum())}")
     lines.append(f"leader's speed [m/s]: mean {off['x'][:, 0, 1].mean():.4f} without, {on['x'][:, 0, 1].mean():.4f} with the rule; "
                  f"leader's mean power {off['st']['u'][:, 0].mean():.4f} and {st['u'][:, 0].mean():.4f} W/kg")
     return "\n".join(lines)

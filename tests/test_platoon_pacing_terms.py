@@ -93,3 +93,13 @@ def test_receiver_accounting_helpers_rules_are_met_at_the_nominal(receiver, shor
     # where the leader's rule is infeasible it applies its rule's minimiser over its box
     lead = hard[:, 0] & (s["barrier_resolved"][:, 0] == 0)
     np.testing.assert_allclose(s["u"][lead, 0], s["arg_rule"][lead, 0], atol=1e-8)
+
+
+def test_theorem1_monitor_on_both_accountings(receiver, short):
+    """The monitor reports on the rule as built: no residual alarm with either accounting, and
+    fewer infeasible rules with the receiver's (the helpers' frame-dependent state part is gone)."""
+    r, p = receiver[True]["st"], short[True]["st"]
+    assert r["residual_alarm"].sum() == 0 and p["residual_alarm"].sum() == 0
+    assert r["deficit_agents"].mean() < p["deficit_agents"].mean() - 0.5
+    # infeasible rules are counted as the recorder's own least values say
+    np.testing.assert_array_equal(r["deficit_agents"], (r["least"] > 1e-9).sum(-1))
