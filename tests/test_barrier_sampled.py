@@ -3,6 +3,7 @@ arc of a unicycle under a held input."""
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from netalt import DoubleIntegrator, Network, QuadraticGoal, Repulsion, SingleIntegrator, Unicycle
@@ -128,18 +129,22 @@ def test_rows_of_single_and_double_integrators_are_unchanged():
         assert (dev == 0).all() if net is si else ((dev > 0).all() and (t.degree == 2).all())
 
 
-def test_a_deviation_that_overflows_gives_a_finite_row_no_input_meets():
-    """A held turn of omega = 1e160 (its deviation overflows to inf): the margin is capped, the
-    row stays finite and the agent keeps its authority over it (the constraint is not dropped as
-    uncontrollable); enforced within |u| <= 2, the row is reported violated, and the input is finite."""
+@pytest.mark.parametrize("heading, command", [(0.0, (1.0, 1e160)), (0.3, (1e160, 1e160))], ids=["inf", "nan"])
+def test_a_deviation_that_overflows_gives_a_finite_row_no_input_meets(heading, command):
+    """A held turn of omega = 1e160: its deviation overflows to inf ("inf"), or, with v = 1e160
+    at a heading of 0.3 rad, y'' to inf - inf = NaN ("nan", taken as inf). The margin is capped,
+    the row stays finite and the agent keeps its authority over it (the constraint is not
+    dropped as uncontrollable); enforced within |u| <= 2, the row is reported violated and the
+    input is finite, in U. Before: inf dropped the constraint as uncontrollable; the NaN margin
+    dropped its rows silently and let the input 1e160 through unconstrained."""
     from netalt.barriers import barrier_rows, enforce
     from netalt.barriers.sampled import MARGIN_MAX
     from netalt.qp import InputBounds
 
     net = _uni_net(2, 0.1)
     bar = PairwiseDistance(0.3)
-    x = torch.tensor([[[0.0, 0.0, 0.0], [0.5, 0.0, 1.0]]], dtype=F64)
-    u = torch.tensor([[[1.0, 1e160], [0.0, 0.0]]], dtype=F64)
+    x = torch.tensor([[[0.0, 0.0, heading], [0.5, 0.0, 1.0]]], dtype=F64)
+    u = torch.tensor([[list(command), [0.0, 0.0]]], dtype=F64)
     edges = net.edges(x)
     T = lie_terms(net, x, edges=edges)
     t = barrier_terms(net, bar, x, edges=edges, fbar=T.fbar, g=T.g)
@@ -149,33 +154,6 @@ def test_a_deviation_that_overflows_gives_a_finite_row_no_input_meets():
     assert float(tm.margin[0]) == MARGIN_MAX * (1 + abs(float(t.d[0]))) and math.isfinite(float(tm.d[0]))
     rows = barrier_rows([tm], [bar], torch.ones(1, 2, dtype=F64), net.input_mask(), u)
     assert rows.uncontrollable == 0 and int(rows.real.sum()) == 2 and torch.isfinite(rows.b).all()
-    v, out = enforce([tm], rows, u, torch.zeros_like(u), None, bounds=InputBounds("norm", radius=2.0), solver="auto",
-                     mask=net.input_mask())
-    assert torch.isfinite(v).all() and bool(out.violated.any())
-
-
-def test_a_deviation_that_overflows_to_nan_is_unbounded_not_dropped():
-    """A held (v, omega) = (1e160, 1e160) at a heading of 0.3 rad: y'' overflows to inf - inf =
-    NaN. The deviation is inf (unbounded), the margin capped, the row finite and reported
-    violated; before, the NaN margin silently dropped the constraint's rows and the input
-    1e160 went through unconstrained."""
-    from netalt.barriers import barrier_rows, enforce
-    from netalt.barriers.sampled import MARGIN_MAX
-    from netalt.qp import InputBounds
-
-    net = _uni_net(2, 0.1)
-    bar = PairwiseDistance(0.3)
-    x = torch.tensor([[[0.0, 0.0, 0.3], [0.5, 0.0, 1.0]]], dtype=F64)
-    u = torch.tensor([[[1e160, 1e160], [0.0, 0.0]]], dtype=F64)
-    edges = net.edges(x)
-    T = lie_terms(net, x, edges=edges)
-    t = barrier_terms(net, bar, x, edges=edges, fbar=T.fbar, g=T.g)
-    dev = held_deviation(net, x, u, 0.05)
-    assert math.isinf(float(dev[0, 0])) and float(dev[0, 1]) == 0.0
-    (tm,) = with_held_margin([t], dev, 0.05)
-    assert float(tm.margin[0]) == MARGIN_MAX * (1 + abs(float(t.d[0]))) and math.isfinite(float(tm.d[0]))
-    rows = barrier_rows([tm], [bar], torch.ones(1, 2, dtype=F64), net.input_mask(), u)
-    assert int(rows.real.sum()) == 2 and torch.isfinite(rows.b).all()
     v, out = enforce([tm], rows, u, torch.zeros_like(u), None, bounds=InputBounds("norm", radius=2.0), solver="auto",
                      mask=net.input_mask())
     assert torch.isfinite(v).all() and float(v.abs().max()) <= 2.0 * (1 + 1e-12) and bool(out.violated.any())
