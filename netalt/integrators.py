@@ -181,8 +181,9 @@ class _LocalEdges:
     step's start ``x0``); a query at ``x`` where no agent's output moved by ``delta / 4`` from
     ``y_c`` re-tests only them with the exact test of :func:`~netalt.neighbors.radius_edges`
     (a pair within ``delta`` at ``x`` was within ``1.5 delta`` at ``y_c``: none is missed);
-    elsewhere the candidates are found again at ``x`` (the active agents against the team:
-    ``K n`` distances). Other couplings answer by their own :meth:`edges`. Why: a guard's trial
+    elsewhere the candidates are found again at ``x`` (the active agents against the team,
+    ``K n`` distances, or the grid search for large ``K n``) and kept beside those of the
+    start. Other couplings answer by their own :meth:`edges`. Why: a guard's trial
     substeps near a singular pair move the pair far, and the team's Verlet list rebuilt at each
     of them (16 full searches per step of the benchmark's 512 unicycles, ``benchmarks/general.py``)."""
 
@@ -192,7 +193,9 @@ class _LocalEdges:
         self.net, self.active = net, active
         with torch.no_grad():
             y0 = net.output(x0.detach())
-            self.cand = [(y0, _candidates(y0, 1.5 * c.delta, active)) if type(c) is Repulsion else None
+            # per coupling: the candidates at the start and those found last (a rejected trial
+            # substep far out, then the next one back near the start, keep both)
+            self.cand = [[(y0, _candidates(y0, 1.5 * c.delta, active))] * 2 if type(c) is Repulsion else None
                          for c in net.couplings]
 
     def __call__(self, x: torch.Tensor) -> list[EdgeIndex]:
@@ -204,10 +207,11 @@ class _LocalEdges:
                 if self.cand[i] is None:
                     out.append(_into(c.edges(xd, y), self.active))
                     continue
-                if not _within(y, self.cand[i][0], 0.25 * c.delta):
+                cand = next((e for ref, e in self.cand[i] if _within(y, ref, 0.25 * c.delta)), None)
+                if cand is None:
                     _prepare(y, "auto")  # non-finite outputs: the neighbour search's own error
-                    self.cand[i] = (y, _candidates(y, 1.5 * c.delta, self.active))
-                cand = self.cand[i][1]
+                    cand = _candidates(y, 1.5 * c.delta, self.active)
+                    self.cand[i][1] = (y, cand)
                 yf = y.reshape(-1, y.shape[-1])
                 ok = _keep(_sq_dist(yf.index_select(0, cand.dst), yf.index_select(0, cand.src)),
                            c.delta * c.delta, c.cutoff == "smooth")
@@ -223,7 +227,7 @@ def _candidates(y: torch.Tensor, radius: float, active: torch.Tensor) -> EdgeInd
     margin 1e-9), sorted by (dst, src) as :func:`~netalt.neighbors.radius_edges` sorts."""
     n = y.shape[1]
     dst_all = active.reshape(-1).nonzero().squeeze(-1)
-    if dst_all.numel() * n > 2**22:  # many active agents in a large team: the grid search
+    if dst_all.numel() * n > 2**16:  # many active agents in a large team: the grid search
         return _into(radius_edges(y, radius), active)
     yf = y.reshape(n, -1)
     d2 = _sq_dist(yf.index_select(0, dst_all).unsqueeze(1), yf.unsqueeze(0))  # (K, n)

@@ -29,10 +29,10 @@ def _same(a, b):
         (a.num_batch, a.num_agents) == (b.num_batch, b.num_agents)
 
 
+@pytest.mark.parametrize("n", [300, 3000])  # candidates by K n distances, and by the grid search (K n > 2^16)
 @pytest.mark.parametrize("cutoff", ["hard", "smooth"])
 @pytest.mark.parametrize("agent", [SingleIntegrator(), Unicycle(0.1)], ids=["single", "unicycle"])
-def test_local_edges_equal_the_team_query(agent, cutoff):
-    n = 300
+def test_local_edges_equal_the_team_query(agent, cutoff, n):
     graph = nx.DiGraph([(0, 1), (1, 0), (2, 5)])
     graph.add_nodes_from(range(n))
     couplings = [Repulsion(0.1, 0.5, cutoff=cutoff), Formation(graph, torch.zeros(n, 2, dtype=f64), nodelist=range(n))]
