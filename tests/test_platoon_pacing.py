@@ -95,6 +95,8 @@ def runs(pw):
             "on": pw.run_one(1e3, rule=True, **KW, **pacing, **rule),
             "equal_off": pw.run_one(1.0, rule=False, **KW, **pacing),
             "equal_on": pw.run_one(1.0, rule=True, **KW, **pacing, **rule),
+            "high_off": pw.run_one(1e6, rule=False, **KW, **pacing),
+            "high_on": pw.run_one(1e6, rule=True, **KW, **pacing, **rule),
             "paper_on": pw.run_one(1e3, rule=True, **KW, **pacing, **paper),
             "nominal_only": pw.run_one(1e3, rule=True, **KW, pace=goal, max_gap=0.5, **paper),
         }
@@ -111,7 +113,7 @@ def test_pacing_headline_on_the_short_course(runs, pw):
     the leader >= 5 % sooner than the paper's no-rule baseline, under 3 m behind the wheel it
     follows at the finish (never more than the barrier's 0.5 m on the way), never slower than
     the same design without the rule (to float rounding, no slack), and equal weights change
-    nothing (within 0.1 %)."""
+    nothing (within 0.1 %) and are not slower either; nor is w = 1e6."""
     base = _t(runs["base"])
     assert 46.0 < base < 50.0  # the paper's nominal, 10.5 m/s domestiques
     on, off = _t(runs["on"]), _t(runs["off"])
@@ -121,6 +123,7 @@ def test_pacing_headline_on_the_short_course(runs, pw):
     assert on <= off + ROUND, (on, off)
     assert abs(_t(runs["equal_on"]) - _t(runs["equal_off"])) / _t(runs["equal_off"]) <= 0.001
     assert _t(runs["equal_on"]) <= _t(runs["equal_off"]) + ROUND
+    assert _t(runs["high_on"]) <= _t(runs["high_off"]) + ROUND  # and at w = 1e6
 
 
 def test_the_papers_accounting_costs_the_leader_time(runs):
