@@ -154,7 +154,7 @@ def _g_and_slope(rho, d, a, q, s):
     return _sum(dyy) + _sum(qy) + s, slope, _sum(dyy.abs()) + _sum(qy.abs()) + s.abs()
 
 
-_GRID = 32  # exponents per level of the bracket's grid (two levels cover 2^-1000 .. 2^60)
+_SPACINGS = (128, 16, 1)  # exponent spacings of the bracket's grids (each divides the one before)
 _GRID_ROWS = 2**16  # rows of one grid evaluation (agents times exponents): chunks bound the memory
 
 
@@ -177,35 +177,38 @@ def _exponent_bracket(g_at, args, one, exp_lo: int, exp_hi: int):
     """Per agent, ``2^k`` infeasible and ``2^(k+1)`` feasible, ``k`` in ``[exp_lo, exp_hi)``
     (``k + 1`` the smallest exponent found feasible), with the rule's values at both ends; where
     ``2^exp_lo`` is feasible, ``lo = 2^exp_lo`` with its value (``<= 0``), where none is,
-    ``hi = 2^exp_hi`` with its value (``> 0``). Found on a grid of exponents, every
-    :data:`_GRID`-th one, then every one in the interval where the first feasible lies: two
-    batched evaluations in place of the ~11 in sequence of a bisection of the exponent (the
-    same bracket where ``g(2^k)`` decreases with ``k``, which it does up to the rounding of
-    ``g`` at its root). Exponents are exact powers of two and only an agent's own values
-    decide: no dependence on the batch. Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
+    ``hi = 2^exp_hi`` with its value (``> 0``). Found on grids of exponents: every
+    ``_SPACINGS[0]``-th one, then every ``_SPACINGS[1]``-th in the interval where the first
+    feasible lies, and so on to every one: three batched evaluations (34 points per agent) in
+    place of the ~11 in sequence of a bisection of the exponent (the same bracket where
+    ``g(2^k)`` decreases with ``k``, which it does up to the rounding of ``g`` at its root).
+    Exponents are exact powers of two and only an agent's own values decide: no dependence on
+    the batch. Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
     N = one.shape[0]
-    coarse = torch.tensor(list(range(exp_lo, exp_hi, _GRID)) + [exp_hi], dtype=one.dtype, device=one.device)
-    vc = _values_at(g_at, args, coarse.expand(N, -1))
-    feas = vc <= 0
-    j = torch.where(feas.any(1), feas.to(torch.int8).argmax(1), torch.full_like(feas[:, 0], coarse.numel() - 1,
-                                                                                dtype=torch.long))
-    jm = (j - 1).clamp(min=0)
-    base = coarse[jm]  # the last coarse exponent before the first feasible one (infeasible)
-    kf = torch.minimum(base.unsqueeze(1) + torch.arange(1, _GRID + 1, dtype=one.dtype, device=one.device),
-                       coarse[j].unsqueeze(1))
-    vf = _values_at(g_at, args, kf)
-    ff = vf <= 0
-    i = torch.where(ff.any(1), ff.to(torch.int8).argmax(1), torch.full_like(j, _GRID - 1))
     rows = torch.arange(N, device=one.device)
-    khi, fhi = kf[rows, i], vf[rows, i]
-    prev = (i - 1).clamp(min=0)
-    klo = torch.where(i > 0, kf[rows, prev], base)
-    flo = torch.where(i > 0, vf[rows, prev], vc[rows, jm])
-    low = j == 0  # 2^exp_lo itself feasible
-    klo = torch.where(low, coarse[0].expand(N), klo)
-    flo = torch.where(low, vc[:, 0], flo)
-    khi = torch.where(low, klo + 1, khi)
-    return torch.ldexp(one, klo), torch.ldexp(one, khi), flo, torch.where(low, flo, fhi)
+    coarse = torch.tensor(list(range(exp_lo, exp_hi, _SPACINGS[0])) + [exp_hi], dtype=one.dtype, device=one.device)
+    pts, v = coarse.expand(N, -1), _values_at(g_at, args, coarse.expand(N, -1))
+    base = bval = None  # the last point before the first feasible one (infeasible) and its value
+    low = None
+    for level, step in enumerate(_SPACINGS):
+        if level:
+            width = _SPACINGS[level - 1] // step
+            pts = torch.minimum(base.unsqueeze(1) + step * torch.arange(1, width + 1, dtype=one.dtype,
+                                                                        device=one.device), top.unsqueeze(1))
+            v = _values_at(g_at, args, pts)
+        ff = v <= 0
+        i = torch.where(ff.any(1), ff.to(torch.int8).argmax(1), torch.full_like(rows, pts.shape[1] - 1))
+        prev = (i - 1).clamp(min=0)
+        if level == 0:
+            low = i == 0  # 2^exp_lo itself feasible
+            base, bval = pts[rows, prev], v[rows, prev]
+        else:
+            base, bval = torch.where(i > 0, pts[rows, prev], base), torch.where(i > 0, v[rows, prev], bval)
+        top, tval = pts[rows, i], v[rows, i]
+    klo = torch.where(low, coarse[0].expand(N), base)
+    flo = torch.where(low, tval, bval)
+    khi = torch.where(low, klo + 1, top)
+    return torch.ldexp(one, klo), torch.ldexp(one, khi), flo, torch.where(low, flo, tval)
 
 
 def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
