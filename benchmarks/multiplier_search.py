@@ -31,8 +31,9 @@ DT = torch.float64
 NEWTON = _gtrs.smallest_feasible_newton
 
 
-def bisection(g_at, g_slope, args, *, exp_lo, exp_hi, max_steps):
-    """The search before Newton, with Newton's signature."""
+def bisection(g_at, g_slope, args, *, exp_lo, exp_hi, max_steps, stop=None):
+    """The search before Newton, with Newton's signature (``stop``, Newton's stopping band, is
+    not used)."""
     return _gtrs.smallest_feasible(g_at, args, exp_lo=exp_lo, exp_hi=exp_hi, bisections=max_steps)
 
 
