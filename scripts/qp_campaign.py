@@ -401,6 +401,7 @@ def collect(args) -> dict:
         u = r.u.numpy()
         # batch independence: reversed, and in chunks of 7
         rev = np.arange(N)[::-1].copy()
+        dep_idx = []  # agents whose answer changed with their batch (recorded below)
         bt_r = _bounds({kk: (v[rev] if kk != "kind" else v) for kk, v in b.items()}, N)
         rr = Q.solve(torch.tensor(H[rev]), torch.tensor(p[rev]), torch.tensor(s[rev]), torch.tensor(u0[rev]),
                      bounds=bt_r, A=None if A is None else torch.tensor(A[rev]),
@@ -415,8 +416,10 @@ def collect(args) -> dict:
                          b=None if bb is None else torch.tensor(bb[sl]), solver=args.solver, nonconvex=getattr(args, "nonconvex", "exact"))
             dep = np.linalg.norm(rc.u.numpy() - u[sl], axis=1) > 1e-12 * (1 + np.linalg.norm(u[sl], axis=1))
             counts["batch_dependent"] += int(dep.sum())
+            dep_idx += [c0 + int(j) for j in np.nonzero(dep)[0]]
         dep = np.linalg.norm(u_alt - u, axis=1) > 1e-12 * (1 + np.linalg.norm(u, axis=1))
         counts["batch_dependent"] += int(dep.sum())
+        dep_idx += [int(j) for j in np.nonzero(dep)[0]]
         if getattr(args, "qpth_batch", False) and args.solver != "qpth":  # the same check for the qpth layer
             counts["batch_dependent_qpth"] += qpth_batch_dependent(H, p, s, u0, b, A, bb, getattr(args, "nonconvex", "exact"))
         feas = r.feasible.numpy()
@@ -432,6 +435,8 @@ def collect(args) -> dict:
                                      b={kk: (v[i] if kk != "kind" else v) for kk, v in b.items()},
                                      A=None if A is None else A[i], bb=None if bb is None else bb[i])))
 
+        for i in sorted(set(dep_idx)):
+            record(i, ("batch_dependent", m, kind, k, i))
         for i in range(N):
             counts["problems"] += 1
             Ai = None if A is None else A[i]

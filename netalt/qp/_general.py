@@ -19,6 +19,7 @@ from ._certify import primal_ok, refine, restore, term_sizes
 from ._ipm import jacobian
 from ._ipm import Conic, certify, ipm, polish, values
 from ._one_row import DIVERGED
+from ._rotate import ROTATABLE, eigenbasis, to_original, zeroed_rule
 from ._scale import TRUST_FACTOR, Scaled
 from .types import Fallback
 
@@ -153,7 +154,19 @@ def _violation_minimiser(P: Problem, S: Scaled):
     if idx.numel():
         Sv = Scaled(P.subset(idx), trust=S.trust, translate=False, trust_factor=S.trust_factor)
         e2, _, ok2, it2 = _certified_solve(_violation_problem(Sv.conic), CERT_TOL)
-        u[idx] = torch.where(ok2[:, None], Sv.to_u(e2), u[idx])
+        u2 = Sv.to_u(e2)
+        # the untranslated coordinates measure the objective against terms of |u / sigma|^2:
+        # with u 5e7 along H+'s null space and sigma ~ |u_t| = 0.2 they were 1e16 times the
+        # rule's variation, and a point 2e3 above the least violation (s = 2.2e7, |p| = 5e-6)
+        # passed (campaign seed 1 agent 23). Here too the certificate that counts is the one
+        # centred on the answer
+        j2 = ok2.nonzero().squeeze(-1)
+        if j2.numel():
+            Sc = Scaled(P.subset(idx[j2]), trust=S.trust, centre=u2[j2], trust_factor=S.trust_factor)
+            ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
+            u2[j2] = torch.where(okc[:, None], Sc.to_u(ec), u2[j2])
+            ok2[j2] = okc
+        u[idx] = torch.where(ok2[:, None], u2, u[idx])
         ok[idx] = ok2
         n_it = max(n_it, int(it2.max()))
     return u, ok, n_it
@@ -234,7 +247,10 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
         Pj = P.subset(idx)
         Sb = Scaled(Pj, trust=True, trust_factor=TRUST_FACTOR * factor)
         ub, _, _ = _violation_minimiser(Pj, Sb)
-        found = (Pj.rule(ub, convex=True) <= 0) & primal_ok(Pj, ub, CERT_TOL, skip_rule=True)
+        # met with the rounding-level eigenvalues of H+ at zero (``_rotate``): 1e8 trust radii
+        # out, the matrix form's value is theirs
+        found = (Pj.rule(ub, convex=True) <= 0) & (zeroed_rule(Pj, ub) <= 0) \
+            & primal_ok(Pj, ub, CERT_TOL, skip_rule=True)
         jf = found.nonzero().squeeze(-1)
         if jf.numel() == 0:
             continue
@@ -244,6 +260,8 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
         centre[idx[jf]] = torch.where(keep[:, None], c, centre[idx[jf]])
         met[idx[jf]] = True
         _solve_centred(P, idx[jf], c, u, ok)
+        ij = idx[jf]
+        ok[ij] = ok[ij] & (zeroed_rule(P.subset(ij), u[ij]) <= tol)
     return u, ok, met, centre
 
 
@@ -286,9 +304,11 @@ def _from_known_points(P: Problem, tol: float, extra=()):
     return u, ok
 
 
-def _lexicographic(Pi: Problem, tol: float):
+def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     """Stages 2 and 3 of the module docstring for agents ``Pi`` the main problem did not
-    certify: ``(u, feas_ok, inf_ok, n_it)`` (neither: the safe input)."""
+    certify: ``(u, feas_ok, inf_ok, n_it)`` (neither: the safe input). ``rotate``: agents
+    left uncertified without bounds or with a norm bound are tried again in the eigenbasis of
+    their rule (:func:`_in_eigenbasis`)."""
     Si = Scaled(Pi, trust=(Pi.kind == "none"))
     Ki = Si.conic
     uv, okv, fstar, fterms, n_it = _stage1(Pi, Si)
@@ -350,7 +370,24 @@ def _lexicographic(Pi: Problem, tol: float):
         feas_ok[rest[okk]] = True
     ui = torch.where(feas_ok[:, None], torch.where(proj_ok[:, None], proj, u_feas),
                      torch.where(inf_ok[:, None], u_inf, proj))
+    rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
+    if rotate and Pi.kind in ROTATABLE and rest.numel():
+        _in_eigenbasis(Pi.subset(rest), tol, rest, ui, feas_ok, inf_ok)
     return ui, feas_ok, inf_ok, n_it
+
+
+def _in_eigenbasis(P: Problem, tol: float, idx, u, feas_ok, inf_ok) -> None:
+    """Agents ``idx`` the stages left uncertified, solved again (stages 1-3) in the eigenbasis
+    of their rule (``_rotate``); the answers that meet ``U`` and the rows in the original
+    coordinates are written into ``u``, ``feas_ok``, ``inf_ok`` in place."""
+    Pr, V = eigenbasis(P)
+    wr, fr, ir, _ = _lexicographic(Pr, tol, rotate=False)
+    ur = to_original(V, wr)
+    ok = (fr | ir) & primal_ok(P, ur, CERT_TOL, skip_rule=True)
+    ok = ok & (~fr | (P.rule(ur, convex=True) <= tol))
+    u[idx] = torch.where(ok[:, None], ur, u[idx])
+    feas_ok[idx] = feas_ok[idx] | (ok & fr)
+    inf_ok[idx] = inf_ok[idx] | (ok & ir & ~fr)
 
 
 def solve_general(P: Problem, tol: float):
