@@ -153,3 +153,34 @@ def test_far_feasible_set_is_never_certified_infeasible():
         u = r.u[0].numpy()
         terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
         assert u @ H @ u + p @ u + s <= 1e-12 * terms
+
+
+# seed 1 agent 106: no bounds, 3 rows, its violation minimiser on the trust ball but not judged
+# infeasible (within the rounding of the rule's terms: reported infeasible with that minimiser).
+# The far-feasible search ran on it whenever another agent of its batch was infeasible, and
+# then made it the safe input: its answer depended on its batch (campaign batch_dependent 1)
+CASE_106 = {'H': [0.049149142860758444, 0.045087222506718594, 0.29925055787733507, 0.07457470830177178, 0.045087222506718594, 0.04136099868780055, 0.27451905980333247, 0.06841149755350448, 0.29925055787733507, 0.27451905980333247, 1.8220235629255563, 0.454057217764069, 0.07457470830177178, 0.06841149755350448, 0.454057217764069, 0.11315328802477771], 'p': [-0.00017610591785438746, 0.00018046021226879343, 0.00022904611211382403, -3.504338482861388e-06], 's': 110903.63680540938, 'u0': [-0.00030789070606358673, -0.0008368916512387518, 0.0012590214768247092, 0.0005765370682263667], 'A': [[0.09866307162170437, -0.8635778064034771, -1.2888987049934528, -0.38593293859193445], [-1.115993297101148, 0.2505418910717794, -0.6269247647910077, -2.9197483700009723], [1.0952640770225957, -1.2573175529976106, -1.0526883248250476, -1.1033434648532428]], 'b': [0.13652946223421047, 0.7318688535590547, -0.4924896514781193]}
+
+
+def test_far_search_of_an_agent_does_not_depend_on_its_batch():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import qp_campaign
+
+    d = CASE_106
+    m, k = len(d["p"]), len(d["b"])
+    answers = []
+    rng = np.random.default_rng(1)
+    for N in (1, 7, 7, 50):
+        H, p, s, u0, _, A, bb = qp_campaign.random_problem(rng, N, m, "none", k)
+        H[0], p[0], s[0], u0[0] = np.array(d["H"]).reshape(m, m), d["p"], d["s"], d["u0"]
+        A[0], bb[0] = d["A"], d["b"]
+        r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0), A=torch.tensor(A), b=torch.tensor(bb))
+        answers.append((r.u[0].numpy(), int(r.fallback[0]), bool((r.fallback[1:] == int(Q.Fallback.INFEASIBLE)).any())))
+    # some batches have infeasible companions (the condition under which the search ran)
+    assert any(a[2] for a in answers[1:])
+    for u, fb, _ in answers[1:]:
+        assert fb == answers[0][1]
+        assert np.linalg.norm(u - answers[0][0]) <= 1e-12 * (1 + np.linalg.norm(answers[0][0]))

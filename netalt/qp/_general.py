@@ -156,11 +156,13 @@ def _violation_minimiser(P: Problem, S: Scaled):
         e2, _, ok2, it2 = _certified_solve(_violation_problem(Sv.conic), CERT_TOL)
         u2 = Sv.to_u(e2)
         # the untranslated coordinates measure the objective against terms of |u / sigma|^2:
-        # with u 5e7 along H+'s null space and sigma ~ |u_t| = 0.2 they were 1e16 times the
-        # rule's variation, and a point 2e3 above the least violation (s = 2.2e7, |p| = 5e-6)
-        # passed (campaign seed 1 agent 23). Here too the certificate that counts is the one
-        # centred on the answer
-        j2 = ok2.nonzero().squeeze(-1)
+        # with u 5e7 along H+'s null space and sigma ~ |u_t| = 0.2 (|e| = 2e8) they were 1e16
+        # times the rule's variation, and a point 2e3 above the least violation (s = 2.2e7,
+        # |p| = 5e-6) passed (campaign seed 1 agent 23). Beyond the data's own scale (|e| > 1)
+        # the certificate that counts is the one centred on the answer; within it the terms
+        # are those of the data (the centred one rejected right answers there: seed 1 agents
+        # 69 and 104, |e| = 4e-4 and 0.05)
+        j2 = (ok2 & (torch.linalg.vector_norm(e2, dim=-1) > 1)).nonzero().squeeze(-1)
         if j2.numel():
             Sc = Scaled(P.subset(idx[j2]), trust=S.trust, centre=u2[j2], trust_factor=S.trust_factor)
             ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
@@ -223,7 +225,7 @@ def _boundary_point(P: Problem, a: torch.Tensor, b: torch.Tensor, halvings: int 
     return a + hi[:, None] * d
 
 
-def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
+def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float, infeas: torch.Tensor):
     """``(u, ok, met, centre)``: the certified optimum of agents without bounds whose violation
     minimiser ``uv`` lies on the trust ball (radius ``R``) with the rule still violated, found
     from a point meeting the rule in a larger ball; ``met`` (N,) marks the agents where such a
@@ -239,7 +241,9 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float):
     ok = torch.zeros(P.N, dtype=torch.bool, device=uv.device)
     met = torch.zeros_like(ok)
     centre = uv.clone()
-    cand = (uv - P.u_nom).norm(dim=-1) >= R * (1 - 1e-6)
+    # only the agents judged infeasible (``infeas`` (N,)): an agent's search may not depend on
+    # whether another agent of its batch is infeasible (it did: seed 1 agent 106)
+    cand = infeas & ((uv - P.u_nom).norm(dim=-1) >= R * (1 - 1e-6))
     for factor in _FAR_FACTORS:
         idx = (cand & ~ok).nonzero().squeeze(-1)
         if idx.numel() == 0:
@@ -319,7 +323,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     infeas = okv & ~primal_ok(Pi, uv, CERT_TOL) & ~(f_abs <= tol)
     far_u, far_ok, far_met, far_c = uv, torch.zeros_like(infeas), torch.zeros_like(infeas), uv
     if Si.trust and bool(infeas.any()):
-        far_u, far_ok, far_met, far_c = _far_feasible(Pi, uv, Si.trust_radius(), tol)
+        far_u, far_ok, far_met, far_c = _far_feasible(Pi, uv, Si.trust_radius(), tol, infeas)
         # a point meeting the rule was found: never "infeasible", certified optimum or not
         infeas = infeas & ~far_ok & ~far_met
     # the least violation where it is positive: infeasible agents, and those whose least
