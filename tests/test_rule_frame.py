@@ -95,3 +95,28 @@ def test_the_papers_state_part_is_the_gap_opening_at_road_speed():
     expect = -1e3 * e0 * float(d[0, 1, 0]) * (cb - ca)
     assert abs(expect) > 1.0  # the leader's shelter falls off with the gap: a real term
     assert float(ra.s[0, 1] - rb.s[0, 1]) == pytest.approx(expect, rel=1e-9)
+
+
+def test_own_part_at_the_goal_is_the_squared_acceleration():
+    """A rider at its target speed (e_i = 0): every sigma term and the rate term vanish and its
+    own part is b_i(u) = (fbar_i,v + g_i u)^2 >= 0, zero where it holds its speed; the edges into
+    it add nothing (they carry e_i), so its own phi2 is the same square."""
+    from netalt.cclf import b_nodes, scatter_nodes
+
+    road, x, g = riders(11, 2)
+    x = x.clone()
+    x[..., 1] = road.certificate.speeds  # every rider at its goal
+    B, n, _ = x.shape
+    t = lie_terms(road, x)
+    s1, s2 = road.certificate.gains(B, n)
+    u = 4.5 * torch.rand(B, n, 1, generator=g, dtype=torch.float64)
+    udot = torch.randn(B, n, 1, generator=g, dtype=torch.float64)
+    acc = t.fbar[..., 1] + t.g[..., 1, 0] * u[..., 0]
+    b = b_nodes(t, u, udot, s1, s2)
+    assert torch.allclose(b, acc**2, rtol=1e-10, atol=1e-12)
+    assert (acc.abs() > 1e-3).any()  # not trivially zero
+    hold = (-t.fbar[..., 1] / t.g[..., 1, 0]).unsqueeze(-1)
+    assert torch.allclose(b_nodes(t, hold, udot, s1, s2), torch.zeros(B, n, dtype=torch.float64), atol=1e-12)
+    ph = phi(t, u, udot, s1, s2)
+    assert torch.allclose(ph.phi2, acc**2, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(scatter_nodes(ph.a, t.edges.dst_flat, B, n), torch.zeros(B, n, dtype=torch.float64), atol=1e-12)
