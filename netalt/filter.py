@@ -9,9 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .barriers import Barrier, BarrierOutput, barrier_rows, barrier_terms, enforce
-from .barriers.rows import support_fn
-from .barriers.sampled import degree_one_agents, held_deviation, with_held_margin
+from .barriers import Barrier, BarrierOutput
+from .barriers.apply import apply_barriers
 from .capability import batch_bounds
 from .checks import is_choice
 from .edges import EdgeIndex
@@ -240,34 +239,8 @@ class HamiltonFilter:
         and ``rule`` in the command ``u + c`` when ``c`` is given (``A u <= b`` is ``A v <= b + A c``)."""
         if not self.barriers:
             return v, None
-        bt = [barrier_terms(self.net, b, x, edges=edges, fbar=terms.fbar, g=terms.g) for b in self.barriers]
-        # The shares split around the inputs chosen without the barriers (in u, not the command);
-        # the capacity of U is known for the input itself only (no induced command shift).
-        u_ref = v if c is None else v - c
-        B, n, _ = v.shape
-        u_n = None if terms.induced is None else terms.induced * mask
-        # The sampled-data margin (netalt.barriers.sampled) is taken at the command the robot would
-        # receive without the barriers (not iterated: see there); what the answer's turn exceeds it by is reported.
-        watch = degree_one_agents(bt, B, n)
-        dev = (held_deviation(self.net, x, _command(v, c, u_n), self.dt) if bool(watch.any())
-               else v.new_zeros(B, n))  # only degree-two rows (double integrators, riders): no margin
-        btm = with_held_margin(bt, dev, self.dt)
-        brows = barrier_rows(btm, self.barriers, w, self.net.input_mask(), u_ref,
-                             support=support_fn(self.bounds, self.net.n) if c is None else None)
-        if c is not None:
-            brows = dataclasses.replace(brows, b=brows.b + torch.einsum("bnkm,bnm->bnk", brows.A, c))
-        v_new, bout = enforce(btm, brows, v, target, rule, bounds=self.bounds, solver=self.solver, mask=mask.bool())
-        # Only re-solved agents have a new command (the others keep the one the margin was taken at).
-        dev_new = (held_deviation(self.net, x, _command(v_new, c, u_n), self.dt) if bool((bout.resolved & watch).any())
-                   else dev)
-        uncovered = torch.where(watch, (dev_new - dev).clamp(min=0), torch.zeros_like(dev))
-        return v_new, dataclasses.replace(bout, held_dev=dev, uncovered=uncovered)
-
-
-def _command(v: torch.Tensor, c: torch.Tensor | None, u_n: torch.Tensor | None) -> torch.Tensor:
-    """The command ``u + u_N`` the robots receive, from the QP's variable ``v`` (the command
-    itself where the bounds limit it, ``c`` given; else ``u``)."""
-    return v if c is not None or u_n is None else v + u_n
+        return apply_barriers(self.net, self.barriers, x, edges, terms, w, v, target, rule, mask, c,
+                              bounds=self.bounds, solver=self.solver, dt=self.dt)
 
 
 def _shift(u: torch.Tensor, c: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:

@@ -29,7 +29,7 @@ import torch
 
 from .edges import EdgeIndex
 from .network import Network
-from .neighbors import _keep, _prepare, _sq_dist, _within, radius_edges
+from .local_edges import LocalEdges, edges_into
 from .ops import gather_rows
 
 __all__ = ["euler", "rk4", "dopri5", "implicit_euler", "held_command_step", "INTEGRATORS", "HOLDS_COMMAND",
@@ -91,7 +91,7 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
     # scenario of a batch (a sweep) gets the step it gets alone, whatever its batch mates do.
     for b in torch.nonzero(active.any(-1)).reshape(-1).tolist():
         sl = slice(b, b + 1)
-        field = _Field(net, u[sl], active[sl], vel[sl], [_into(e, active, b) for e in edges], x0=x[sl])
+        field = _Field(net, u[sl], active[sl], vel[sl], [edges_into(e, active, b) for e in edges], x0=x[sl])
         try:
             guarded = _guarded_step(field, x[sl], dt)
         except RuntimeError as err:
@@ -141,7 +141,7 @@ class _Field:
                  x0: torch.Tensor | None = None):
         self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
         self.sens = None
-        self.local = None if active is None or x0 is None else _LocalEdges(net, x0, active)
+        self.local = None if active is None or x0 is None else LocalEdges(net, x0, active)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if self.active is None:
@@ -149,7 +149,7 @@ class _Field:
         # The couplings summed over the edges into the active agents only (their slopes are the
         # same, bit for bit; the others' are replaced by vel): a close pair in a team of 10^5
         # does not pay for every edge of the team at every substep.
-        edges = self.local(x) if self.local is not None else [_into(e, self.active) for e in self.net.edges(x)]
+        edges = self.local(x) if self.local is not None else [edges_into(e, self.active) for e in self.net.edges(x)]
         return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, edges), self.vel)
 
     def scale(self, x: torch.Tensor) -> torch.Tensor:
@@ -171,71 +171,6 @@ class _Field:
         return torch.nonzero(act.unsqueeze(-1).expand(B, n, d).reshape(-1)).reshape(-1)
 
 
-class _LocalEdges:
-    """The edges into the active agents of one scenario (``active: (1, n)``), as
-    ``_into(e, active)`` of :meth:`Network.edges` gives them (the same pairs in the same
-    order, so the same field bit for bit), without the whole team's neighbour query.
-
-    For a :class:`~netalt.couplings.Repulsion` (a radius search on the outputs) the candidates
-    are the pairs into the active agents within ``1.5 delta`` of outputs ``y_c`` (at first the
-    step's start ``x0``); a query at ``x`` where no agent's output moved by ``delta / 4`` from
-    ``y_c`` re-tests only them with the exact test of :func:`~netalt.neighbors.radius_edges`
-    (a pair within ``delta`` at ``x`` was within ``1.5 delta`` at ``y_c``: none is missed);
-    elsewhere the candidates are found again at ``x`` (the active agents against the team,
-    ``K n`` distances, or the grid search for large ``K n``) and kept beside those of the
-    start. Other couplings answer by their own :meth:`edges`. Why: a guard's trial
-    substeps near a singular pair move the pair far, and the team's Verlet list rebuilt at each
-    of them (16 full searches per step of the benchmark's 512 unicycles, ``benchmarks/general.py``)."""
-
-    def __init__(self, net: Network, x0: torch.Tensor, active: torch.Tensor):
-        from .couplings.repulsion import Repulsion
-
-        self.net, self.active = net, active
-        with torch.no_grad():
-            y0 = net.output(x0.detach())
-            # per coupling: the candidates at the start and those found last (a rejected trial
-            # substep far out, then the next one back near the start, keep both)
-            self.cand = [[(y0, _candidates(y0, 1.5 * c.delta, active))] * 2 if type(c) is Repulsion else None
-                         for c in net.couplings]
-
-    def __call__(self, x: torch.Tensor) -> list[EdgeIndex]:
-        with torch.no_grad():
-            xd = x.detach()
-            y = self.net.output(xd)
-            out = []
-            for i, c in enumerate(self.net.couplings):
-                if self.cand[i] is None:
-                    out.append(_into(c.edges(xd, y), self.active))
-                    continue
-                cand = next((e for ref, e in self.cand[i] if _within(y, ref, 0.25 * c.delta)), None)
-                if cand is None:
-                    _prepare(y, "auto")  # non-finite outputs: the neighbour search's own error
-                    cand = _candidates(y, 1.5 * c.delta, self.active)
-                    self.cand[i][1] = (y, cand)
-                yf = y.reshape(-1, y.shape[-1])
-                ok = _keep(_sq_dist(yf.index_select(0, cand.dst), yf.index_select(0, cand.src)),
-                           c.delta * c.delta, c.cutoff == "smooth")
-                keep = ok.nonzero().squeeze(-1)
-                out.append(EdgeIndex(cand.batch.index_select(0, keep), cand.src.index_select(0, keep),
-                                     cand.dst.index_select(0, keep), 1, cand.num_agents))
-            return out
-
-
-def _candidates(y: torch.Tensor, radius: float, active: torch.Tensor) -> EdgeIndex:
-    """The pairs ``src -> dst`` of one scenario (``y: (1, n, p)``) with ``dst`` in ``active: (1,
-    n)``, ``src != dst`` and ``|y_dst - y_src| <= radius`` (a superset is enough: rounding
-    margin 1e-9), sorted by (dst, src) as :func:`~netalt.neighbors.radius_edges` sorts."""
-    n = y.shape[1]
-    dst_all = active.reshape(-1).nonzero().squeeze(-1)
-    if dst_all.numel() * n > 2**16:  # many active agents in a large team: the grid search
-        return _into(radius_edges(y, radius), active)
-    yf = y.reshape(n, -1)
-    d2 = _sq_dist(yf.index_select(0, dst_all).unsqueeze(1), yf.unsqueeze(0))  # (K, n)
-    near = (d2 <= (radius * (1 + 1e-9)) ** 2) & (dst_all.unsqueeze(1) != torch.arange(n, device=y.device))
-    k, src = near.nonzero().unbind(-1)  # row-major: (dst, src) order, dst ascending
-    return EdgeIndex(torch.zeros_like(src), src, dst_all.index_select(0, k), 1, n)
-
-
 def _output_sensitivity(net: Network, x: torch.Tensor) -> torch.Tensor:
     """``(B, n, d)``: ``|d y_i / d x_i[e]|`` (2-norm over the output's coordinates; an agent's
     output depends on its own state only), 1 where it is 0."""
@@ -249,17 +184,6 @@ def _output_sensitivity(net: Network, x: torch.Tensor) -> torch.Tensor:
                 sq = sq + gj * gj
     sens = torch.sqrt(sq)
     return torch.where(sens > 0, sens, torch.ones_like(sens))
-
-
-def _into(e: EdgeIndex, active: torch.Tensor, b: int | None = None) -> EdgeIndex:
-    """The edges of ``e`` whose destination is ``active: (B, n)``; with ``b``, those of scenario
-    ``b`` only, as the edges of a batch of that one scenario."""
-    keep = active.reshape(-1)[e.dst_flat]
-    if b is not None:
-        keep = keep & (e.batch == b)
-    keep = keep.nonzero().squeeze(-1)
-    batch = e.batch[keep] if b is None else torch.zeros_like(keep)
-    return EdgeIndex(batch, e.src[keep], e.dst[keep], e.num_batch if b is None else 1, e.num_agents)
 
 
 def _troubled(net: Network, ks, x: torch.Tensor, dt: float, edges) -> torch.Tensor | None:

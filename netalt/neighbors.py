@@ -48,7 +48,7 @@ def _check_radius(radius) -> float:
     return r
 
 
-def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``sum_d (a[..., d] - b[..., d])**2``, accumulated in a fixed order (shared by both methods)."""
     p = a.shape[-1]
     if p == 0:
@@ -63,7 +63,7 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _keep(d2: torch.Tensor, r2: float, strict: bool) -> torch.Tensor:
+def keep_within(d2: torch.Tensor, r2: float, strict: bool) -> torch.Tensor:
     return d2 < r2 if strict else d2 <= r2
 
 
@@ -110,12 +110,12 @@ def radius_edges(
     dense int64 ids, so no coordinate range can overflow.  No gradients are tracked.
     """
     r = _check_radius(radius)
-    y = _prepare(y, method)
+    y = check_outputs(y, method)
     with torch.no_grad():
         return _search(y, r, strict, method, include_self)
 
 
-def _prepare(y, method: str) -> torch.Tensor:
+def check_outputs(y, method: str) -> torch.Tensor:
     """Validate ``method`` and ``y``; return ``y`` detached, float64, (B, n, p)."""
     if method not in _METHODS:
         raise ValueError(f"unknown method={method!r}, expected one of {_METHODS}{suggest(method, _METHODS)}")
@@ -192,7 +192,7 @@ class NeighborCache:
                  include_self: bool = False) -> EdgeIndex:
         """Same arguments, checks and result as :func:`radius_edges`."""
         r = _check_radius(radius)
-        y = _prepare(y, method)
+        y = check_outputs(y, method)
         self.queries += 1
         with torch.no_grad():
             B, n, p = y.shape
@@ -204,7 +204,7 @@ class NeighborCache:
                 return last[2]  # the same positions again (the filter, then the integrator's first stage)
             self._since += 1
             skin = self.skin * r
-            if key != self._key or not _within(y, self._y0, 0.5 * skin):
+            if key != self._key or not moved_less_than(y, self._y0, 0.5 * skin):
                 rc = r + skin
                 if not math.isfinite(rc * rc):
                     return _search(y, r, strict, method, include_self)
@@ -219,7 +219,7 @@ class NeighborCache:
             yf = y.reshape(B * n, p)
             # A distance and its reverse are the same float64 number ((a - b)^2 == (b - a)^2),
             # so each unordered candidate pair is measured once and both directions read it.
-            ok = _keep(_sq_dist(yf.index_select(0, dst_half), yf.index_select(0, src_half)), r * r, strict)
+            ok = keep_within(sq_dist(yf.index_select(0, dst_half), yf.index_select(0, src_half)), r * r, strict)
             ok = ok if of_half is None else ok[of_half]
             keep = ok.nonzero().squeeze(-1)
             batch = e.batch.index_select(0, keep) if B > 1 else torch.zeros_like(keep)
@@ -260,11 +260,11 @@ def _halves(e: EdgeIndex):
     return e.dst_flat.index_select(0, half), e.src_flat.index_select(0, half), of
 
 
-def _within(y: torch.Tensor, y0, limit: float) -> bool:
+def moved_less_than(y: torch.Tensor, y0, limit: float) -> bool:
     """Every agent moved less than ``limit`` from ``y0`` (0.1 % margin for rounding)."""
     if y0 is None or y0.shape != y.shape:
         return False
-    d2 = _sq_dist(y, y0)
+    d2 = sq_dist(y, y0)
     return bool(d2.max() <= (0.999 * limit) ** 2)
 
 
@@ -278,7 +278,7 @@ def _dense(y: torch.Tensor, r2: float, strict: bool, include_self: bool):
         step = max(1, _CHUNK // n)
         blocks = [(b, b + 1, i0, min(n, i0 + step)) for b in range(B) for i0 in range(0, n, step)]
     for b0, b1, i0, i1 in blocks:
-        mask = _keep(_sq_dist(y[b0:b1, i0:i1, None, :], y[b0:b1, None, :, :]), r2, strict)
+        mask = keep_within(sq_dist(y[b0:b1, i0:i1, None, :], y[b0:b1, None, :, :]), r2, strict)
         if not include_self:
             rows = torch.arange(i0, i1, device=y.device)
             mask[:, rows - i0, rows] = False
@@ -388,7 +388,7 @@ def _offset_pairs(cells: _Cells, offset: tuple, ys: torch.Tensor, r2: float, str
         dst = torch.arange(a, b, device=dev).repeat_interleave(c)
         first = torch.cumsum(c, 0) - c
         src = (start[a:b] - first).repeat_interleave(c) + torch.arange(dst.numel(), device=dev)
-        ok = _keep(_sq_dist(ys.index_select(0, dst), ys.index_select(0, src)), r2, strict)
+        ok = keep_within(sq_dist(ys.index_select(0, dst), ys.index_select(0, src)), r2, strict)
         if not self_pairs:
             ok &= src != dst
         keep = ok.nonzero().squeeze(-1)

@@ -9,6 +9,7 @@ import torch
 from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, simulate
 from netalt import integrators
 from netalt.integrators import dopri5, euler, rk4
+from netalt.local_edges import edges_into
 from netalt.scenarios import apply_overrides, build, get_builtin
 
 f64 = torch.float64
@@ -289,7 +290,7 @@ def test_guard_field_sums_the_edges_into_its_agents_only():
     vel = torch.randn(x.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
     field = integrators._Field(net, u, active, vel)
     full = net.xdot(x, u)
-    assert sum(e.num_edges for e in net.edges(x)) > 2 * sum(integrators._into(e, active).num_edges for e in net.edges(x))
+    assert sum(e.num_edges for e in net.edges(x)) > 2 * sum(edges_into(e, active).num_edges for e in net.edges(x))
     assert torch.equal(field(x), torch.where(active.unsqueeze(-1), full, vel))
     idx = field.entries(x)
     f, J = integrators._slope_and_jacobian(field, x, idx)

@@ -1,4 +1,4 @@
-"""The rk4 guard's local neighbour query (``integrators._LocalEdges``) gives the edges into
+"""The rk4 guard's local neighbour query (``integrators.LocalEdges``) gives the edges into
 the redone agents that the team's own query gives, the same pairs in the same order, at
 states near the step's start (candidates re-tested) and far from it (candidates found again),
 for both cutoffs, with a second coupling of another kind, and the guarded step is unchanged."""
@@ -10,7 +10,8 @@ import torch
 
 from netalt import Formation, Network, QuadraticGoal, Repulsion, SingleIntegrator, Unicycle
 from netalt import integrators
-from netalt.integrators import _into, _LocalEdges, rk4
+from netalt.integrators import rk4
+from netalt.local_edges import LocalEdges, edges_into
 
 f64 = torch.float64
 
@@ -38,13 +39,13 @@ def test_local_edges_equal_the_team_query(agent, cutoff, n):
     couplings = [Repulsion(0.1, 0.5, cutoff=cutoff), Formation(graph, torch.zeros(n, 2, dtype=f64), nodelist=range(n))]
     net, x0, g = _team(agent, n, 3, couplings)
     active = torch.rand(1, n, generator=g) < 0.1
-    local = _LocalEdges(net, x0, active)
+    local = LocalEdges(net, x0, active)
     checked = 0
     for scale in (0.0, 1e-3, 0.01, 0.02, 0.05, 0.2, 1.0, 3.0):  # within the candidates' margin, and far beyond it
         for _ in range(3):
             x = x0 + scale * torch.randn(x0.shape, generator=g, dtype=f64)
             got = local(x)
-            want = [_into(e, active) for e in net.edges(x)]
+            want = [edges_into(e, active) for e in net.edges(x)]
             assert len(got) == len(want) == 2
             for a, b in zip(got, want):
                 assert _same(a, b)
@@ -65,7 +66,7 @@ def test_guarded_step_unchanged_by_the_local_query(monkeypatch):
     monkeypatch.setattr(integrators, "_guarded_step", lambda f, *a: guarded.append(1) or orig(f, *a))
     fast = rk4(net, x, u, 0.01)
     assert guarded  # the guard ran
-    monkeypatch.setattr(integrators, "_LocalEdges", None)  # the field falls back to the team's query
+    monkeypatch.setattr(integrators, "LocalEdges", None)  # the field falls back to the team's query
     monkeypatch.setattr(integrators._Field, "__init__", _field_without_local)
     plain = rk4(net, x, u, 0.01)
     assert torch.equal(fast, plain)
