@@ -341,7 +341,7 @@ def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch)
     """If the interior point certifies nothing, the answer is Proj_U(u_t): labelled feasible
     only where Proj_U(u_t) itself meets the rule (then it is the optimum: it minimises the
     distance over U), else fallback 3 and labelled infeasible (never 'feasible' unchecked)."""
-    from netalt.qp import _certify, _general
+    from netalt.qp import _certify, _violation
 
     rng = np.random.default_rng(5)
     N, m = 10, 2
@@ -350,13 +350,13 @@ def test_nothing_certified_gives_the_safe_input_labelled_infeasible(monkeypatch)
     s = -torch.ones(N, dtype=DT)
     u0 = torch.tensor(rng.normal(size=(N, m)) * 3)
     b = InputBounds("box", lower=-1.0, upper=1.0)
-    real = _general.certify
+    real = _violation.certify
 
     def never(K, e, z, **kw):
         ok, *rest = real(K, e, z, **kw)
         return (torch.zeros_like(ok), *rest)
 
-    monkeypatch.setattr(_general, "certify", never)
+    monkeypatch.setattr(_violation, "certify", never)
     monkeypatch.setattr(_certify, "certify", never)
     r = Q.solve(H, p, s, u0, bounds=b)
     proj = u0.clamp(-1, 1)

@@ -16,194 +16,15 @@ import torch
 
 from ._common import Problem
 from ._certify import primal_ok, refine, restore, term_sizes
-from ._ipm import jacobian
-from ._ipm import Conic, certify, ipm, polish, values
-from ._one_row import DIVERGED
 from ._rotate import ROTATABLE, eigenbasis, to_original, zeroed_rule
 from ._scale import TRUST_FACTOR, Scaled
 from .types import Fallback
+from ._violation import (CERT_TOL, certified_solve, constant_rules, shift_rule, snap, stage1, violation_minimiser,
+                         violation_of)
 
 __all__ = ["solve_general", "CERT_TOL"]
 
-#: relative KKT tolerance of the certificate (stationarity, complementarity, primal)
-CERT_TOL = 1e-10
 _SLACK = 1e-12  # relative loosening of the violation level in stage 2
-_PRIMAL_GUARD = 1e-8  # relative primal residual above which a point is no candidate at all
-
-
-def _certified_solve(K: Conic, tol: float, *, diverged: float = DIVERGED):
-    """Interior point + polish + certificate; the certified one of the two answers. Agents
-    whose start ``e = 0`` meets every constraint and minimises the objective there (the main
-    problem with a feasible target) are answered by it without iterating. ``diverged``: the
-    interior point's multiplier cap (see :func:`netalt.qp._ipm.ipm`)."""
-    N, m = K.phi.shape
-    zero = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
-    trivial = (values(K, zero) <= 0).all(-1) & (K.phi == 0).all(-1)
-    if bool(trivial.all()):
-        return zero, torch.zeros(N, K.C, dtype=zero.dtype, device=zero.device), trivial, \
-            torch.zeros(N, dtype=torch.long, device=zero.device)
-    e_out = zero.clone()
-    z_out = torch.zeros(N, K.C, dtype=zero.dtype, device=zero.device)
-    iters = torch.zeros(N, dtype=torch.long, device=zero.device)
-    ok = trivial.clone()
-    idx = (~trivial).nonzero().squeeze(-1)
-    Ki = K.subset(idx)
-    e, z, w, done, it = ipm(Ki, zero[idx], diverged=diverged)
-    ep, zp, okp = polish(Ki, e, z, z > w)
-    # the primal test at tol belongs to the caller (untranslated coordinates), but a point
-    # that leaves the feasible set by more than rounding is never an answer: a Newton polish
-    # on a singular KKT system (a violation problem whose minimisers form a subspace) can
-    # jump far outside U while its stationarity and complementarity look perfect
-    okc, _, _, pr = certify(Ki, ep, zp, tol=tol, primal=False)
-    cp = okc & okp & (pr <= _PRIMAL_GUARD)
-    okc, _, _, pr = certify(Ki, e, z, tol=tol, primal=False)
-    ci = okc & (pr <= _PRIMAL_GUARD)
-    e_out[idx] = torch.where(cp[:, None], ep, e)
-    z_out[idx] = torch.where(cp[:, None], zp, z)
-    ok[idx] = cp | ci
-    iters[idx] = it
-    return e_out, z_out, ok, iters
-
-
-def _refine_centred(K: Conic, tol: float):
-    """Newton polish from ``e = 0`` of a problem centred on a candidate (active set and
-    least-squares multipliers read there, rows within 1e-9 of their terms active, then 1e-6
-    and 1e-4 for the agents not certified: an interior point stopped early leaves active rows
-    slightly negative), and its certificate: ``(e, ok)``."""
-    N, m = K.phi.shape
-    e = torch.zeros(N, m, dtype=K.phi.dtype, device=K.phi.device)
-    e_out = e.clone()
-    ok = torch.zeros(N, dtype=torch.bool, device=e.device)
-    vals, sizes, jac = values(K, e), term_sizes(K, e), jacobian(K, e)
-    for act_tol in (1e-9, 1e-6, 1e-4):
-        idx = (~ok).nonzero().squeeze(-1)
-        if idx.numel() == 0:
-            break
-        Ki = K.subset(idx)
-        ei = e[idx]
-        act = vals[idx] >= -act_tol * sizes[idx]
-        J = jac[idx] * act.unsqueeze(-1).to(e.dtype)
-        z = torch.linalg.lstsq(J.transpose(-1, -2), -Ki.phi.unsqueeze(-1), driver="gelsd").solution.squeeze(-1)
-        z = z * act.to(e.dtype)
-        e1, z1, okp = polish(Ki, ei, z, act, iters=3)
-        ok1 = certify(Ki, e1, z1, tol=tol)[0] & okp
-        ok0 = certify(Ki, ei, z, tol=tol)[0] if act_tol == 1e-9 else torch.zeros_like(ok1)
-        e_out[idx] = torch.where(ok1[:, None], e1, ei)
-        ok[idx] = ok1 | ok0
-    return e_out, ok
-
-
-def _violation_of(P: Problem, u: torch.Tensor) -> torch.Tensor:
-    """The convexified rule at ``u`` (N,), in untranslated scaled units (comparable between
-    candidates of one agent)."""
-    S = Scaled(P, translate=False)
-    return values(S.conic, S.to_e(u))[:, 0]
-
-
-def _drop_rule(K: Conic) -> Conic:
-    """``K`` with its rule (quadratic row 0) replaced by the always-true row ``-1 <= 0``."""
-    d = K.d.clone()
-    d[:, 0] = -1.0
-    return Conic(K.F, K.phi, torch.where(torch.arange(K.Q.shape[1], device=d.device)[None, :, None, None] == 0,
-                                         torch.zeros_like(K.Q), K.Q),
-                 torch.where(torch.arange(K.a.shape[1], device=d.device)[None, :, None] == 0,
-                             torch.zeros_like(K.a), K.a), d, K.G, K.h)
-
-
-def _violation_problem(K: Conic) -> Conic:
-    """min rule over the other constraints of ``K`` (the rule becomes the objective)."""
-    # the rows' rounding sizes at the centre go along: without them a row active at a
-    # centred candidate (value ~ rounding) is judged against its own rounding and looks far
-    # inactive or violated (the trust ball and an extra row of campaign seed 12 agent 183)
-    return Conic(F=K.Q[:, 0], phi=K.a[:, 0], Q=K.Q[:, 1:], a=K.a[:, 1:], d=K.d[:, 1:], G=K.G, h=K.h,
-                 f0=K.d[:, 0], size=None if K.size is None else K.size[:, 1:])
-
-
-def _shift_rule(K: Conic, level: torch.Tensor) -> Conic:
-    d = K.d.clone()
-    d[:, 0] = d[:, 0] - level
-    return Conic(K.F, K.phi, K.Q, K.a, d, K.G, K.h)
-
-
-def _snap(P: Problem, u: torch.Tensor) -> torch.Tensor:
-    """Undo rounding outside U (box clamp, ball shrink): U must hold exactly."""
-    if P.kind == "box":
-        return torch.minimum(torch.maximum(u, P.lo), P.hi)
-    if P.kind == "norm":
-        n = torch.linalg.vector_norm(u, dim=-1)
-        return u * torch.clamp(P.r / torch.clamp(n, min=1e-300), max=1.0).unsqueeze(-1)
-    return u
-
-
-def _violation_minimiser(P: Problem, S: Scaled):
-    """The violation problem's interior-point answer ``(u (N, m), certified (N,), iters)``:
-    in the coordinates ``S`` (translated to u_t), and for the agents it does not certify in
-    untranslated ones (units of sigma ~ the size of U and u_t; the translated ones measure e
-    in units of the distance from u_t to the rule, which can be 1e4 times the ball or box)."""
-    ev, _, ok, it = _certified_solve(_violation_problem(S.conic), CERT_TOL)
-    u = S.to_u(ev)
-    n_it = int(it.max()) if it.numel() else 0
-    # the translated coordinates measure the objective against its terms at u_t: with u_t far
-    # from U (a rank-one rule of 1e3, |p| 1e-6) a face 3e-3 above the least violation passed;
-    # the certificate that counts is the one centred on the answer
-    idx = ok.nonzero().squeeze(-1)
-    if idx.numel():
-        Sc = Scaled(P.subset(idx), trust=S.trust, centre=u[idx], trust_factor=S.trust_factor)
-        ok[idx] = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)[1]
-    idx = (~ok).nonzero().squeeze(-1)
-    if idx.numel():
-        Sv = Scaled(P.subset(idx), trust=S.trust, translate=False, trust_factor=S.trust_factor)
-        e2, _, ok2, it2 = _certified_solve(_violation_problem(Sv.conic), CERT_TOL)
-        u2 = Sv.to_u(e2)
-        # the untranslated coordinates measure the objective against terms of |u / sigma|^2:
-        # with u 5e7 along H+'s null space and sigma ~ |u_t| = 0.2 (|e| = 2e8) they were 1e16
-        # times the rule's variation, and a point 2e3 above the least violation (s = 2.2e7,
-        # |p| = 5e-6) passed (campaign seed 1 agent 23). Beyond the data's own scale (|e| > 1)
-        # the certificate that counts is the one centred on the answer; within it the terms
-        # are those of the data (the centred one rejected right answers there: seed 1 agents
-        # 69 and 104, |e| = 4e-4 and 0.05)
-        j2 = (ok2 & (torch.linalg.vector_norm(e2, dim=-1) > 1)).nonzero().squeeze(-1)
-        if j2.numel():
-            Sc = Scaled(P.subset(idx[j2]), trust=S.trust, centre=u2[j2], trust_factor=S.trust_factor)
-            ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
-            u2[j2] = torch.where(okc[:, None], Sc.to_u(ec), u2[j2])
-            ok2[j2] = okc
-        u[idx] = torch.where(ok2[:, None], u2, u[idx])
-        ok[idx] = ok2
-        n_it = max(n_it, int(it2.max()))
-    return u, ok, n_it
-
-
-def _constant_rules(K: Conic, P: Problem, tol: float):
-    """``K`` with the rule of agents whose rule is a constant (``H+ = 0``, ``p = 0``: true
-    everywhere or nowhere) dropped, and ``(N,)`` the agents whose constant rule fails."""
-    rq = K.Q[:, 0].abs().flatten(1).amax(-1) + K.a[:, 0].abs().amax(-1)
-    const = rq == 0
-    const_bad = const & (K.d[:, 0] > 0) & (P.s > tol)
-    if bool(const.any()):
-        Kd = _drop_rule(K)
-        K = Conic(K.F, K.phi, torch.where(const[:, None, None, None], Kd.Q, K.Q),
-                  torch.where(const[:, None, None], Kd.a, K.a), torch.where(const[:, None], Kd.d, K.d), K.G, K.h)
-    return K, const_bad
-
-
-def _stage1(Pi: Problem, Si: Scaled):
-    """The certified violation minimiser of every agent of ``Pi`` (coordinates ``Si``):
-    ``(uv, okv, fstar, fterms, n_it)``, ``fstar`` the least violation in ``Si``'s units and
-    ``fterms`` the size of its terms."""
-    Ki = Si.conic
-    uv, okv, n_it = _violation_minimiser(Pi, Si)
-    Sc = Scaled(Pi, trust=Si.trust, centre=uv, trust_factor=Si.trust_factor)
-    ec, okc = _refine_centred(_violation_problem(Sc.conic), CERT_TOL)
-    uv = torch.where(okc[:, None], Sc.to_u(ec), uv)
-    okv = okv | okc
-    ev = Si.to_e(uv)
-    Qr, ar, dr = Ki.Q[:, 0], Ki.a[:, 0], Ki.d[:, 0]
-    fstar = torch.einsum("nij,ni,nj->n", Qr, ev, ev) + (ar * ev).sum(-1) + dr
-    fterms = (torch.einsum("nij,ni,nj->n", Qr.abs(), ev.abs(), ev.abs()) + (ar * ev).abs().sum(-1)
-              + dr.abs())
-    return uv, okv, fstar, fterms, n_it
-
 
 #: trust balls tried, in units of the documented one, before an infeasible verdict without
 #: bounds stands (where the documented ball is active at the violation minimiser)
@@ -250,7 +71,7 @@ def _far_feasible(P: Problem, uv: torch.Tensor, R: torch.Tensor, tol: float, inf
             break
         Pj = P.subset(idx)
         Sb = Scaled(Pj, trust=True, trust_factor=TRUST_FACTOR * factor)
-        ub, _, _ = _violation_minimiser(Pj, Sb)
+        ub, _, _ = violation_minimiser(Pj, Sb)
         # met with the rounding-level eigenvalues of H+ at zero (``_rotate``): 1e8 trust radii
         # out, the matrix form's value is theirs
         found = (Pj.rule(ub, convex=True) <= 0) & (zeroed_rule(Pj, ub) <= 0) \
@@ -280,7 +101,7 @@ def _solve_centred(P: Problem, idx: torch.Tensor, centre: torch.Tensor, u: torch
     # whose feasible set is a slab 1e-5 thin has its optimum at a multiplier of 4e11 (rows
     # normalised), beyond the cap of 1e10, and the search stopped there uncertified
     # (campaign seed 13 agents 56 and 197, false "infeasible" answers)
-    e, _, _, _ = _certified_solve(Sm.conic, CERT_TOL, diverged=float("inf"))
+    e, _, _, _ = certified_solve(Sm.conic, CERT_TOL, diverged=float("inf"))
     uf, okf = refine(Pf, Sm.to_u(e), CERT_TOL)
     u[idx] = torch.where(okf[:, None], uf, u[idx])
     ok[idx] = okf
@@ -315,7 +136,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     their rule (:func:`_in_eigenbasis`)."""
     Si = Scaled(Pi, trust=(Pi.kind == "none"))
     Ki = Si.conic
-    uv, okv, fstar, fterms, n_it = _stage1(Pi, Si)
+    uv, okv, fstar, fterms, n_it = stage1(Pi, Si)
     # infeasible: the least violation exceeds tol in the rule's units (the caller's
     # absolute tolerance) and the rounding level of its terms
     # (both judged in untranslated coordinates, free of the translation's cancellation)
@@ -331,7 +152,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     # met to tol only at its violation minimiser; level 0 left stage 2 empty, and the
     # answer was the safe input, violating the rule by up to 4)
     level = fstar.clamp(min=0) + _SLACK * fterms
-    e2, z2, ok2, it2 = _certified_solve(_shift_rule(Ki, level), CERT_TOL)
+    e2, z2, ok2, it2 = certified_solve(shift_rule(Ki, level), CERT_TOL)
     n_it = max(n_it, int(it2.max()))
     ok2 = ok2 & okv
     u2 = Si.to_u(e2)
@@ -345,7 +166,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     u2s = restore(Pi, u2, skip_rule=True)
     s2 = ok2 & primal_ok(Pi, u2s, CERT_TOL, skip_rule=True)
     # stage 2 must not violate the rule more than the certified minimiser does
-    v2, vv = _violation_of(Pi, u2s), _violation_of(Pi, uv)
+    v2, vv = violation_of(Pi, u2s), violation_of(Pi, uv)
     sz = Scaled(Pi, translate=False)
     t2 = term_sizes(sz.conic, sz.to_e(uv))[:, 0]
     s2 = s2 & (v2 <= vv + 1e-13 * t2)
@@ -368,7 +189,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     inf_ok = inf_ok & ~proj_ok
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rest.numel():
-        uk, okk = _from_known_points(Pi.subset(rest), tol, extra=[_snap(Pi, uvs)[rest], far_c[rest]])
+        uk, okk = _from_known_points(Pi.subset(rest), tol, extra=[snap(Pi, uvs)[rest], far_c[rest]])
         u_feas, feas_ok = u_feas.clone(), feas_ok.clone()
         u_feas[rest[okk]] = uk[okk]
         feas_ok[rest[okk]] = True
@@ -403,8 +224,8 @@ def solve_general(P: Problem, tol: float):
     iters : int, the most interior-point iterations an agent needed
     """
     S = Scaled(P)
-    K, const_bad = _constant_rules(S.conic, P, tol)
-    e, z, ok, it = _certified_solve(K, CERT_TOL)
+    K, const_bad = constant_rules(S.conic, P, tol)
+    e, z, ok, it = certified_solve(K, CERT_TOL)
     n_it = int(it.max()) if it.numel() else 0
     fallback = torch.where(const_bad, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
     # polish and certify again centred on the answer: the translation to u_t leaves
@@ -422,5 +243,5 @@ def solve_general(P: Problem, tol: float):
         fallback[idx] = torch.where(feas_ok & ~cb, int(Fallback.NONE),
                                     torch.where(inf_ok | (feas_ok & cb), int(Fallback.INFEASIBLE),
                                                 int(Fallback.SAFE))).to(torch.int8)
-    u = _snap(P, u)
+    u = snap(P, u)
     return u, feasible, fallback, n_it
