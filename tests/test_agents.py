@@ -18,56 +18,24 @@ from netalt.agents import Agent, DoubleIntegrator, SingleIntegrator, Unicycle
 from netalt.certificates import LookaheadGoal, QuadraticGoal
 from netalt.couplings import Formation, Repulsion
 from netalt.network import Network
-from netalt.terms import lie_terms
+from support import assert_close_scaled, fd_terms
 
 DT = torch.float64
 DOC = Path(__file__).resolve().parents[1] / "docs" / "custom_dynamics.md"
 
 
 # ----------------------------------------------------------------------------- FD reference
-def _F_G(net, x, edges):
-    with torch.enable_grad():
-        X = x.detach().clone().requires_grad_(True)
-        (gradV,) = torch.autograd.grad(net.V(X).sum(), X)
-    with torch.no_grad():
-        return (gradV * net.drift(x, edges)).sum(-1), torch.einsum("bnd,bndm->bnm", gradV, net.g(x))
-
-
 def assert_terms_match_fd(net, x, h=1e-5, rel=1e-6):
-    """Rebuild every second-order term from central differences of F_i and G_i."""
+    """Rebuild every second-order term from central differences of F_i and G_i
+    (``support.fd_terms``)."""
     edges = net.edges(x)
-    t = lie_terms(net, x, edges=edges)
+    t, ref, dF = fd_terms(net, x, edges, h)
     Bn, n, d = x.shape
-    m = net.m
-    dF = torch.zeros(Bn, n, n, d, dtype=DT)  # dF_i / dx_k[c]
-    dG = torch.zeros(Bn, n, m, n, d, dtype=DT)
-    for k in range(n):
-        for c in range(d):
-            xp, xm = x.clone(), x.clone()
-            xp[:, k, c] += h
-            xm[:, k, c] -= h
-            (Fp, Gp), (Fm, Gm) = _F_G(net, xp, edges), _F_G(net, xm, edges)
-            dF[:, :, k, c] = (Fp - Fm) / (2 * h)
-            dG[:, :, :, k, c] = (Gp - Gm) / (2 * h)
-    idx = torch.arange(n)
-    dFs = dF[:, idx, idx]
-    dGs = dG.permute(0, 1, 3, 2, 4)[:, idx, idx]  # (B, n, m, d)
     e = t.edges
-    dFe = dF[e.batch, e.dst, e.src]
-    ref = {
-        "Lf2V": (dFs * t.fbar).sum(-1),
-        "LgLfV": torch.einsum("bnd,bndm->bnm", dFs, t.g),
-        "LfLgV": torch.einsum("bnkd,bnd->bnk", dGs, t.fbar),
-        "Lg2V": torch.einsum("bnkd,bndl->bnkl", dGs, t.g),
-        "cross_f": (dFe * t.fbar[e.batch, e.src]).sum(-1),
-        "cross_g": torch.einsum("ed,edm->em", dFe, t.g[e.batch, e.src]),
-    }
     for name, want in ref.items():
         got = getattr(t, name)
         assert torch.isfinite(got).all(), name
-        scale = max(1.0, float(want.abs().max())) if want.numel() else 1.0
-        err = float((got - want).abs().max()) if want.numel() else 0.0
-        assert err <= rel * scale, f"{name}: {err:.3e} > {rel:.0e} * {scale:.3e}"
+        assert_close_scaled(got, want, name, rel=rel)
     # edge-locality: dF_i/dx_k = 0 unless k == i or k -> i is an edge
     allowed = torch.eye(n, dtype=torch.bool).unsqueeze(0).repeat(Bn, 1, 1)
     allowed[e.batch, e.dst, e.src] = True

@@ -20,6 +20,7 @@ from netalt.certificates import QuadraticGoal
 from netalt.couplings import Formation, Repulsion
 from netalt.network import Network
 from netalt.terms import lie_terms
+from support import F_and_G, assert_close_scaled, assert_matches_fd, fd_jacobians, fd_terms  # noqa: F401
 
 DT = torch.float64
 FIELDS = ("V", "LfV", "LgV", "Lf2V", "LgLfV", "LfLgV", "Lg2V", "cross_f", "cross_g", "fbar")
@@ -42,75 +43,6 @@ def separated_points(gen: torch.Generator, B: int, n: int, dim: int, box: float,
                 pts.append(p)
         out[b] = torch.stack(pts)
     return out
-
-
-def assert_close_scaled(got: torch.Tensor, want: torch.Tensor, name: str, rel: float = 1e-10):
-    """``|got - want| <= rel * scale`` with ``scale = max(1, max |want|)`` (relative-ish)."""
-    assert got.shape == want.shape, f"{name}: shape {tuple(got.shape)} != {tuple(want.shape)}"
-    scale = max(1.0, float(want.abs().max())) if want.numel() else 1.0
-    err = float((got - want).abs().max()) if want.numel() else 0.0
-    assert err <= rel * scale, f"{name}: max error {err:.3e} > {rel:.0e} * scale {scale:.3e}"
-
-
-def F_and_G(net: Network, x: torch.Tensor, edges):
-    """``F_i = dV_i/dx_i . fbar_i`` (B, n) and ``G_i = dV_i/dx_i g_i`` (B, n, m), first order only."""
-    with torch.enable_grad():
-        X = x.detach().clone().requires_grad_(True)
-        (gradV,) = torch.autograd.grad(net.V(X).sum(), X)
-    with torch.no_grad():
-        fbar = net.drift(x, edges)
-        G = torch.einsum("bnd,bndm->bnm", gradV, net.g(x))
-    return (gradV * fbar).sum(-1), G
-
-
-def fd_jacobians(net: Network, x: torch.Tensor, edges, h: float = 1e-5):
-    """Central differences: ``dF[b, i, k, c] = dF_i/dx_k[c]``, ``dG[b, i, mm, k, c] = dG_i,mm/dx_k[c]``.
-
-    The edge list is held fixed at ``edges`` (the terms are Lie derivatives of the drift on a
-    given interaction graph).
-    """
-    B, n, d = x.shape
-    F0, G0 = F_and_G(net, x, edges)
-    m = G0.shape[-1]
-    dF = torch.zeros(B, n, n, d, dtype=DT)
-    dG = torch.zeros(B, n, m, n, d, dtype=DT)
-    for k in range(n):
-        for c in range(d):
-            xp, xm = x.clone(), x.clone()
-            xp[:, k, c] += h
-            xm[:, k, c] -= h
-            Fp, Gp = F_and_G(net, xp, edges)
-            Fm, Gm = F_and_G(net, xm, edges)
-            dF[:, :, k, c] = (Fp - Fm) / (2 * h)
-            dG[:, :, :, k, c] = (Gp - Gm) / (2 * h)
-    return dF, dG
-
-
-def fd_terms(net: Network, x: torch.Tensor, edges, h: float = 1e-5):
-    """Every field of LieTerms (but V, LfV, LgV) from finite differences, plus the full dF."""
-    terms = lie_terms(net, x, edges=edges)
-    dF, dG = fd_jacobians(net, x, edges, h)
-    B, n, d = x.shape
-    fbar, g = terms.fbar, terms.g
-    idx = torch.arange(n)
-    dF_self = dF[:, idx, idx]  # (B, n, d)
-    dG_self = dG.permute(0, 1, 3, 2, 4)[:, idx, idx]  # (B, n, m, d)
-    e = terms.edges
-    dF_edge = dF[e.batch, e.dst, e.src]  # (E, d): d F_dst / d x_src
-    ref = dict(
-        Lf2V=(dF_self * fbar).sum(-1),
-        LgLfV=torch.einsum("bnd,bndm->bnm", dF_self, g),
-        LfLgV=torch.einsum("bnkd,bnd->bnk", dG_self, fbar),
-        Lg2V=torch.einsum("bnkd,bndl->bnkl", dG_self, g),
-        cross_f=(dF_edge * fbar[e.batch, e.src]).sum(-1),
-        cross_g=torch.einsum("ed,edm->em", dF_edge, g[e.batch, e.src]),
-    )
-    return terms, ref, dF
-
-
-def assert_matches_fd(terms, ref, rel=1e-6):
-    for name, want in ref.items():
-        assert_close_scaled(getattr(terms, name), want, name, rel=rel)
 
 
 # ----------------------------------------------------------------------------- analytic references
