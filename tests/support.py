@@ -118,3 +118,21 @@ def fd_terms(net, x: torch.Tensor, edges, h: float = 1e-5):
 def assert_matches_fd(terms, ref, rel=1e-6):
     for name, want in ref.items():
         assert_close_scaled(getattr(terms, name), want, name, rel=rel)
+
+
+def crash_filter_at_call(monkeypatch, k: int = 6):
+    """Patch ``HamiltonFilter.__call__`` to raise ``RuntimeError("boom")`` at its ``k``-th call
+    (the filter of step ``k - 1`` when a run starts with no other call); returns the original."""
+    from netalt import HamiltonFilter
+
+    real = HamiltonFilter.__call__
+    calls = {"n": 0}
+
+    def crashing(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == k:
+            raise RuntimeError("boom")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(HamiltonFilter, "__call__", crashing)
+    return real

@@ -19,7 +19,7 @@ from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsi
                     simulate)
 from netalt.metrics import compute_metrics
 from netalt.qp.types import FALLBACK_EXACT, FALLBACK_NONE, SOLVER_QPTH
-from support import load_script
+from support import crash_filter_at_call, load_script
 
 fuzz = load_script("scripts/fuzz.py", "netalt_fuzz")
 
@@ -232,16 +232,7 @@ def test_crash_mid_run_keeps_completed_steps_and_resumes(monkeypatch):
     net, x0 = _team(SingleIntegrator())
     make = lambda: HamiltonFilter(net, weights=[1.0, 10.0, 100.0, 1e3], dt=0.01, bounds=InputBounds("norm", radius=1.0))
     full = simulate(make(), x0, steps=12)
-    calls = {"n": 0}
-    real = HamiltonFilter.__call__
-
-    def crashing(self, *a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise RuntimeError("boom")
-        return real(self, *a, **kw)
-
-    monkeypatch.setattr(HamiltonFilter, "__call__", crashing)
+    real = crash_filter_at_call(monkeypatch, 6)
     saved = []
     with pytest.raises(netalt_SimulationError(), match=r"error at step 5: RuntimeError: boom") as info:
         simulate(make(), x0, steps=12, checkpoint=saved.append, checkpoint_every=0)

@@ -8,6 +8,7 @@ import torch
 from netalt import (HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator,
                     Trajectory, simulate)
 from netalt.runner import run_scenario
+from support import crash_filter_at_call
 from netalt.scenarios import apply_overrides, build, get_builtin
 
 
@@ -232,16 +233,7 @@ def test_cli_crash_saves_partial_outputs(tmp_path, monkeypatch, capsys):
     """An exception mid-run in ``netalt run``: exit code 1, the completed steps saved (cut, with the reason)."""
     from netalt.cli import main
 
-    real = HamiltonFilter.__call__
-    calls = {"n": 0}
-
-    def crash(self, *a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise RuntimeError("boom")
-        return real(self, *a, **kw)
-
-    monkeypatch.setattr(HamiltonFilter, "__call__", crash)
+    crash_filter_at_call(monkeypatch, 6)
     assert main(["run", "swap2", "--quiet", "--no-figures", "--set", "steps=30", "--out", str(tmp_path / "o")]) == 1
     assert "run failed, partial trajectory saved" in capsys.readouterr().err
     part = Trajectory.load(tmp_path / "o" / "trajectory.npz")
