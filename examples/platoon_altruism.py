@@ -7,8 +7,9 @@
 # (11.16 m/s), and a `WheelGap` barrier keeps it within 1 m of the wheel ahead. The same model and
 # nominal controller run with and without the rule; only the weight ratio `w_L/w_h` changes.
 #
-# A short course here (300 m, about a minute in all); the full study is
-# `python examples/platoon_wheel.py --study` (1000 m, docs/platoon.md).
+# A short course here (300 m, about two minutes in all); the full study is
+# `python examples/platoon_wheel.py --study` (1000 m, docs/platoon.md). The last section runs the
+# headline design of docs/platoon.md ("Pacing, measured") on the same course.
 
 # %%
 # %matplotlib inline
@@ -69,3 +70,45 @@ print(table(terms))
 front = terms["ben_slope"][-1]
 print(f"front rider: slope {front:.3g} per W/kg -> predicted speed excess {excess(front, terms['v'][-1]):.3f} m/s; "
       f"measured (median) {(2 * terms['V'][-1]) ** 0.5:.3f} m/s above its own 10.5 m/s")
+
+# %% [markdown]
+# ## The headline design: pacing, measured
+#
+# docs/platoon.md's headline changes the *model's goals*, not the rule: the domestiques'
+# certificate target is the leader's draft speed (`leader_goal()`, `PACING` in
+# `examples/platoon_wheel.py`), the leader's `WheelGap` barrier holds it within 0.5 m of the wheel
+# ahead, and the rule uses the receiver's accounting of the drift-only cross terms
+# (`HEADLINE_RULE = {"cross_drift": "receiver"}`). `headline()` runs the paper's scenario without
+# the rule as the baseline (domestiques at 10.5 m/s, 1 m barrier), then this design at
+# `w_L/w_h` = 1 and 1e3, each with and without the rule; same model and nominal throughout.
+#
+# Course: the same 300 m (`kw` above: `finish=300`, `steps=340`), five runs, to keep the
+# notebook's CI run short. The full 1000 m numbers, all five ratios, come from
+# `python examples/platoon_wheel.py --headline --out DIR` (docs/platoon.md, "Pacing, measured").
+#
+# Plainly: the rule's own contribution is small. Nearly all the leader's gain over the baseline
+# comes from the domestiques' goal (the design without the rule); the rule adds little on top.
+# The cell below prints that split from these runs and checks it.
+
+# %%
+from platoon_wheel import headline  # noqa: E402
+
+hbase, hrows = headline(None, ratios=(1.0, 1e3), **kw)  # prints the table; out=None writes nothing
+tb = hbase["leader_arrival_s"]
+for off, on in zip(hrows[0::2], hrows[1::2]):
+    goal_gain = tb - off["leader_arrival_s"]  # the domestiques' goal, no rule
+    rule_gain = off["leader_arrival_s"] - on["leader_arrival_s"]  # the rule, same design
+    print(f"w_L/w_h = {on['ratio']:g}: {tb - on['leader_arrival_s']:.3f} s gained over the baseline = "
+          f"{goal_gain:.3f} s from the domestiques' goal + {rule_gain:.3f} s from the rule")
+    assert goal_gain > 0 and abs(rule_gain) < 0.1 * goal_gain, "the split stated above no longer holds"
+
+# %% [markdown]
+# The figure: the leader's speed (the line that oscillates about 10.5 m/s is the baseline), the
+# helpers' mean power, the leader's wheel gap (the barrier: at most 0.5 m in the design) and, on
+# the right, the time the rule gains against the *same design without the rule*, the rule's own
+# contribution.
+
+# %%
+png = os.path.join(tempfile.mkdtemp(), "platoon_headline.png")
+figure([hbase] + hrows, png)
+display(Image(filename=png))
