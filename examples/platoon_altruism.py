@@ -106,7 +106,7 @@ for off, on in zip(hrows[0::2], hrows[1::2]):
 # The figure: the leader's speed (the line that oscillates about 10.5 m/s is the baseline), the
 # helpers' mean power, the leader's wheel gap (the barrier: at most 0.5 m in the design) and, on
 # the right, the time the rule gains against the *same design without the rule*, the rule's own
-# contribution.
+# contribution: mind that panel's axis, which autoscales to the small gains printed above.
 
 # %%
 png = os.path.join(tempfile.mkdtemp(), "platoon_headline.png")
