@@ -3,6 +3,8 @@ naming a field, or exit 1 with a one-line run message; never a traceback."""
 import importlib.util
 import pathlib
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -37,3 +39,23 @@ def test_cli_fuzz_invariant_catches_a_traceback(monkeypatch):
     monkeypatch.setattr("netalt.scenarios.build", boom, raising=False)
     case = dict(seed=0, scenario="swap2", category="set", mutations=[("dt", 0.01)], full_run=False, text_value=False)
     assert fuzz.run_case(case)["outcome"] == "FAIL"
+
+
+@pytest.mark.xfail(strict=True, raises=IndexError, reason="open campaign finding (fuzz_cli seed 452407, main at "
+                   "209b4a7): platoon goals of width 0 reach the CruiseGoal branch of scenarios/builder.py "
+                   "(goals[0, :, 0]) before the goals-width check; fix: check agents.goals' width against the "
+                   "agents' output size before the certificate is built")
+def test_campaign_finding_452407_goals_of_width_zero_exit_2(tmp_path, capsys):
+    """`netalt run --check` on the platoon with `goals = [[], [], [], []]` (the campaign's TOML case
+    452407: `agents.goals[3][0] = null`, which TOML drops) must exit 2 naming agents.goals."""
+    from netalt.cli import main as cli_main
+    from netalt.scenarios.builtin import get_builtin
+
+    fuzz = _fuzz()
+    spec = get_builtin("platoon-equal")
+    spec["agents"] = dict(spec["agents"], goals=[[], [], [], []])
+    path = tmp_path / "s.toml"
+    path.write_text(fuzz.to_toml(spec))  # the fuzz's own TOML writer, as in the campaign
+    rc = cli_main(["run", str(path), "--check"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "agents.goals" in err, (rc, err)
