@@ -3,8 +3,6 @@ naming a field, or exit 1 with a one-line run message; never a traceback."""
 import importlib.util
 import pathlib
 
-import pytest
-
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -41,10 +39,6 @@ def test_cli_fuzz_invariant_catches_a_traceback(monkeypatch):
     assert fuzz.run_case(case)["outcome"] == "FAIL"
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError, reason="open campaign finding (fuzz_cli seed 452407, main at "
-                   "209b4a7): platoon goals of width 0 reach the CruiseGoal branch of scenarios/builder.py "
-                   "(goals[0, :, 0]) before the goals-width check; fix: check agents.goals' width against the "
-                   "agents' output size before the certificate is built")
 def test_campaign_finding_452407_goals_of_width_zero_exit_2(tmp_path, capsys):
     """`netalt run --check` on the platoon with `goals = [[], [], [], []]` (the campaign's TOML case
     452407: `agents.goals[3][0] = null`, which TOML drops) must exit 2 naming agents.goals."""

@@ -242,6 +242,11 @@ def build(spec, *, batched: bool = False) -> Built:
     B, n = x0.shape[:2]
     team = _team(f0["agents"])
     types = [t for t, _ in team] if isinstance(team, list) else [team]
+    widths = {t.output_dim for t in types}
+    # before the certificate reads the goals (a platoon's CruiseGoal takes goals[0, :, 0])
+    if len(widths) == 1 and goals.shape[2] not in widths:
+        raise ScenarioError(f"agents.goals must have shape (n, p) = ({n}, {widths.pop()}) (p = the agents' output "
+                            f"size), got {goals.shape[1:]}")
     cert = _certificate(fulls, goals, batched, types)
     couplings = [_coupling(c, i, goals[0]) for i, c in enumerate(f0["couplings"])]
     try:
