@@ -367,6 +367,15 @@ def run_family(fam) -> list[dict]:
     return out
 
 
+def state_gap(a: np.ndarray, b: np.ndarray, L: float) -> float:
+    """Largest difference of two state histories ``(T, n, d)``, each step against the larger of
+    the scenario's scale ``L`` and the step's largest state: round-off grows with the states, and
+    a run that reached 8e8 from a scale of 1 (family 66087, cut by run health at that step)
+    differed alone and in its batch by 7e-17 of its states, 4e-8 of its scale."""
+    scale = np.maximum(L, np.abs(b).reshape(b.shape[0], -1).max(axis=1))
+    return float((np.abs(a - b).reshape(a.shape[0], -1).max(axis=1) / scale).max())
+
+
 def check_batch_independence(fam, traj, b) -> tuple[list[str], float]:
     """Scenario ``b`` run alone must give the states it had in the batch (``BATCH_RTOL`` of its
     scale), up to the step where the run-health monitor ended it; and be ended at the same step."""
@@ -384,7 +393,7 @@ def check_batch_independence(fam, traj, b) -> tuple[list[str], float]:
                     f"{one.T if one.cut else None} ({one.cut_reason})")
     k = min(T, one.T) + 1
     L = 1 + max(float(np.abs(traj.x[0, b]).max()), float(np.abs(traj.goals[b]).max()))
-    gap = float(np.abs(one.x[:k, 0] - traj.x[:k, b]).max()) / L if k else 0.0
+    gap = state_gap(one.x[:k, 0], traj.x[:k, b], L) if k else 0.0
     if gap > BATCH_RTOL:
         errs.append(f"scenario {b}: alone its states differ from the batch's by {gap:.3g} of its scale")
     return errs, gap

@@ -184,3 +184,18 @@ def test_stress_family_57033_shortfall_is_the_look_ahead_turn():
     turn = fd.turn_allowance(fam, traj, 0, traj.T)
     assert turn < 0.02 * D
     assert fd._check_barrier(fam, filt, traj, 0, traj.T, {}) == []
+
+
+def test_batch_gap_is_measured_against_the_states_own_size():
+    """The batch-independence check's gap: a real difference (1e-6 of the scale at states of
+    size 1) is far above BATCH_RTOL; round-off of states that grew to 8e8 (one ulp of them, 1e-7
+    of a scale of 1) is not, because each step is measured against its own largest state."""
+    x = np.ones((3, 2, 2))
+    moved = x.copy()
+    moved[2, 1, 0] += 1e-6
+    assert fd.state_gap(moved, x, 2.0) > 100 * fd.BATCH_RTOL
+    big = np.full((3, 2, 2), 8.35e8)
+    nudged = big.copy()
+    nudged[2, 0, 1] = np.nextafter(big[2, 0, 1], np.inf)
+    assert fd.state_gap(nudged, big, 2.0) < 1e-15
+    assert np.abs(nudged - big).max() / 2.0 > fd.BATCH_RTOL  # the old measure flagged it
