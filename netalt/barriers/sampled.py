@@ -5,7 +5,8 @@ the outputs' velocities there: it sees every output move on the straight line al
 velocity.  The simulation holds each input over ``dt``; an output whose velocity turns under a
 held input ends off that line.  For a unicycle's look-ahead point under ``(v, omega)`` held, the
 point moves at the constant speed ``s = |(v, l omega)|`` while its velocity turns at ``omega``
-(``y'' = omega J y'``), so it ends at most ``delta = min(s |omega| dt^2 / 2, 2 s dt)`` from the line.
+(``y'' = omega J y'``), so it ends at most ``delta = s |omega| dt^2 / 2`` from the line (the
+chord bound ``2 s dt``, smaller once ``|omega| dt > 4``, is not used: the margin is conservative there).
 
 Along the straight lines ``h`` is convex for the built-in barriers (``h = |e|^2 - D^2``:
 ``h'' = 2 |e'|^2 >= 0``; walls are linear), so ``h_line(dt) >= h + dt h'``.  The true
