@@ -44,6 +44,7 @@ from fuzz_seeds import campaign_args, finish, log_case  # noqa: E402
 from netalt import (DoubleIntegrator, GoToGoal, HamiltonFilter, InputBounds, LookaheadGoal, MinNormCLF, Network,  # noqa: E402
                     QuadraticGoal, Repulsion, RuleOptions, SimulationError, SingleIntegrator, Unicycle, simulate)
 from netalt.barriers import PairwiseDistance  # noqa: E402
+from netalt.threads import use_threads  # noqa: E402
 
 F64 = torch.float64
 #: where a value goes: (owner, parameter); the owner's name and the parameter name may be named
@@ -195,6 +196,9 @@ def judge(case) -> tuple[str, list[str]]:
 
 def main(argv=None) -> int:
     args, seeds = campaign_args(argv, __doc__.splitlines()[0], cases=500)
+    # teams of 2-5 agents: one thread unless NETALT_THREADS says otherwise (netalt.threads; the
+    # default threads oversubscribe such small batched ops, docs/performance.md "Threads")
+    use_threads(5)
     counts, fails, t0 = {}, [], time.time()
     for seed in seeds:
         case = draw(seed)

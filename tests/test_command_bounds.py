@@ -13,7 +13,8 @@ import pytest
 import torch
 from scipy.optimize import minimize
 
-from netalt import HamiltonFilter, InputBounds, Network, QuadraticGoal, Repulsion, SingleIntegrator, Unicycle, simulate
+from netalt import (DoubleIntegrator, HamiltonFilter, InputBounds, LookaheadGoal, Network, QuadraticGoal, Repulsion,
+                    SingleIntegrator, Unicycle, simulate)
 from netalt.filter import _in_command
 from netalt.scenarios import ScenarioError, apply_overrides, build, get_builtin, validate_spec
 
@@ -89,6 +90,31 @@ def test_command_is_u_plus_induced_input():
     want = torch.zeros(net.n, 2, dtype=F64).index_add(0, e.dst, pair)
     assert e.num_edges > 0
     torch.testing.assert_close((T @ u_n[0].unsqueeze(-1)).squeeze(-1), want)
+
+
+@pytest.mark.parametrize("on", ["input", "command"])
+def test_double_integrator_total_command_within_box(on):
+    """Issue 10's other induced case: double integrators whose repulsion becomes an acceleration
+    command (``velocity_to_input``: ``(v - x_vel) / tau``). Four on a ring of 0.3 under
+    ``|a| <= 0.5``: with "command" every total command is in the box while the filtered input
+    alone leaves it (measured 1.84); with "input" ``u`` is in it and the total reaches 0.83."""
+    n = 4
+    ang = torch.arange(n, dtype=F64) * 2 * math.pi / n
+    pos = torch.stack([0.3 * torch.cos(ang), 0.3 * torch.sin(ang)], -1)
+    x0 = torch.cat([pos, torch.zeros(n, 2, dtype=F64)], -1)
+    net = Network(DoubleIntegrator(), n=n, couplings=[Repulsion(0.1, 0.5)], certificate=LookaheadGoal(-pos, tau=0.5))
+    filt = HamiltonFilter(net, weights=[1.0 + k for k in range(n)], dt=0.01,
+                          bounds=InputBounds("box", lower=-0.5, upper=0.5), bounds_on=on)
+    tr = simulate(filt, x0, steps=12)
+    assert not tr.cut
+    over_u = float(np.abs(tr.u).max()) - 0.5
+    over_cmd = float(np.abs(tr.command).max()) - 0.5
+    if on == "command":
+        assert over_cmd <= 1e-9 and over_u > 0.1
+        feas = tr.feasible.astype(bool)
+        assert feas.all() and float(tr.rule_lhs.max()) <= 1e-8
+    else:
+        assert over_u <= 1e-9 and over_cmd > 0.1
 
 
 @pytest.mark.parametrize("on", ["input", "command"])
