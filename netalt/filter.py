@@ -323,7 +323,8 @@ def _check_input_reaches_certificate(net: Network, nominal: NominalController, r
         f"{' ...' if len(agents) > 10 else ''} ({type(net.certificate).__name__} does not see the input: relative "
         f"degree two or more), so {who}. Fix: a certificate that sees the input, e.g. LookaheadGoal(goals, tau=0.5) "
         "for double integrators (certificate.type = \"lookahead\" in a scenario), or a nominal controller of your "
-        "own that does not divide by L_g V (with rule.order = \"second\")"
+        "own that does not divide by L_g V (with rule.order = \"second\" and input bounds: without bounds that rule "
+        "asks for unbounded inputs where an agent passes its goal at speed)"
     )
 
 

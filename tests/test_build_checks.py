@@ -2,6 +2,7 @@
 filter is built, with the fix in the message, instead of a run that never sets off or blows up."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -72,3 +73,26 @@ def test_scenario_rejected_with_exit_code_2(tmp_path, capsys):
     assert main(["run", str(toml), "--out", str(tmp_path / "o"), "--quiet", "--no-figures"]) == 2
     err = capsys.readouterr().err
     assert "L_g V = 0" in err and 'certificate.type = "lookahead"' in err
+
+
+def test_second_order_rule_on_a_position_goal_needs_bounds():
+    """What the message's second fix means (docs/custom_dynamics.md): one double integrator,
+    QuadraticGoal on its position, GoToGoal, the second-order rule. Without bounds the rule asks
+    for e.u <= -|v|^2 - ... as the agent passes its goal at speed; the input grows without bound
+    and the run-health monitor cuts the run (measured: step 222 of 300, |u| = 1.04e4). With
+    |u| <= 1 the same agent reaches its goal, through steps where the rule is infeasible."""
+    from netalt.metrics import compute_metrics
+    from netalt.scenarios import build
+
+    spec = {"dt": 0.01, "steps": 300, "nominal": {"type": "goto"},
+            "agents": {"type": "double_integrator", "initial": [[-1.0, 0.1, 0.0, 0.0]], "goals": [[1.0, 0.1]]},
+            "bounds": {"kind": "none"}}
+    b = build(spec)
+    tr = simulate(b.filter, b.x0, steps=b.steps, progress=False)
+    assert tr.cut and tr.cut_reason.startswith("run health: input_growth") and tr.T < 300
+    assert not compute_metrics(tr)["all_arrived"]
+    b = build({**spec, "steps": 1000, "bounds": {"kind": "norm", "radius": 1.0}})
+    tr = simulate(b.filter, b.x0, steps=b.steps, progress=False)
+    m = compute_metrics(tr)
+    assert not tr.cut and m["all_arrived"] and m["final_distance"][0] < 0.05
+    assert float(np.linalg.norm(tr.u, axis=-1).max()) <= 1.0 + 1e-9 and not tr.feasible.all()
