@@ -34,10 +34,11 @@ import torch
 
 from ._common import Problem
 from ._scale import binary_exponent as _exp
+from ._search import smallest_feasible, smallest_feasible_newton
 from ._scale import times_pow2 as _ld
 
 __all__ = ["solve_unbounded", "smallest_feasible", "smallest_feasible_newton", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
-           "fixed_sum"]
+           "fixed_sum", "eigenbasis_answer", "second_order"]
 
 _EXP_LO = -1000  # lam |d_0| = 1e-301: below this the answer is u_t to the last bit
 _EXP_HI = 60  # 1 + lam d_0 = 9e-19: beyond float64's resolution of the interval's end
@@ -49,6 +50,9 @@ _SECOND_ORDER_TOL = 1e-9
 #: 467 indefinite rules of one step of the benchmark's 512 unicycles, which then fell back to
 #: the convexified rule (and its bisection)
 _STOP = 2.0**-52
+_PSD_EXP_HI = 500  # a PSD rule's multiplier (scaled units) up to 2^500
+_PSD_STOP = 2.0**-48  # and Newton's stopping band there
+_PD = 2.0**-20  # a PSD rule whose scaled eigenvalues are all at least this takes Newton
 
 
 def _sum(x: torch.Tensor) -> torch.Tensor:
@@ -95,189 +99,152 @@ def scaled_eig(P: Problem, eig=None):
     return _ld(d1, -ec), V, a1, _ld(q1, -ec), _ld(P.s, -ec), es, ec
 
 
-def _y_den(rho, d, a, q):
-    """``(y(lam), 1 + lam d)`` (scaled units, ``(N, m)`` each) at ``lam |d_0| = rho / (1 +
-    rho)``: then ``1 + lam d_0 = 1 / (1 + rho)`` and every ``1 + lam d_i`` come without
-    cancellation, however close the multiplier is to the end of its interval."""
-    mu, nu = rho / (1 + rho), 1 / (1 + rho)
+def _y_den(rho, d, a, q, ind=True):
+    """``(y, 1 + lam d, f)`` (scaled units; ``y`` and ``1 + lam d`` ``(N, m)``, ``f`` ``(N,)``:
+    ``dg/dt = -sum_i grad_i^2 / (1 + lam d_i) / f``) at the search variable ``t = rho``.
+    Rows ``ind`` (``True``: all): the original indefinite rule, ``lam |d_0| = rho / (1 + rho)``:
+    then ``1 + lam d_0 = 1 / (1 + rho)`` and every ``1 + lam d_i`` come without cancellation,
+    however close the multiplier is to the end of its interval. Other rows (``False``: all): a
+    PSD rule (the convexified one of ``_spectral``), ``lam = t``. ``ind`` may be ``(N,)`` bool:
+    each row its own parametrisation, with the numbers of a batch of its kind alone
+    (``1 + (t (d - 0)) / 1`` is ``1 + t d`` to the last bit)."""
+    if ind is False:
+        den = 1 + rho.unsqueeze(-1) * d
+        return (a - 0.5 * rho.unsqueeze(-1) * q) / den, den, torch.full_like(rho, 2.0)
+    t1 = 1 + rho
+    mu, nu = rho / t1, 1 / t1
     dn = -d[:, 0]  # |d_0|
+    c = d[:, :1]
+    if ind is not True:
+        one = torch.ones_like(rho)
+        mu, nu, dn, t1 = torch.where(ind, mu, rho), torch.where(ind, nu, one), torch.where(ind, dn, one), torch.where(ind, t1, one)
+        c = torch.where(ind.unsqueeze(-1), c, torch.zeros_like(c))
     lam = mu / dn
-    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - d[:, :1]) / dn.unsqueeze(-1)  # 1 + lam d_i > 0
-    return (a - 0.5 * lam.unsqueeze(-1) * q) / den, den
+    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - c) / dn.unsqueeze(-1)  # 1 + lam d_i > 0
+    return (a - 0.5 * lam.unsqueeze(-1) * q) / den, den, 2 * dn * t1 * t1
 
 
-def _y_of(rho, d, a, q):
-    """``y(lam)`` of :func:`_y_den`."""
-    return _y_den(rho, d, a, q)[0]
+def _y_of(rho, d, a, q, ind=True):
+    """``y`` of :func:`_y_den`."""
+    return _y_den(rho, d, a, q, ind)[0]
 
 
 def _g(y, d, q, s):
     return _sum(d * y * y) + _sum(q * y) + s
 
 
-def _g_at(rho, d, a, q, s):
-    """The rule's value at ``y(rho)``, ``(N,)``."""
-    return _g(_y_of(rho, d, a, q), d, q, s)
+def _g_at(rho, d, a, q, s, ind=True):
+    """The rule's value at ``y(rho)`` (:func:`_y_den`), ``(N,)``."""
+    return _g(_y_of(rho, d, a, q, ind), d, q, s)
 
 
-def smallest_feasible(g_at, args, *, exp_lo: int, exp_hi: int, bisections: int) -> torch.Tensor:
-    """Per agent, the smallest ``t`` in ``[2^exp_lo, 2^exp_hi]`` with ``g_at(t, *args) <= 0``
-    (``g_at`` decreasing in ``t``; ``2^exp_hi`` where none): the binary exponent by bisection
-    (powers of two, exact), then ``t`` within its octave by ``bisections`` halvings. ``args[0]``
-    fixes the batch ``(N, ...)``, dtype and device. Only ``+, *, /`` (correctly rounded in
-    every code path), so an agent's answer does not depend on its batch. Returns ``(N,)``."""
-    ref = args[0]
-    one = torch.ones(ref.shape[0], dtype=ref.dtype, device=ref.device)
-    klo = torch.full_like(one, float(exp_lo))
-    khi = torch.full_like(one, float(exp_hi))
-    while bool((khi - klo > 1).any()):
-        kmid = torch.floor(0.5 * (klo + khi))
-        ok = g_at(torch.ldexp(one, kmid), *args) <= 0
-        khi, klo = torch.where(ok, kmid, khi), torch.where(ok, klo, kmid)
-    lo, hi = torch.ldexp(one, klo), torch.ldexp(one, khi)
-    for _ in range(bisections):
-        mid = 0.5 * (lo + hi)
-        ok = g_at(mid, *args) <= 0
-        hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
-    return hi
-
-
-def _g_and_slope(rho, d, a, q, s):
+def _g_and_slope(rho, d, a, q, s, ind=True):
     """The rule's value at ``y(rho)`` (the same numbers as :func:`_g_at`) and its derivative
-    in ``rho``: ``dphi/dlam = -sum_i grad_i^2 / (2 (1 + lam d_i))`` times ``dlam/drho = 1 /
-    (|d_0| (1 + rho)^2)``, a sum of non-negative terms (no cancellation). Each ``(N,)``."""
-    y, den = _y_den(rho, d, a, q)
-    dn = -d[:, 0]
+    in ``rho``: ``dphi/dlam = -sum_i grad_i^2 / (2 (1 + lam d_i))`` times ``dlam/drho`` (``1 /
+    (|d_0| (1 + rho)^2)`` for the indefinite rule), a sum of non-negative terms (no
+    cancellation), and the size of g's terms. Each ``(N,)``."""
+    y, den, f = _y_den(rho, d, a, q, ind)
     grad = 2 * d * y + q
-    slope = -_sum(grad * grad / den) / (2 * dn * (1 + rho) * (1 + rho))
+    slope = -_sum(grad * grad / den) / f
     dyy, qy = d * y * y, q * y  # the terms of g (|d| y y = |d y y|: a sign is exact)
     return _sum(dyy) + _sum(qy) + s, slope, _sum(dyy.abs()) + _sum(qy.abs()) + s.abs()
 
 
-_SPACINGS = (128, 16, 1)  # exponent spacings of the bracket's grids (each divides the one before)
-_GRID_ROWS = 2**16  # rows of one grid evaluation (agents times exponents): chunks bound the memory
+def _g_at_psd(lam, d, a, q, s):
+    """:func:`_g_at` of a PSD rule (``lam = t``: ``_spectral``'s convexified rule)."""
+    return _g_at(lam, d, a, q, s, False)
 
 
-def _values_at(g_at, args, k: torch.Tensor) -> torch.Tensor:
-    """``g_at(2^k[i, j], *args[i])``: ``k: (N, K)`` exponents -> ``(N, K)``; each agent's rows
-    repeated ``K`` times (``g_at`` works row by row: the same numbers as one call per
-    exponent), in chunks of at most :data:`_GRID_ROWS` rows."""
-    N, K = k.shape
-    per = max(1, _GRID_ROWS // K)
-    out = []
-    for i in range(0, N, per):
-        sl = slice(i, min(N, i + per))
-        kk = k[sl]
-        rep = [a[sl].repeat_interleave(K, 0) for a in args]
-        out.append(g_at(torch.ldexp(torch.ones_like(kk), kk).reshape(-1), *rep).reshape(kk.shape))
-    return torch.cat(out, 0) if len(out) > 1 else out[0]
+def _g_and_slope_psd(lam, d, a, q, s):
+    """:func:`_g_and_slope` of a PSD rule."""
+    return _g_and_slope(lam, d, a, q, s, False)
 
 
-def _exponent_bracket(g_at, args, one, exp_lo: int, exp_hi: int):
-    """Per agent, ``2^k`` infeasible and ``2^(k+1)`` feasible, ``k`` in ``[exp_lo, exp_hi)``
-    (``k + 1`` the smallest exponent found feasible), with the rule's values at both ends; where
-    ``2^exp_lo`` is feasible, ``lo = 2^exp_lo`` with its value (``<= 0``), where none is,
-    ``hi = 2^exp_hi`` with its value (``> 0``). Found on grids of exponents: every
-    ``_SPACINGS[0]``-th one, then every ``_SPACINGS[1]``-th in the interval where the first
-    feasible lies, and so on to every one: three batched evaluations (34 points per agent) in
-    place of the ~11 in sequence of a bisection of the exponent (the same bracket where
-    ``g(2^k)`` decreases with ``k``, which it does up to the rounding of ``g`` at its root).
-    Exponents are exact powers of two and only an agent's own values decide: no dependence on
-    the batch. Returns ``(lo, hi, f_lo, f_hi)``, each ``(N,)``."""
-    N = one.shape[0]
-    rows = torch.arange(N, device=one.device)
-    coarse = torch.tensor(list(range(exp_lo, exp_hi, _SPACINGS[0])) + [exp_hi], dtype=one.dtype, device=one.device)
-    pts, v = coarse.expand(N, -1), _values_at(g_at, args, coarse.expand(N, -1))
-    base = bval = None  # the last point before the first feasible one (infeasible) and its value
-    low = None
-    for level, step in enumerate(_SPACINGS):
-        if level:
-            width = _SPACINGS[level - 1] // step
-            pts = torch.minimum(base.unsqueeze(1) + step * torch.arange(1, width + 1, dtype=one.dtype,
-                                                                        device=one.device), top.unsqueeze(1))
-            v = _values_at(g_at, args, pts)
-        ff = v <= 0
-        i = torch.where(ff.any(1), ff.to(torch.int8).argmax(1), torch.full_like(rows, pts.shape[1] - 1))
-        prev = (i - 1).clamp(min=0)
-        if level == 0:
-            low = i == 0  # 2^exp_lo itself feasible
-            base, bval = pts[rows, prev], v[rows, prev]
-        else:
-            base, bval = torch.where(i > 0, pts[rows, prev], base), torch.where(i > 0, v[rows, prev], bval)
-        top, tval = pts[rows, i], v[rows, i]
-    klo = torch.where(low, coarse[0].expand(N), base)
-    flo = torch.where(low, tval, bval)
-    khi = torch.where(low, klo + 1, top)
-    return torch.ldexp(one, klo), torch.ldexp(one, khi), flo, torch.where(low, flo, tval)
+def _multiplier(d, a, q, s, ind, live, newton, bisect):
+    """Per agent ``live``, the smallest ``t`` with ``g(y(t)) <= 0`` (:func:`_y_den`'s
+    parametrisation of row kind ``ind``): by ``newton`` (``smallest_feasible_newton``) on the
+    indefinite rules (``t`` up to ``2^_EXP_HI``, stopping within ``_STOP``) and on the PSD ones
+    whose scaled eigenvalues are all at least ``_PD`` (``2^_PSD_EXP_HI``, the default stop), by
+    ``bisect`` (``smallest_feasible``) on the other PSD ones (a rank-deficient or nearly so
+    ``H+`` whose feasible set lies 1e15 away is certified only at the bisection's last-bit
+    root). 1 for the other agents. Each agent's own rule decides: no dependence on the batch."""
+    t = torch.ones_like(s)
+    kinds = torch.ones_like(live) if ind is True else torch.zeros_like(live) if ind is False else ind
+    pd = d[:, 0] >= _PD
+    for mask, by_newton in ((live & (kinds | pd), True), (live & ~kinds & ~pd, False)):
+        idx = mask.nonzero().squeeze(-1)
+        if not idx.numel():
+            continue
+        full = idx.numel() == s.numel()
+        args = (d, a, q, s) if full else (d[idx], a[idx], q[idx], s[idx])
+        k = kinds if full else kinds[idx]
+        if not by_newton:
+            val = bisect(_g_at_psd, args, exp_lo=_EXP_LO, exp_hi=_PSD_EXP_HI, bisections=_BISECTIONS)
+        elif bool(k.all()):
+            val = newton(_g_at, _g_and_slope, args, exp_lo=_EXP_LO, exp_hi=_EXP_HI, max_steps=_BISECTIONS, stop=_STOP)
+        elif not bool(k.any()):
+            val = newton(_g_at_psd, _g_and_slope_psd, args, exp_lo=_EXP_LO, exp_hi=_PSD_EXP_HI, max_steps=_BISECTIONS)
+        else:  # both kinds in one search: each row its own end and stopping band
+            ends = torch.where(k, _EXP_HI, _PSD_EXP_HI)
+            stop = torch.full_like(s[idx], _PSD_STOP).masked_fill(k, _STOP)
+            val = newton(_g_at, _g_and_slope, args + (k,), exp_lo=_EXP_LO, exp_hi=ends, max_steps=_BISECTIONS, stop=stop)
+        t = val if full else t.index_put((idx,), val)
+    return t
 
 
-def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """``lo`` and ``hi`` are adjacent doubles (or equal): their midpoint rounds to one of them."""
-    mid = 0.5 * (lo + hi)
-    return (mid == lo) | (mid == hi)
+def _hard_case(y, gy, d, a, q, hard):
+    """``y`` completed along the eigenvector of ``d_0`` where ``hard`` (``g(y) = gy > 0`` at the
+    end of the multiplier's interval): ``g(y + tau e_0) = gy + b tau + d_0 tau^2 = 0`` with
+    ``d_0 < 0 < gy`` has two real roots (either is optimal; the one with the smaller
+    objective is taken, which also settles the near-hard case)."""
+    d0 = d[:, 0]
+    b = 2 * d0 * y[:, 0] + q[:, 0]
+    root = torch.sqrt(b * b - 4 * d0 * gy.clamp(min=0))
+    qq = -0.5 * (b + torch.where(b >= 0, root, -root))
+    t1 = qq / d0
+    t2 = gy / torch.where(qq != 0, qq, torch.ones_like(qq))
+    c0 = y[:, 0] - a[:, 0]
+    tau = torch.where(t1 * (t1 + 2 * c0) <= t2 * (t2 + 2 * c0), t1, t2)  # the objective's change
+    y = y.clone()
+    y[:, 0] = torch.where(hard, y[:, 0] + tau, y[:, 0])
+    return y
 
 
-def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi: int, max_steps: int,
-                             stop: float = 2.0**-48) -> torch.Tensor:
-    """:func:`smallest_feasible` (the same answer: the smallest double ``t`` with ``g_at(t,
-    *args) <= 0``, up to the rounding of ``g`` near its root), with Newton steps
-    within the octave instead of bisections: the exponent is bracketed (two batched
-    evaluations on a grid, :func:`_exponent_bracket`), then Newton on the bracket ``[lo, hi]`` (``g(lo) > 0 >= g(hi)``), each step at least an
-    ulp and a quarter of ``stop`` times g's size over its slope towards the root (so that the other end
-    closes in once Newton has converged, where g is rounding noise), a
-    bisection where it leaves the bracket, where the step did not halve in two steps (rounding
-    noise in ``g`` near its root, a kink), in the last 8 ulps and after ``max_steps``, until
-    ``lo`` and ``hi`` are adjacent doubles or a feasible point's ``g`` is within its rounding
-    (``stop`` times the size of its terms) of 0. ``g_slope(t, *args)``: ``(g, dg/dt, size of
-    g's terms)``, with ``g`` the same numbers as ``g_at`` (:func:`_g_and_slope`). (Measured
-    against the bisection on the indefinite rules: answers within 1e-14 relative, 4-6 Newton
-    steps on the unicycles' rules; the eigenbasis solve of a convexified rule keeps the
-    bisection: its far feasible sets, ``|y| ~ 1e15``, are certified only at the bisection's
-    last-bit root.)
-    Only ``+, *, /`` and an agent's own values decide its steps (an agent whose bracket is
-    closed is frozen), so its answer does not depend on its batch. Returns ``(N,)``."""
-    one = torch.ones(args[0].shape[0], dtype=args[0].dtype, device=args[0].device)
-    lo, hi, flo, fhi = _exponent_bracket(g_at, args, one, exp_lo, exp_hi)
-    low_ok = flo <= 0  # 2^exp_lo feasible: 2^exp_lo, as the bisection gives
-    hi = torch.where(low_ok, lo, hi)
-    done = low_ok | ~(fhi <= 0) | _adjacent(lo, hi)  # ~(fhi <= 0): none feasible, 2^exp_hi
-    t = (lo * fhi - hi * flo) / (fhi - flo)  # the first point: false position
-    # (every later point lies strictly inside its agent's bracket: Newton's where it does, else
-    # the midpoint of a bracket that is not closed)
-    t = torch.where(torch.isfinite(t) & (t > lo) & (t < hi), t, 0.5 * (lo + hi))
-    steps = [hi - lo] * 2  # the last two step lengths
-    for it in range(4 * max_steps):
-        if bool(done.all()):
-            break
-        f, fp, size = g_slope(t, *args)
-        feas, live = f <= 0, ~done
-        ok, no = feas & live, live & ~feas
-        hi, lo = torch.where(ok, t, hi), torch.where(no, t, lo)
-        mid = 0.5 * (lo + hi)
-        # closed (adjacent doubles: the midpoint rounds to an end), or a feasible point whose
-        # value is within the rounding of g of 0 (the root is then within that rounding over
-        # the slope of it: bisecting on would be choosing between doubles whose g differ by
-        # rounding only)
-        done = done | (mid == lo) | (mid == hi) | ok & (f >= -stop * size)
-        tiny = hi * 2.0**-52
-        # Newton, at least an ulp, and a quarter of the stopping band (g's rounding) over its
-        # slope, towards the root: past it once Newton has converged, into the band where g
-        # rounds to about 0 (with a push wider than the band, 2^-50 for a band of 2^-52, the
-        # steps jumped over it: 9 steps on the benchmark's 512 unicycles instead of 7)
-        push = torch.maximum(tiny, (0.25 * stop) * size / fp.abs())
-        push = torch.where(torch.isfinite(push), push, tiny)
-        nt = t - f / fp
-        nt = torch.where(ok, torch.minimum(nt, t - push), torch.maximum(nt, t + push))
-        step = (nt - t).abs()
-        if it >= max_steps:
-            bisect = torch.ones_like(done)
-        else:
-            bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | (hi - lo <= 8 * tiny)
-            if it >= 2:  # slow: the step did not halve in two steps
-                bisect = bisect | (step > 0.5 * steps[0])
-        t = torch.where(bisect, mid, nt)
-        steps = [steps[1], torch.where(bisect, 0.5 * (hi - lo), step)]
-    return hi
+def eigenbasis_answer(P: Problem, ind, *, newton, bisect, eig=None, skip=None):
+    """Every agent's answer over ``R^m`` (no ``U``, no rows) in its rule's eigenbasis: rows
+    ``ind`` (``True``: all; ``(N,)`` bool) the global minimiser of the original rule with an
+    indefinite ``H`` (:func:`solve_unbounded`), the others the minimiser for a PSD rule
+    (``eig``: its eigen-data, ``eigh(P.H)`` with the eigenvalues clipped at 0 for
+    ``_spectral``'s convexified rule) or, where its value stays positive, the closest minimiser
+    of the rule's value. ``newton``, ``bisect``: the searches (:func:`_multiplier`); agents
+    ``skip`` ((N,) bool) are not searched (their answer is the caller's).
+
+    Returns ``(u (N, m), hard (N,), found (N,), inactive (N,))``: the hard case (completed
+    along the eigenvector of the most negative eigenvalue), a root found (or ``u_t`` feasible
+    in the eigenbasis: ``inactive``)."""
+    d, V, a, q, s, es, _ = scaled_eig(P, eig)
+    inactive = _g(a, d, q, s) <= 0
+    # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf) (or lam itself for a PSD rule): its binary
+    # exponent bracketed (powers of two, exact), then rho itself within its octave by Newton;
+    # only +, *, / (correctly rounded in every code path: transcendental functions may round
+    # differently in torch's vectorised and scalar loops, i.e. for another batch size)
+    live = ~inactive if skip is None else ~inactive & ~skip
+    t = _multiplier(d, a, q, s, ind, live, newton, bisect)
+    kinds = ind if isinstance(ind, torch.Tensor) else bool(ind)
+    y = _y_of(t, d, a, q, kinds)
+    gy = _g(y, d, q, s)
+    found = inactive | (gy <= 0)
+    hard = (gy > 0) & live & (kinds if isinstance(kinds, torch.Tensor) else kinds)
+    if bool(hard.any()):
+        y = _hard_case(y, gy, d, a, q, hard)
+    y = torch.where(inactive.unsqueeze(-1), a, y)
+    if kinds is not True:  # a PSD rule without a root: y_i = -q_i / (2 d_i) on d_i > 0, a_i on its null space
+        pos = d > 0
+        yv = torch.where(pos, -q / torch.where(pos, 2 * d, torch.ones_like(d)), a)
+        y = torch.where((found | kinds).unsqueeze(-1) if kinds is not False else found.unsqueeze(-1), y, yv)
+    u = _ld(_sum(V * y.unsqueeze(-2)), es)
+    u = torch.where(inactive.unsqueeze(-1), P.u_nom, u)
+    return u, hard, found, inactive
 
 
 def solve_unbounded(P: Problem):
@@ -290,53 +257,31 @@ def solve_unbounded(P: Problem):
     hard : torch.Tensor of bool, shape (N,)
         The hard case (completed along the eigenvector of the most negative eigenvalue).
     """
-    d, V, a, q, s, es, _ = scaled_eig(P)
-    inactive = _g(a, d, q, s) <= 0
-    # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf): its binary exponent by bisection (powers
-    # of two, exact), then rho itself within its octave by Newton; only +, *, / (correctly
-    # rounded in every code path: transcendental functions may round differently in torch's
-    # vectorised and scalar loops, i.e. for another batch size)
-    hi = smallest_feasible_newton(_g_at, _g_and_slope, (d, a, q, s), exp_lo=_EXP_LO, exp_hi=_EXP_HI,
-                                  max_steps=_BISECTIONS, stop=_STOP)
-    y = _y_of(hi, d, a, q)
-    gy = _g(y, d, q, s)
-    hard = (gy > 0) & ~inactive
-    if bool(hard.any()):
-        # g(y + tau e_0) = gy + b tau + d_0 tau^2 = 0 with d_0 < 0 < gy: two real roots
-        d0 = d[:, 0]
-        b = 2 * d0 * y[:, 0] + q[:, 0]
-        root = torch.sqrt(b * b - 4 * d0 * gy.clamp(min=0))
-        qq = -0.5 * (b + torch.where(b >= 0, root, -root))
-        t1 = qq / d0
-        t2 = gy / torch.where(qq != 0, qq, torch.ones_like(qq))
-        cost = lambda t: t * (t + 2 * (y[:, 0] - a[:, 0]))  # noqa: E731  (objective change)
-        tau = torch.where(cost(t1) <= cost(t2), t1, t2)
-        y = y.clone()
-        y[:, 0] = torch.where(hard, y[:, 0] + tau, y[:, 0])
-    y = torch.where(inactive.unsqueeze(-1), a, y)
-    u = _ld(_sum(V * y.unsqueeze(-2)), es)
-    u = torch.where(inactive.unsqueeze(-1), P.u_nom, u)
+    u, hard, _, _ = eigenbasis_answer(P, True, newton=smallest_feasible_newton, bisect=smallest_feasible)
     return u, hard
 
 
 def verify(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
     """``(N,)`` bool: ``u`` is the certified global minimiser of the original rule over
     ``R^m``: the KKT certificate of the rule as given (relative ``tol``: the rule's value,
-    ``lam >= 0``, stationarity, complementarity) and the second-order condition
-    ``I + lam H >= 0`` (its least eigenvalue ``1 + lam d_0 >= -1e-9 (1 + lam |d|_max)``), with
-    ``lam`` fitted from stationarity ``2 (u - u_t) + lam grad g(u) = 0`` by least squares."""
+    ``lam >= 0``, stationarity, complementarity) and :func:`second_order`."""
     from ._certify import certificate
 
-    R = relaxed(P)
-    ok, _ = certificate(R, u, tol)
+    ok, _ = certificate(relaxed(P), u, tol)
+    return ok & second_order(P, u) & torch.isfinite(u).all(-1)
+
+
+def second_order(P: Problem, u: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` bool: the second-order condition of the original rule at ``u``, ``I + lam H >=
+    0`` (its least eigenvalue ``1 + lam d_0 >= -1e-9 (1 + lam |d|_max)``), with ``lam`` fitted
+    from stationarity ``2 (u - u_t) + lam grad g(u) = 0`` by least squares."""
     grad = 2 * torch.einsum("nij,nj->ni", P.H, u) + P.p
     r = 2 * (u - P.u_nom)
     gg = (grad * grad).sum(-1)
     lam = torch.where(gg > 0, -(r * grad).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),
                       torch.zeros_like(gg)).clamp(min=0)
     d = torch.linalg.eigvalsh(P.H)
-    second = 1 + lam * d[:, 0] >= -_SECOND_ORDER_TOL * (1 + lam * d.abs().amax(-1))
-    return ok & second & torch.isfinite(u).all(-1)
+    return 1 + lam * d[:, 0] >= -_SECOND_ORDER_TOL * (1 + lam * d.abs().amax(-1))
 
 
 def _in_set(P: Problem, u: torch.Tensor) -> torch.Tensor:

@@ -22,54 +22,9 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._gtrs import fixed_sum, scaled_eig, smallest_feasible, smallest_feasible_newton
-from ._scale import times_pow2 as _ld
+from ._gtrs import eigenbasis_answer, relaxed, smallest_feasible, smallest_feasible_newton
 
-__all__ = ["solve_convex_unbounded", "kkt_ok"]
-
-_EXP_LO, _EXP_HI = -1000, 500
-_BISECTIONS = 56
-
-
-def _y_of(lam, d, a, q):
-    return (a - 0.5 * lam.unsqueeze(-1) * q) / (1 + lam.unsqueeze(-1) * d)
-
-
-def _g(y, d, q, s):
-    return fixed_sum(d * y * y) + fixed_sum(q * y) + s
-
-
-def _g_at(lam, d, a, q, s):
-    """The rule's value at ``y(lam)``, ``(N,)``."""
-    return _g(_y_of(lam, d, a, q), d, q, s)
-
-
-def _g_and_slope(lam, d, a, q, s):
-    """``g(y(lam))`` (the numbers of :func:`_g_at`), ``dg/dlam = -sum_i grad_i^2 / (2 (1 + lam
-    d_i))`` and the size of g's terms (for ``_gtrs.smallest_feasible_newton``)."""
-    y = _y_of(lam, d, a, q)
-    grad = 2 * d * y + q
-    slope = -0.5 * fixed_sum(grad * grad / (1 + lam.unsqueeze(-1) * d))
-    return _g(y, d, q, s), slope, fixed_sum(d.abs() * y * y) + fixed_sum((q * y).abs()) + s.abs()
-
-
-def _root(d, a, q, s):
-    """Smallest scaled multiplier with ``g(y(lam)) <= 0`` (``2^_EXP_HI`` if none): by Newton
-    (``_gtrs.smallest_feasible_newton``) where every scaled eigenvalue is at least ``2^-20``
-    (``y`` stays within ``2^20`` of the scale), by bisection elsewhere (a rank-deficient or
-    nearly so ``H+`` whose feasible set lies 1e15 away is certified only at the bisection's
-    last-bit root). Each agent's own eigenvalues decide: no dependence on the batch."""
-    lam = torch.empty_like(s)
-    pd = d[:, 0] >= 2.0**-20
-    for mask, newton in ((pd, True), (~pd, False)):
-        idx = mask.nonzero().squeeze(-1)
-        if idx.numel():
-            args = (d[idx], a[idx], q[idx], s[idx])
-            lam[idx] = (smallest_feasible_newton(_g_at, _g_and_slope, args, exp_lo=_EXP_LO, exp_hi=_EXP_HI,
-                                                 max_steps=_BISECTIONS) if newton else
-                        smallest_feasible(_g_at, args, exp_lo=_EXP_LO, exp_hi=_EXP_HI, bisections=_BISECTIONS))
-    return lam
-
+__all__ = ["solve_convex_unbounded", "solve_none", "kkt_ok"]
 
 def kkt_ok(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
     """``(N,)`` bool: KKT of the convexified rule at ``u`` in the matrix form, every residual
@@ -141,39 +96,98 @@ def solve_convex_unbounded(P: Problem, tol: float):
     convexified rule). Returns ``(u (N, m), feasible (N,), infeasible (N,))``: ``feasible``
     marks certified optima, ``infeasible`` certified violation minimisers (fallback 1); the
     other agents are undecided."""
-    from ._certify import certificate, primal_ok
+    from ._certify import certificate
+    from ._general import CERT_TOL
+
+    ev, V = torch.linalg.eigh(P.H)
+    # H+ exactly as _common.convexify builds it (tiny eigenvalues kept: at |u| ~ 1e7 an
+    # eigenvalue of 1e-17 moves stationarity by 1e-7)
+    u, _, found, inactive = eigenbasis_answer(P, False, newton=smallest_feasible_newton, bisect=smallest_feasible,
+                                              eig=(ev.clamp(min=0), V))
+    u = polish(P, u, found & ~inactive)
+    feas = found & certificate(P, u, CERT_TOL)[0]
+    return u, *_convex_verdicts(P, u, feas, found, tol)
+
+
+def _convex_verdicts(P: Problem, u: torch.Tensor, feas: torch.Tensor, found: torch.Tensor, tol: float):
+    """``(feasible, infeasible)`` of the convexified rule's answers ``u`` given the general
+    certificate's verdicts ``feas``: the matrix-form check for the agents it rejects (computed
+    for those only: the same verdicts, row by row); infeasible where no root was ``found``, the
+    rule's least value exceeds tol at its (closed-form) minimiser, whose gradient vanishes
+    there, within the trust ball of docs/solvers.md."""
+    from ._certify import primal_ok
     from ._general import CERT_TOL
     from ._scale import Scaled
 
-    ev, V = torch.linalg.eigh(P.H)
-    ev = ev.clamp(min=0)  # H+ exactly as _common.convexify builds it (tiny eigenvalues kept:
-    # at |u| ~ 1e7 an eigenvalue of 1e-17 moves stationarity by 1e-7)
-    d, V, a, q, s, es, _ = scaled_eig(P, (ev, V))
-    inactive = _g(a, d, q, s) <= 0
-    lam = _root(d, a, q, s)
-    y = _y_of(lam, d, a, q)
-    found = inactive | (_g(y, d, q, s) <= 0)
-    y = torch.where(inactive.unsqueeze(-1), a, y)
-    pos = d > 0
-    yv = torch.where(pos, -q / torch.where(pos, 2 * d, torch.ones_like(d)), a)
-    y = torch.where(found.unsqueeze(-1), y, yv)
-    u = _ld(fixed_sum(V * y.unsqueeze(-2)), es)
-    u = torch.where(inactive.unsqueeze(-1), P.u_nom, u)
-    u = polish(P, u, found & ~inactive)
-    feas = found & certificate(P, u, CERT_TOL)[0]
-    # the matrix-form check for the agents the general certificate rejects (computed for
-    # those only: the same verdicts, row by row)
     redo = (found & ~feas).nonzero().squeeze(-1)
     if redo.numel():
+        feas = feas.clone()
         feas[redo] = kkt_ok(P.subset(redo), u[redo], CERT_TOL)
     if bool(found.all()):  # the infeasible verdict below needs ~found
-        return u, feas, torch.zeros_like(feas)
-    # infeasible: the rule's least value exceeds tol at its (closed-form) minimiser, whose
-    # gradient vanishes there, within the trust ball of docs/solvers.md
+        return feas, torch.zeros_like(feas)
     gv = P.rule(u, convex=True)
     grad = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
     gsz = 2 * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs()) + P.p.abs()
     flat = (grad.abs() <= 1e-10 * gsz.amax(-1, keepdim=True)).all(-1)
     near = (u - P.u_nom).norm(dim=-1) <= Scaled(P).trust_radius()
     infeas = ~found & flat & near & (gv > tol) & ~primal_ok(P, u, CERT_TOL) & torch.isfinite(u).all(-1)
-    return u, feas, infeas
+    return feas, infeas
+
+
+def _rows(P: Problem, mask: torch.Tensor):
+    """``(idx, P.subset(idx))`` of the agents ``mask`` (``P`` itself, ``idx = None``, when it is all of them)."""
+    if bool(mask.all()):
+        return None, P
+    idx = mask.nonzero().squeeze(-1)
+    return idx, P.subset(idx)
+
+
+def solve_none(P: Problem, original: torch.Tensor, tol: float):
+    """Agents of ``P`` (``kind='none'``, no rows) in one batch: the agents ``original`` (an
+    indefinite ``H``) on the original rule, as ``_gtrs.exact_indefinite`` answers them (``u_t``
+    where it meets the rule, else the GTRS answer where it is verified), the others (a PSD
+    ``H``, whose convexified rule is the rule itself: ``Hc = H`` to the last bit) as
+    :func:`solve_convex_unbounded`. One eigendecomposition, one multiplier search and one
+    certificate for all of them: each agent's numbers are those of a batch of its own kind
+    (every step works row by row), so the answers and verdicts are the same as the two solves
+    apart, at the fixed cost of one.
+
+    Returns ``(u (N, m), original_ok (N,), feasible (N,), infeasible (N,))``: the proven global
+    optima of the original rule (``original`` agents), the certified optima and violation
+    minimisers of the convexified rule (the others).
+    """
+    from ._certify import certificate
+    from ._general import CERT_TOL
+    from ._gtrs import second_order
+
+    R = relaxed(P)  # Hc = H: the rule as given
+    ev, V = torch.linalg.eigh(P.H)
+    ok0 = original & (P.rule(P.u_nom, convex=False) <= 0)  # u_t meets the original rule
+    ev = torch.where(original.unsqueeze(-1), ev, ev.clamp(min=0))
+    ind = True if bool(original.all()) else False if not bool(original.any()) else original
+    u, _, found, inactive = eigenbasis_answer(P, ind, newton=smallest_feasible_newton, bisect=smallest_feasible,
+                                              eig=(ev, V), skip=ok0)
+    conv = ~original
+    idx, Pc = _rows(R, conv & found & ~inactive if P.N >= 64 else torch.ones_like(conv))
+    if idx is None:
+        u = polish(R, u, conv & found & ~inactive)
+    else:
+        u = u.index_put((idx,), polish(Pc, u[idx], torch.ones_like(idx, dtype=torch.bool)))
+    idx, Pc = _rows(R, ~ok0)
+    okc = certificate(Pc, u if idx is None else u[idx], CERT_TOL)[0]
+    cert = okc if idx is None else torch.zeros_like(ok0).index_put((idx,), okc)
+    sel = original & ~ok0
+    good = torch.zeros_like(ok0)
+    if bool(sel.any()):
+        ii = sel.nonzero().squeeze(-1)
+        good[ii] = cert[ii] & second_order(P.subset(ii), u[ii]) & torch.isfinite(u[ii]).all(-1)
+    u = torch.where((original & ~good).unsqueeze(-1), P.u_nom, u)
+    feas, infeas = torch.zeros_like(ok0), torch.zeros_like(ok0)
+    if bool(conv.any()):
+        ic, Pd = _rows(P, conv)
+        if ic is None:
+            feas, infeas = _convex_verdicts(Pd, u, found & cert, found, tol)
+        else:
+            fd, nd = _convex_verdicts(Pd, u[ic], (found & cert)[ic], found[ic], tol)
+            feas, infeas = feas.index_put((ic,), fd), infeas.index_put((ic,), nd)
+    return u, ok0 | good, feas, infeas

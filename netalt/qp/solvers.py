@@ -125,6 +125,31 @@ def exact_answers(P: Problem, tol: float):
     return _answers(P, tol, "convexify")[:4]
 
 
+def _unbounded_answers(P: Problem, tol: float, nonconvex: str):
+    """Without bounds and rows: the agents with an indefinite H (``nonconvex='exact'``) on the
+    original rule and those with a PSD H that the scalar closed form does not take, in one
+    batch (``_spectral.solve_none``). Returns ``(u, original, feasible, fallback, todo,
+    decided)``: ``todo`` the agents left, ``decided`` those the convexified rule's eigenbasis
+    solve has answered or left undecided (no second pass)."""
+    dev, N = P.u_nom.device, P.N
+    u = torch.zeros(P.N, P.m, dtype=torch.float64, device=dev)
+    orig = torch.zeros(N, dtype=torch.bool, device=dev)
+    feas, todo, decided = orig.clone(), ~orig, orig.clone()
+    fb = torch.zeros(N, dtype=torch.int8, device=dev)
+    original = P.convexified & (nonconvex == "exact")
+    joint = original | (~P.convexified & ~_scalar_ok(P))
+    if bool(joint.any()):
+        idx = joint.nonzero().squeeze(-1)
+        Q = P if idx.numel() == N else P.subset(idx)
+        uj, okj, fj, ij = _spectral.solve_none(Q, original[idx], tol)
+        conv = ~original[idx]
+        done = okj | fj | ij
+        u[idx], orig[idx], feas[idx] = uj, okj, okj | fj
+        fb[idx] = torch.where(ij, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
+        todo[idx], decided[idx] = ~done, conv
+    return u, orig, feas, fb, todo, decided
+
+
 def _answers(P: Problem, tol: float, nonconvex: str):
     """The exact solver's answers for all agents of ``P`` (no graph).
 
@@ -133,10 +158,12 @@ def _answers(P: Problem, tol: float, nonconvex: str):
     """
     dev = P.u_nom.device
     N = P.N
-    u, orig = _indefinite_exact(P, nonconvex)
-    feas = orig.clone()
-    fb = torch.zeros(N, dtype=torch.int8, device=dev)
-    todo = ~orig
+    if P.kind == "none" and P.k == 0:
+        u, orig, feas, fb, todo, decided = _unbounded_answers(P, tol, nonconvex)
+    else:
+        u, orig = _indefinite_exact(P, nonconvex)
+        feas, todo, decided = orig.clone(), ~orig, torch.zeros_like(orig)
+        fb = torch.zeros(N, dtype=torch.int8, device=dev)
     sc = _scalar_ok(P) & todo
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
@@ -149,10 +176,10 @@ def _answers(P: Problem, tol: float, nonconvex: str):
         feas[idx] = fs & ~infs
         fb[idx] = torch.where(infs, int(Fallback.INFEASIBLE), int(Fallback.NONE)).to(torch.int8)
         todo[idx] = ~ok
-    if P.kind == "none" and P.k == 0 and bool(todo.any()):
+    if P.kind == "none" and P.k == 0 and bool((todo & ~decided).any()):
         # no bounds, no rows: the convexified rule in its eigenbasis (the interior point's
         # scaling misjudges far feasible sets of a rank-deficient H+, see _spectral)
-        idx = todo.nonzero().squeeze(-1)
+        idx = (todo & ~decided).nonzero().squeeze(-1)
         us, fs, ins = _spectral.solve_convex_unbounded(P.subset(idx), tol)
         done = fs | ins
         u[idx] = torch.where(done.unsqueeze(-1), us, u[idx])
