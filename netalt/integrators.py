@@ -18,7 +18,10 @@ What the guard costs: its substeps hold their error below :data:`GUARD_RTOL` of 
 nearest agent, for each state entry measured by how far it moves the output (a unicycle's
 heading by ``l`` per radian; not below ``1e-9 |x|``, which the integrator :func:`dopri5` keeps); their field
 sums the couplings over the edges into the redone agents only; the Dormand-Prince stages reuse
-the last slope of the previous substep; the implicit substeps take their Jacobian in one batched
+the last slope of the previous substep, the first trial substep is sized by one probe of the
+field (:func:`netalt.dormand_prince.first_substep`; the trial of the whole step was rejected in
+every guarded step measured) and a substep accepted after a rejection does not lengthen the
+next; the implicit substeps take their Jacobian in one batched
 backward pass and share it between the full and the first half step.
 """
 from __future__ import annotations
@@ -29,6 +32,7 @@ import torch
 
 from .edges import EdgeIndex
 from .network import Network
+from .dormand_prince import advance, first_substep
 from .local_edges import LocalEdges, edges_into
 from .ops import gather_rows
 
@@ -149,8 +153,11 @@ class _Field:
         # The couplings summed over the edges into the active agents only (their slopes are the
         # same, bit for bit; the others' are replaced by vel): a close pair in a team of 10^5
         # does not pay for every edge of the team at every substep.
-        edges = self.local(x) if self.local is not None else [edges_into(e, self.active) for e in self.net.edges(x)]
-        return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, edges), self.vel)
+        if self.local is None:
+            return torch.where(self.active.unsqueeze(-1), self.net.xdot(
+                x, self.u, [edges_into(e, self.active) for e in self.net.edges(x)]), self.vel)
+        y = self.net.output(x)  # once, for the neighbour query and the couplings
+        return torch.where(self.active.unsqueeze(-1), self.net.xdot(x, self.u, self.local(x, y), y=y), self.vel)
 
     def scale(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, n, d)``: ``min(1 + |x|, distance to the nearest agent / |dy/dx_e|)`` per entry
@@ -225,7 +232,12 @@ def _with_neighbours(net: Network, bad: torch.Tensor, edges) -> torch.Tensor:
 
 
 def _guarded_step(field: "_Field", x: torch.Tensor, dt: float) -> torch.Tensor:
-    x, t = _dopri5_advance(field, x, dt, rtol=GUARD_RTOL, max_substeps=GUARD_SUBSTEPS, stall=True, scale=field.scale)
+    # The first trial from a probe of the field (the whole step was rejected in every guarded
+    # step measured), no growth right after a rejection; what a substep must meet is unchanged.
+    f0 = field(x)
+    first = first_substep(field, x, dt, f0, 1e-12 + GUARD_RTOL * field.scale(x), GUARD_RTOL)
+    x, t = advance(field, x, dt, rtol=GUARD_RTOL, max_substeps=GUARD_SUBSTEPS, stall=True, scale=field.scale,
+                   first=first, slope=f0, no_growth_after_reject=True)
     if dt - t > 1e-12 * dt:  # stiff: the explicit substeps stalled
         x = _implicit_advance(field, x, dt - t)
     return x
@@ -249,20 +261,6 @@ def _nearest_neighbour(net: Network, x: torch.Tensor, edges=None, only=None) -> 
     return near.reshape(B, n)
 
 
-# Dormand-Prince 5(4) coefficients (the fifth-order solution is propagated).
-_A = (
-    (),
-    (1 / 5,),
-    (3 / 40, 9 / 40),
-    (44 / 45, -56 / 15, 32 / 9),
-    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
-    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
-    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
-)
-_B5 = _A[6] + (0.0,)
-_B4 = (5179 / 57600, 0.0, 7571 / 16695, 393 / 640, -92097 / 339200, 187 / 2100, 1 / 40)
-
-
 def dopri5(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *, rtol: float = 1e-9,
            atol: float = 1e-12, max_substeps: int = 20_000) -> torch.Tensor:
     """One step of ``dt`` by adaptive Dormand-Prince 5(4) substeps (input held), ``x: (B, n, d)``.
@@ -272,44 +270,10 @@ def dopri5(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *, rtol: f
     do not reach ``dt`` (a stiff step; :func:`implicit_euler` takes those). For fields that are
     singular somewhere (``1/r``), where a fixed step jumps across the singularity.
     """
-    x, t = _dopri5_advance(_Field(net, u), x, dt, rtol=rtol, atol=atol, max_substeps=max_substeps)
+    x, t = advance(_Field(net, u), x, dt, rtol=rtol, atol=atol, max_substeps=max_substeps)
     if dt - t > 1e-12 * dt:
         raise RuntimeError(f"dopri5: {max_substeps} substeps did not cover dt = {dt} (reached {t:.3g})")
     return x
-
-
-def _dopri5_advance(field, x, dt, *, rtol=1e-9, atol=1e-12, max_substeps, stall=False, scale=None):
-    """``(x(t), t)``: as far as ``max_substeps`` error-controlled substeps get towards ``dt``
-    (with ``stall``: stop where 50 substeps did not triple ``t``). The error of an entry is
-    held below ``atol + rtol max(|x|, |x'|)``, or ``atol + rtol min(scale(x), scale(x'))``
-    with a ``scale``: ``(B, n, d) -> (B, n, d)``."""
-    t, h, t_mark, k_last = 0.0, dt, 0.0, None
-    for i in range(max_substeps):
-        if dt - t <= 1e-12 * dt:
-            break
-        if stall and i and i % 50 == 0:
-            if t < 3 * t_mark:
-                break
-            t_mark = t
-        h = min(h, dt - t)
-        # First same as last: the slope at x is the last stage of the substep that got there.
-        ks = [field(x) if k_last is None else k_last]
-        for a in _A[1:6]:
-            ks.append(field(x + h * sum(c * kk for c, kk in zip(a, ks))))
-        x5 = x + h * sum(c * kk for c, kk in zip(_B5, ks))
-        ks.append(field(x5))
-        err = h * sum((b5 - b4) * kk for b5, b4, kk in zip(_B5, _B4, ks))
-        if scale is None:
-            tol = atol + rtol * torch.maximum(x.detach().abs(), x5.detach().abs())
-        else:
-            tol = atol + rtol * torch.minimum(scale(x), scale(x5))
-        ratio = float((err.detach().abs() / tol).amax()) if err.numel() else 0.0
-        k_last = ks[0]
-        if ratio <= 1.0:  # False for NaN
-            t, x, k_last = t + h, x5, ks[-1]
-        # The usual controller: safety 0.9, order 5, growth between 0.2 and 5.
-        h = h * (5.0 if ratio == 0.0 else min(5.0, max(0.2, 0.9 * ratio ** -0.2))) if ratio == ratio else h * 0.2
-    return x, t
 
 
 def implicit_euler(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,

@@ -42,10 +42,11 @@ class LocalEdges:
             self.cand = [[(y0, candidate_pairs(y0, 1.5 * c.delta, active))] * 2 if type(c) is Repulsion else None
                          for c in net.couplings]
 
-    def __call__(self, x: torch.Tensor) -> list[EdgeIndex]:
+    def __call__(self, x: torch.Tensor, y: torch.Tensor | None = None) -> list[EdgeIndex]:
+        """The edges at ``x: (1, n, d)``; ``y: (1, n, p)`` its outputs if the caller has them."""
         with torch.no_grad():
             xd = x.detach()
-            y = self.net.output(xd)
+            y = self.net.output(xd) if y is None else y.detach()
             out = []
             for i, c in enumerate(self.net.couplings):
                 if self.cand[i] is None:

@@ -348,11 +348,11 @@ class Network:
             )
         return scatter_nodes(val, e.dst_flat, B, n)
 
-    def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None) -> torch.Tensor:
-        """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``."""
+    def xdot(self, x: torch.Tensor, u: torch.Tensor, edges: Sequence[EdgeIndex] | None = None, *, y=None) -> torch.Tensor:
+        """``fbar(x) + g(x) u``. ``x: (B, n, d), u: (B, n, m) -> (B, n, d)``; ``y: (B, n, p)``: the outputs at ``x``, if known."""
         edges = self.edges(x) if edges is None else edges
         # One product with g(x) for the input and the induced command together.
-        fbar, induced = self._drift_parts(x, edges)
+        fbar, induced = self._drift_parts(x, edges, y=y)
         return fbar + self.g_times(x, u if induced is None else u + induced)
 
     def check_state(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
