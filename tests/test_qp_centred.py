@@ -184,3 +184,33 @@ def test_far_search_of_an_agent_does_not_depend_on_its_batch():
     for u, fb, _ in answers[1:]:
         assert fb == answers[0][1]
         assert np.linalg.norm(u - answers[0][0]) <= 1e-12 * (1 + np.linalg.norm(answers[0][0]))
+
+
+def test_far_point_is_the_answer_when_nothing_is_certified(monkeypatch):
+    """Where the far search found a point meeting the rule and the rows but no solve certified
+    anything, the answer is that point (fallback 3, labelled not certified), not Proj_U(u_t) =
+    u_t, which breaks the rule (review finding on ``_lexicographic``; fails before its fix).
+    The certified solves are switched off to reach that state: seed 1 agent 117 (no bounds, one
+    row, feasible set ~2e4 from u_t)."""
+    from netalt.qp import _general
+
+    def nothing_certified(P, idx, centre, u, ok):
+        ok[idx] = False
+
+    def no_faces(P, tol, cert_tol):
+        return P.u_nom.clone(), torch.zeros(P.N, dtype=torch.bool)
+
+    monkeypatch.setattr(_general, "_solve_centred", nothing_certified)
+    monkeypatch.setattr(_general, "solve_row_faces", no_faces, raising=False)
+    H, p, s, u0, A, bb, r = _solve_far("s1_117")
+    assert int(r.fallback[0]) == int(Q.Fallback.SAFE) and not bool(r.feasible[0]), (r.fallback, r.feasible)
+    u = r.u[0].numpy()
+    assert u0 @ H @ u0 + p @ u0 + s > 0  # the safe input would break the rule
+    ev, V = np.linalg.eigh(H)
+    w = V.T @ u
+    # the rule in its eigenbasis (rounding-level eigenvalues at zero) and in the matrix form
+    keep = np.abs(ev) > len(p) * np.finfo(float).eps * np.abs(ev).max()
+    assert (ev[keep] * w[keep] ** 2).sum() + p @ u + s <= 0
+    terms = np.abs(u) @ np.abs(H) @ np.abs(u) + np.abs(p) @ np.abs(u) + abs(s)
+    assert u @ H @ u + p @ u + s <= 1e-12 * terms
+    assert (A @ u <= bb + 1e-12 * (np.abs(A) @ np.abs(u) + np.abs(bb))).all()

@@ -78,7 +78,7 @@ def _rule_terms(H, p, s, u):
 # s1_69 (m = 5, no bounds, three rows, |e| = 4e-4 in the untranslated coordinates): right when
 # certified by the untranslated solve; the certificate centred on it rejected it (the safe input)
 # while that one was required everywhere, before the data-scale rule (|e| <= 1) of _general
-@pytest.mark.parametrize("name", ["s1_114_norm", "s1_39_none_row", "s1_69_none_rows"])
+@pytest.mark.parametrize("name", ["s1_114_norm", "s1_69_none_rows"])
 def test_violation_minimiser_found_in_the_eigenbasis(name):
     H, p, s, u0, radius, A, bb = _case(name)
     r = _solve(H, p, s, u0, radius, A, bb)
@@ -98,19 +98,26 @@ def test_violation_minimiser_found_in_the_eigenbasis(name):
     assert fref - tol <= f <= fref + tol, (f, fref, tol)
 
 
-def test_violation_minimiser_is_not_certified_above_the_least_violation():
-    H, p, s, u0, radius, A, bb = _case("s1_23_none_rows")
+@pytest.mark.parametrize("name", ["s1_23_none_rows", "s1_39_none_row"])
+def test_far_feasible_rows_are_solved_not_infeasible(name):
+    """s1_23 and s1_39 were taken for infeasible (Clarabel within the trust ball) and judged as
+    violation minimisers; the exact optimum in 50 digits (scripts/qp_exact_reference.py) shows
+    them feasible, 5.3e12 and 2.3e16 from u_t (no bounds: the rule demands it). Their answer is
+    now that optimum, certified on the faces of the rows (netalt/qp/_row_faces.py)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from qp_exact_reference import exact_optimum
+
+    H, p, s, u0, radius, A, bb = _case(name)
     r = _solve(H, p, s, u0, radius, A, bb)
+    assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Q.Fallback.NONE), (r.feasible, r.fallback)
     u = r.u[0].numpy()
-    ev, V = np.linalg.eigh(H)
-    Hp = (V * np.clip(ev, 0, None)) @ V.T
-    fref, _ = _least_violation(H, p, s, u0, radius, A, bb)
-    assert fref < s - 1e3  # the least violation is 2e3 below the rule at u_t (s = 2.2e7)
-    if int(r.fallback[0]) == int(Q.Fallback.INFEASIBLE):  # a certified minimiser must be one
-        f = float(u @ Hp @ u + p @ u + s)
-        assert f <= fref + 1e-9 * _rule_terms(H, p, s, u), (f, fref)
-    else:  # or the answer says it certified nothing
-        assert int(r.fallback[0]) == int(Q.Fallback.SAFE) and not bool(r.feasible[0])
+    _, f_exact = exact_optimum(H, p, s, u0, A, bb, zero_rounding=True)
+    f = float((u - u0) @ (u - u0))
+    assert abs(f - f_exact) <= 1e-9 * f_exact, (f, f_exact)
+    assert (A @ u - bb <= 1e-12 * (np.abs(bb) + np.abs(A) @ np.abs(u))).all()
 
 
 @pytest.mark.parametrize("name", ["s1_114_norm", "s1_39_none_row"])

@@ -105,19 +105,55 @@ def _solve_with_rows(d):
     return H, p, s, u0, A, b, r
 
 
-@pytest.mark.parametrize("name", ["s12_216"])
-def test_far_violation_minimiser_with_rows_is_certified(name):
-    from netalt.qp._scale import TRUST_FACTOR
+# s1_239 (campaign --problems 4000 --seed 1 at deb013c): no bounds, three rows, H+ of rank three
+# (a 5 x 5 indefinite H), s = 1.4e5: infeasible (the exact reference finds no KKT point of the
+# distance problem), its least violation 144634.82 reached on a segment 21 from u_t; the
+# interior point's violation problem certified none and the answer was the safe input, 108
+# above the least violation. Now netalt/qp/_row_violation.py.
+CASE_239 = {'H': [1.905302615027395, -0.2755123251215407, 0.7148298686710551, -0.006952278596774164, -0.4269358205837844, -0.2755123251215407, -0.7275382775555346, 0.44219831796995657, 0.5103812840455538, 0.48388196472418593, 0.7148298686710551, 0.44219831796995657, 0.014159769650730528, -1.0623217082238974, 0.06764401459905767, -0.006952278596774164, 0.5103812840455538, -1.0623217082238974, 0.43523100615367294, -0.45571970126335104, -0.4269358205837844, 0.48388196472418593, 0.06764401459905767, -0.45571970126335104, -0.026294402706709775], 'p': [0.19295444893132008, 0.1485698826944616, 0.0629630814929864, 0.0946178757740855, 0.19419029797777515], 's': 144635.27868638295, 'u0': [-1.7961832549086612, -11.934085952022958, 11.367907719848311, -0.46162514079257644, 6.878486532612948], 'A': [-1.0076290514546222, -0.20340007520312628, -0.4628562473065552, -0.47883470526356753, 1.4528004575994131, 1.0678308584571856, 0.5780821250088221, -2.249452464584825, 1.0170845387897898, -0.1395365126228552, -1.328967647172012, 0.559539560992408, 0.9213941455400877, 1.0234002607838326, -0.37529419723659135], 'b': [0.36978610104373233, -0.6209971300268714, 1.7910742263525772]}
 
-    H, p, s, u0, A, b, r = _solve_with_rows(FAR_ROWS[name])
-    assert int(r.fallback[0]) == int(Q.Fallback.INFEASIBLE) and not bool(r.feasible[0])
+
+def test_violation_minimiser_on_a_flat_of_the_rows_is_certified_and_closest():
+    import cvxpy as cp
+
+    H, p, s, u0, A, b, r = _solve_with_rows(CASE_239)
+    assert int(r.fallback[0]) == int(Q.Fallback.INFEASIBLE) and not bool(r.feasible[0]), r.fallback
     u = r.u[0].numpy()
-    g0, grad0 = u0 @ H @ u0 + p @ u0 + s, 2 * H @ u0 + p
-    R = TRUST_FACTOR * max(np.linalg.norm(u0), g0 / np.linalg.norm(grad0))  # docs/solvers.md's trust ball
-    assert np.linalg.norm(u - u0) <= R * (1 + 1e-9)
-    assert (A @ u - b <= 1e-9 * (np.abs(b) + np.abs(A) @ np.abs(u))).all()
-    assert u @ H @ u + p @ u + s < g0  # it reduces the violation (the safe input u0 did not)
-    assert _kkt_violation(H, p, u, u0, R, A, b) <= 1e-8
+    assert (A @ u - b <= 1e-12 * (np.abs(b) + np.abs(A) @ np.abs(u))).all()
+    ev, V = np.linalg.eigh(H)
+    Hp = (V * np.clip(ev, 0, None)) @ V.T
+    assert _kkt_violation(Hp, p, u, u0, np.inf, A, b) <= 1e-8  # a minimiser of the violation
+    # the closest one: the minimisers of a convex quadratic over a polyhedron share its
+    # gradient, so they are the rows with H+ x = H+ u and p.x = p.u; Clarabel projects u0 on
+    # that polyhedron (linear constraints only)
+    keep = ev > 1e-9 * ev.max()
+    L = V[:, keep] * np.sqrt(ev[keep])
+    x = cp.Variable(len(p))
+    pr = cp.Problem(cp.Minimize(cp.sum_squares(x - u0)), [L.T @ x == L.T @ u, p @ x == p @ u, A @ x <= b])
+    pr.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    assert pr.status in ("optimal", "optimal_inaccurate"), pr.status
+    d, dref = np.linalg.norm(u - u0), np.linalg.norm(np.asarray(x.value) - u0)
+    assert d <= dref * (1 + 1e-6), (d, dref)
+
+
+def test_far_rows_s12_216_is_feasible_and_solved():
+    """s12_216 was taken for infeasible (its violation minimiser on the trust ball, 4.3e7 above
+    tol but 1e-11 of the rule's terms) and judged as a violation minimiser; the exact optimum in
+    50 digits (scripts/qp_exact_reference.py, no netalt) shows it feasible, 3.5e9 from u_t. Its
+    answer is that optimum, certified on the faces of the rows (netalt/qp/_row_faces.py)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from qp_exact_reference import exact_optimum
+
+    H, p, s, u0, A, b, r = _solve_with_rows(FAR_ROWS["s12_216"])
+    assert bool(r.feasible[0]) and int(r.fallback[0]) == int(Q.Fallback.NONE), (r.feasible, r.fallback)
+    u = r.u[0].numpy()
+    _, f_exact = exact_optimum(H, p, s, u0, A, b, zero_rounding=True)
+    f = float((u - u0) @ (u - u0))
+    assert abs(f - f_exact) <= 1e-9 * f_exact, (f, f_exact)
+    assert (A @ u - b <= 1e-12 * (np.abs(b) + np.abs(A) @ np.abs(u))).all()
 
 
 def test_far_rows_case_is_feasible_far_away():

@@ -17,6 +17,8 @@ import torch
 from ._common import Problem
 from ._certify import primal_ok, refine, restore, term_sizes
 from ._rotate import ROTATABLE, eigenbasis, to_original, zeroed_rule
+from ._row_faces import MAX_ROWS, solve_row_faces
+from ._row_violation import violation_row_faces
 from ._scale import TRUST_FACTOR, Scaled
 from .types import Fallback
 from ._violation import (CERT_TOL, certified_solve, constant_rules, shift_rule, snap, stage1, violation_minimiser,
@@ -198,6 +200,13 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rotate and Pi.kind in ROTATABLE and rest.numel():
         _in_eigenbasis(Pi.subset(rest), tol, rest, ui, feas_ok, inf_ok)
+    # nothing certified although the far search found a point meeting the rule and the rows:
+    # that point (checked again here), not Proj_U(u_t), which breaks the rule; still the safe
+    # answer (fallback 3, not certified optimal)
+    met = ~feas_ok & ~inf_ok & far_met
+    met = met & (Pi.rule(far_c, convex=True) <= 0) & (zeroed_rule(Pi, far_c) <= 0) \
+        & primal_ok(Pi, far_c, CERT_TOL, skip_rule=True)
+    ui = torch.where(met[:, None], far_c, ui)
     return ui, feas_ok, inf_ok, n_it
 
 
@@ -233,6 +242,23 @@ def solve_general(P: Problem, tol: float):
     u, ok = refine(P, S.to_u(e), CERT_TOL)
     feasible = ok & ~const_bad
     todo = ~ok
+    if P.kind == "none" and 1 <= P.k <= MAX_ROWS and bool(todo.any()):
+        # no bounds, extra rows: the faces of the rows in the rule's eigenbasis (``_row_faces``;
+        # the interior point's one unit of length misjudges a far optimum of a rank-deficient H+)
+        idx = todo.nonzero().squeeze(-1)
+        uf, okf = solve_row_faces(P.subset(idx), tol, CERT_TOL)
+        okf = okf & ~const_bad[idx]
+        u[idx] = torch.where(okf[:, None], uf, u[idx])
+        feasible[idx] = okf
+        todo[idx] = ~okf
+        # and the infeasible ones: the certified violation minimiser closest to u_t (_row_violation)
+        idx = idx[~okf]
+        if idx.numel():
+            uv, okv = violation_row_faces(P.subset(idx), tol, CERT_TOL)
+            okv = okv & ~const_bad[idx]
+            u[idx] = torch.where(okv[:, None], uv, u[idx])
+            fallback[idx] = torch.where(okv, int(Fallback.INFEASIBLE), fallback[idx]).to(torch.int8)
+            todo[idx] = ~okv
     if bool(todo.any()):
         idx = todo.nonzero().squeeze(-1)
         ui, feas_ok, inf_ok, itl = _lexicographic(P.subset(idx), tol)
