@@ -29,6 +29,7 @@ import torch
 
 import netalt.qp as Q
 from netalt.qp._scale import TRUST_FACTOR
+from qp_exact_reference import exact_optimum
 
 SUB_TOL = 1e-8  # relative suboptimality allowed
 SDP_TOL = 1e-6  # relative accuracy of Clarabel's S-lemma SDP value (a lower bound)
@@ -380,7 +381,8 @@ def collect(args) -> dict:
                   false_feasible=0, not_violation_minimiser=0, batch_dependent=0, reference_failed=0,
                   unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0,
                   original=0, original_projected=0, original_on_bound=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
-                  indefinite_convexified=0, convexified_beaten_by_original=0, batch_dependent_qpth=0)
+                  indefinite_convexified=0, convexified_beaten_by_original=0, batch_dependent_qpth=0,
+                  exact_reference=0, clarabel_infeasible_exact_feasible=0, exact_infeasible_clarabel_feasible=0)
     rng_ref = np.random.default_rng(args.seed + 1000)
     t_solve = 0.0
     examples = []
@@ -427,10 +429,11 @@ def collect(args) -> dict:
         conv = r.convexified.numpy()
         indef = np.array([np.linalg.eigvalsh(H[i])[0] < -1e-13 * (1 + np.abs(H[i]).max()) for i in range(N)])
 
-        def record(i, info):
+        def record(i, info, example=True):
             if info[0] in ("false_infeasible", "not_violation_minimiser"):
                 info = info + ("safe" if fb[i] == Q.FALLBACK_SAFE else "certified",)
-            examples.append(info)
+            if example:  # informational disagreements of the references go to --dump only
+                examples.append(info)
             dumps.append((info, dict(H=H[i], p=p[i], s=s[i], u0=u0[i], fb=int(fb[i]),
                                      b={kk: (v[i] if kk != "kind" else v) for kk, v in b.items()},
                                      A=None if A is None else A[i], bb=None if bb is None else bb[i])))
@@ -466,6 +469,21 @@ def collect(args) -> dict:
                 cand = [c for c in cand if feasible_rel(H[i], p[i], s[i], c, b, i, Ai, bi)]
                 if not cand:
                     ref_feasible = None  # the reference could not produce a feasible point
+            if kind == "none" and Ai is not None:
+                # no bounds, extra rows: the exact optimum in 50 digits (qp_exact_reference),
+                # a candidate besides Clarabel's and the verdict where Clarabel cannot scale
+                # the problem (optimum 4e6 .. 5e12 from u_t: "infeasible")
+                xe, _ = exact_optimum(H[i], p[i], s[i], u0[i], Ai, bi)
+                counts["exact_reference"] += 1
+                if xe is not None and feasible_rel(H[i], p[i], s[i], np.array(xe), b, i, Ai, bi):
+                    if not ref_feasible:
+                        counts["clarabel_infeasible_exact_feasible"] += 1
+                        record(i, ("clarabel_infeasible_exact_feasible", m, kind, k, i), example=False)
+                        cand, ref_feasible = [], True
+                    cand.append(np.array(xe))
+                elif xe is None and ref_feasible:
+                    counts["exact_infeasible_clarabel_feasible"] += 1
+                    record(i, ("exact_infeasible_clarabel_feasible", m, kind, k, i), example=False)
             if feas[i]:
                 counts["feasible"] += 1
                 if not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9):
