@@ -57,18 +57,24 @@ def test_one_batch_gives_the_answers_of_the_two_solves_apart(m):
 
 def test_mixed_parametrisation_is_each_kinds_own_to_the_last_bit():
     """``_gtrs._g_and_slope`` with a per-row kind gives, row by row, the numbers of the
-    indefinite (``rho``) and the PSD (``lam``) parametrisation each called alone."""
+    indefinite (``rho``) and the PSD (``lam``) parametrisation each called alone, and so does
+    ``_g_at`` on a grid of points per row (the bracket's broadcast evaluation)."""
     P = _mixed(3, 100, 3)
     ind = P.convexified
     ev, V = torch.linalg.eigh(P.H)
     ev = torch.where(ind.unsqueeze(-1), ev, ev.clamp(min=0))
     d, _, a, q, s, _, _ = _gtrs.scaled_eig(P, (ev, V))
     t = 10.0 ** torch.empty(P.N, dtype=DT).uniform_(-8, 8, generator=torch.Generator().manual_seed(4))
-    mixed = _gtrs._g_and_slope(t, d, a, q, s, ind)
+    mixed = _gtrs._g_and_slope(t, d, a, q, s, ind, *_gtrs._mixed_constants(d, ind))
     for rows, kind in ((ind, True), (~ind, False)):
         alone = _gtrs._g_and_slope(t[rows], d[rows], a[rows], q[rows], s[rows], kind)
         for x, y in zip(mixed, alone):
             assert torch.equal(x[rows], y)
+    grid = 2.0 ** torch.arange(-40, 40, 7, dtype=DT).expand(P.N, -1)
+    args = (d, a, q, s, ind) + _gtrs._mixed_constants(d, ind)
+    on_grid = _gtrs._g_at(grid, *[x.unsqueeze(1) for x in args])
+    for j in range(grid.shape[1]):
+        assert torch.equal(on_grid[:, j], _gtrs._g_at(grid[:, j].contiguous(), *args))
 
 
 def test_qp_solve_of_a_mixed_batch_does_not_depend_on_the_batch():
@@ -107,3 +113,26 @@ def test_dropping_done_agents_from_the_search_changes_no_answer(monkeypatch):
     old = _gtrs._multiplier(d, a, q, s, ind, live, counting, _search.smallest_feasible)
     assert torch.equal(new, old)
     assert min(n_new) < min(calls)  # the first search did drop agents
+
+
+def test_closed_form_certificate_accepts_only_what_the_general_one_accepts():
+    """``_certify.one_row_certificate`` (no bounds, no rows) on answers of random rules, exact
+    and moved by 1e-15 .. 1e-5 of their size: wherever it accepts, ``_certify.certificate``
+    accepts too; it accepts most exact certified answers (else it would save nothing) and no
+    answer moved far off (it is a certificate, not a pass)."""
+    from netalt.qp import _certify
+
+    P = _gtrs.relaxed(_mixed(21, 200, 3))
+    u, ok, feas, _ = _spectral.solve_none(P, P.convexified, 1e-9)
+    good = (ok | feas).nonzero().squeeze(-1)
+    Pg, ug = P.subset(good), u[good]
+    g = torch.Generator().manual_seed(22)
+    for eps in (0.0, 1e-15, 1e-12, 1e-10, 1e-8, 1e-5):
+        moved = ug * (1 + eps * torch.randn(ug.shape, generator=g, dtype=DT))
+        fast = _certify.one_row_certificate(Pg, moved, 1e-9)
+        full = _certify.certificate(Pg, moved, 1e-9)[0]
+        assert not bool((fast & ~full).any()), eps
+        if eps == 0.0:
+            assert int(fast.sum()) > 0.8 * good.numel()
+        if eps == 1e-5:
+            assert int(fast.sum()) < 0.05 * good.numel()

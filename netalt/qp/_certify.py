@@ -14,7 +14,8 @@ from ._common import Problem
 from ._ipm import certify, jacobian, polish, values
 from ._scale import Scaled
 
-__all__ = ["certificate", "refine", "attach", "restore", "primal_ok", "ACTIVE_TOL"]
+__all__ = ["certificate", "refine", "attach", "restore", "primal_ok", "one_row_certificate", "ACTIVE_TOL",
+           "ONE_ROW_MARGIN"]
 
 #: a constraint whose relative value is above ``-ACTIVE_TOL`` counts as active
 ACTIVE_TOL = 1e-9
@@ -285,3 +286,39 @@ def scalar_certificate(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
     # itself only sends the agent to the general certificate)
     fin = torch.isfinite(t0 + t1 + sd + comp + _rsum(R))
     return fin & (zmin >= -tol * (zpos + rmax)) & (stat <= tol) & (comp <= tol) & (prim <= tol)
+
+
+# ---- closed-form certificate of the rule alone (no bounds, no extra rows) ----------------
+
+#: the closed-form certificate accepts only residuals below this share of the tolerance (and
+#: multipliers >= 0): where it accepts, the general certificate, whose numbers differ from its
+#: own by rounding only, accepts too; the rest goes to the general one
+ONE_ROW_MARGIN = 0.25
+
+
+def one_row_certificate(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(N,)`` bool: ``u: (N, m)`` passes the KKT certificate of :func:`certificate` with room
+    to spare, for agents of ``P`` without bounds and rows (the rule ``Hc`` its only
+    constraint), in closed form (no scaling, no least-squares solver).
+
+    The same tests in ``u`` units (each is invariant under the certificate's power-of-two
+    scalings): the rule's value against the size of its terms, ``g / (|g| + |u|^T |Hc| |u| +
+    |p.u| + |s|)``; the multiplier ``z = -(G.r) / (G.G)`` of the active rule (``r = 2 (u -
+    u_t)``, ``G`` its gradient; 0 if inactive) at least 0; stationarity ``|r + z G| /
+    (|r| + z |G|)`` (max norms) and ``z |g| / |u - u_t|^2``. Each must be at most
+    ``ONE_ROW_MARGIN * tol``; an agent it does not accept is not rejected: the caller runs
+    :func:`certificate` on it."""
+    Hu = torch.einsum("nij,nj->ni", P.Hc, u)
+    r = 2 * (u - P.u_nom)
+    G = 2 * Hu + P.p
+    g = (u * Hu).sum(-1) + (P.p * u).sum(-1) + P.s
+    size = (u.abs() * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
+    cterm = g.abs() + size + 1e-300
+    gg = (G * G).sum(-1)
+    use = (g >= -ACTIVE_TOL * cterm) & (gg > 0)
+    z = torch.where(use, -(G * r).sum(-1) / torch.where(use, gg, torch.ones_like(gg)), torch.zeros_like(gg))
+    stat = (r + z.unsqueeze(-1) * G).abs().amax(-1) / (r.abs().amax(-1) + z.abs() * G.abs().amax(-1) + 1e-300)
+    comp = z.abs() * g.abs() / (0.25 * (r * r).sum(-1) + 1e-300)
+    lim = ONE_ROW_MARGIN * tol
+    ok = (z >= 0) & (stat <= lim) & (comp <= lim) & (g / cterm <= lim)
+    return ok & torch.isfinite(u).all(-1) & torch.isfinite(stat + comp + cterm)

@@ -99,51 +99,58 @@ def scaled_eig(P: Problem, eig=None):
     return _ld(d1, -ec), V, a1, _ld(q1, -ec), _ld(P.s, -ec), es, ec
 
 
-def _y_den(rho, d, a, q, ind=True):
-    """``(y, 1 + lam d, f)`` (scaled units; ``y`` and ``1 + lam d`` ``(N, m)``, ``f`` ``(N,)``:
-    ``dg/dt = -sum_i grad_i^2 / (1 + lam d_i) / f``) at the search variable ``t = rho``.
+def _y_den(rho, d, a, q, ind=True, dn=None, dc=None):
+    """``(y, 1 + lam d, f)`` (scaled units; ``y`` and ``1 + lam d`` ``(..., m)``, ``f``
+    ``(...)``: ``dg/dt = -sum_i grad_i^2 / (1 + lam d_i) / f``) at the search variable ``t =
+    rho`` (``(N,)``, or ``(N, K)`` with the rows' data ``(N, 1, ...)``: the same numbers).
     Rows ``ind`` (``True``: all): the original indefinite rule, ``lam |d_0| = rho / (1 + rho)``:
     then ``1 + lam d_0 = 1 / (1 + rho)`` and every ``1 + lam d_i`` come without cancellation,
     however close the multiplier is to the end of its interval. Other rows (``False``: all): a
-    PSD rule (the convexified one of ``_spectral``), ``lam = t``. ``ind`` may be ``(N,)`` bool:
-    each row its own parametrisation, with the numbers of a batch of its kind alone
-    (``1 + (t (d - 0)) / 1`` is ``1 + t d`` to the last bit)."""
+    PSD rule (the convexified one of ``_spectral``), ``lam = t``. ``ind`` may be ``(N,)`` bool,
+    with ``dn, dc`` of :func:`_mixed_constants`: each row its own parametrisation, with the
+    numbers of a batch of its kind alone (``1 + (t (d - 0)) / 1`` is ``1 + t d`` to the last
+    bit)."""
     if ind is False:
         den = 1 + rho.unsqueeze(-1) * d
         return (a - 0.5 * rho.unsqueeze(-1) * q) / den, den, torch.full_like(rho, 2.0)
     t1 = 1 + rho
-    mu, nu = rho / t1, 1 / t1
-    dn = -d[:, 0]  # |d_0|
-    c = d[:, :1]
-    if ind is not True:
-        one = torch.ones_like(rho)
-        mu, nu, dn, t1 = torch.where(ind, mu, rho), torch.where(ind, nu, one), torch.where(ind, dn, one), torch.where(ind, t1, one)
-        c = torch.where(ind.unsqueeze(-1), c, torch.zeros_like(c))
+    if ind is True:
+        mu, nu = rho / t1, 1 / t1
+        dn, dc = -d[..., 0], d - d[..., :1]  # |d_0|, d - d_0
+    else:
+        mu, nu, t1 = torch.where(ind, rho / t1, rho), torch.where(ind, 1 / t1, 1.0), torch.where(ind, t1, 1.0)
     lam = mu / dn
-    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * (d - c) / dn.unsqueeze(-1)  # 1 + lam d_i > 0
+    den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * dc / dn.unsqueeze(-1)  # 1 + lam d_i > 0
     return (a - 0.5 * lam.unsqueeze(-1) * q) / den, den, 2 * dn * t1 * t1
 
 
-def _y_of(rho, d, a, q, ind=True):
+def _mixed_constants(d, ind):
+    """``(dn, dc)`` of :func:`_y_den` for rows of both kinds: ``|d_0|`` and ``d - d_0`` on the
+    indefinite rows ``ind``, 1 and ``d - 0`` on the others."""
+    dn = torch.where(ind, -d[:, 0], 1.0)
+    return dn, d - torch.where(ind.unsqueeze(-1), d[:, :1], 0.0)
+
+
+def _y_of(rho, d, a, q, ind=True, dn=None, dc=None):
     """``y`` of :func:`_y_den`."""
-    return _y_den(rho, d, a, q, ind)[0]
+    return _y_den(rho, d, a, q, ind, dn, dc)[0]
 
 
 def _g(y, d, q, s):
     return _sum(d * y * y) + _sum(q * y) + s
 
 
-def _g_at(rho, d, a, q, s, ind=True):
+def _g_at(rho, d, a, q, s, ind=True, dn=None, dc=None):
     """The rule's value at ``y(rho)`` (:func:`_y_den`), ``(N,)``."""
-    return _g(_y_of(rho, d, a, q, ind), d, q, s)
+    return _g(_y_of(rho, d, a, q, ind, dn, dc), d, q, s)
 
 
-def _g_and_slope(rho, d, a, q, s, ind=True):
+def _g_and_slope(rho, d, a, q, s, ind=True, dn=None, dc=None):
     """The rule's value at ``y(rho)`` (the same numbers as :func:`_g_at`) and its derivative
     in ``rho``: ``dphi/dlam = -sum_i grad_i^2 / (2 (1 + lam d_i))`` times ``dlam/drho`` (``1 /
     (|d_0| (1 + rho)^2)`` for the indefinite rule), a sum of non-negative terms (no
     cancellation), and the size of g's terms. Each ``(N,)``."""
-    y, den, f = _y_den(rho, d, a, q, ind)
+    y, den, f = _y_den(rho, d, a, q, ind, dn, dc)
     grad = 2 * d * y + q
     slope = -_sum(grad * grad / den) / f
     dyy, qy = d * y * y, q * y  # the terms of g (|d| y y = |d y y|: a sign is exact)
@@ -186,8 +193,9 @@ def _multiplier(d, a, q, s, ind, live, newton, bisect):
             val = newton(_g_at_psd, _g_and_slope_psd, args, exp_lo=_EXP_LO, exp_hi=_PSD_EXP_HI, max_steps=_BISECTIONS)
         else:  # both kinds in one search: each row its own end and stopping band
             ends = torch.where(k, _EXP_HI, _PSD_EXP_HI)
-            stop = torch.full_like(s[idx], _PSD_STOP).masked_fill(k, _STOP)
-            val = newton(_g_at, _g_and_slope, args + (k,), exp_lo=_EXP_LO, exp_hi=ends, max_steps=_BISECTIONS, stop=stop)
+            stop = torch.full_like(args[3], _PSD_STOP).masked_fill(k, _STOP)
+            val = newton(_g_at, _g_and_slope, args + (k,) + _mixed_constants(args[0], k), exp_lo=_EXP_LO,
+                         exp_hi=ends, max_steps=_BISECTIONS, stop=stop)
         t = val if full else t.index_put((idx,), val)
     return t
 
@@ -231,7 +239,7 @@ def eigenbasis_answer(P: Problem, ind, *, newton, bisect, eig=None, skip=None):
     live = ~inactive if skip is None else ~inactive & ~skip
     t = _multiplier(d, a, q, s, ind, live, newton, bisect)
     kinds = ind if isinstance(ind, torch.Tensor) else bool(ind)
-    y = _y_of(t, d, a, q, kinds)
+    y = _y_of(t, d, a, q, kinds, *(_mixed_constants(d, kinds) if isinstance(kinds, torch.Tensor) else ()))
     gy = _g(y, d, q, s)
     found = inactive | (gy <= 0)
     hard = (gy > 0) & live & (kinds if isinstance(kinds, torch.Tensor) else kinds)

@@ -46,17 +46,16 @@ def smallest_feasible(g_at, args, *, exp_lo: int, exp_hi, bisections: int) -> to
 
 
 def _values_at(g_at, args, k: torch.Tensor) -> torch.Tensor:
-    """``g_at(2^k[i, j], *args[i])``: ``k: (N, K)`` exponents -> ``(N, K)``; each agent's rows
-    repeated ``K`` times (``g_at`` works row by row: the same numbers as one call per
-    exponent), in chunks of at most :data:`_GRID_ROWS` rows."""
+    """``g_at(2^k[i, j], *args[i])``: ``k: (N, K)`` exponents -> ``(N, K)``, each agent's data
+    ``(N, 1, ...)`` broadcast over its ``K`` points (``g_at`` works element by element: the
+    same numbers as one call per exponent), in chunks of at most :data:`_GRID_ROWS` points."""
     N, K = k.shape
     per = max(1, _GRID_ROWS // K)
     out = []
     for i in range(0, N, per):
         sl = slice(i, min(N, i + per))
         kk = k[sl]
-        rep = [a[sl].repeat_interleave(K, 0) for a in args]
-        out.append(g_at(torch.ldexp(torch.ones_like(kk), kk).reshape(-1), *rep).reshape(kk.shape))
+        out.append(g_at(torch.ldexp(torch.ones_like(kk), kk), *[a[sl].unsqueeze(1) for a in args]))
     return torch.cat(out, 0) if len(out) > 1 else out[0]
 
 

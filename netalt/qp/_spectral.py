@@ -24,7 +24,7 @@ import torch
 from ._common import Problem
 from ._gtrs import eigenbasis_answer, relaxed, smallest_feasible, smallest_feasible_newton
 
-__all__ = ["solve_convex_unbounded", "solve_none", "kkt_ok"]
+__all__ = ["solve_convex_unbounded", "solve_none", "kkt_ok", "SUBSET_ROWS"]
 
 def kkt_ok(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
     """``(N,)`` bool: KKT of the convexified rule at ``u`` in the matrix form, every residual
@@ -57,38 +57,46 @@ def polish(P: Problem, u: torch.Tensor, active: torch.Tensor, iters: int = 2) ->
         return u
     m = u.shape[-1]
     eye = torch.eye(m, dtype=u.dtype, device=u.device)
-    res = _residual(P, u)
-    for _ in range(iters):
-        r = 2 * (u - P.u_nom)
-        G = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
-        gg = (G * G).sum(-1)
-        lam = torch.where(gg > 0, -(r * G).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),
-                          torch.zeros_like(gg)).clamp(min=0)
+    parts = _kkt_parts(P, u)
+    res = _residual(P, u, *parts)
+    for it in range(iters):
+        r, G, lam, g = parts
         K = torch.cat([torch.cat([2 * eye + 2 * lam[:, None, None] * P.Hc, G.unsqueeze(-1)], -1),
                        torch.cat([G.unsqueeze(-2), torch.zeros_like(G[:, :1, None])], -1)], -2)
-        F = torch.cat([r + lam.unsqueeze(-1) * G, P.rule(u, convex=True).unsqueeze(-1)], -1)
+        F = torch.cat([r + lam.unsqueeze(-1) * G, g.unsqueeze(-1)], -1)
         sol, info = torch.linalg.solve_ex(K, -F.unsqueeze(-1))
         step = sol.squeeze(-1)[:, :m]
         good = active & (info == 0) & torch.isfinite(step).all(-1)
         un = u + torch.where(good.unsqueeze(-1), step, torch.zeros_like(step))
-        res_n = _residual(P, un)
+        parts_n = _kkt_parts(P, un)
+        res_n = _residual(P, un, *parts_n)
         keep = good & (res_n <= res)
         u = torch.where(keep.unsqueeze(-1), un, u)
         res = torch.where(keep, res_n, res)  # the residual of the point kept (row by row the same numbers)
+        if it + 1 < iters:  # and its KKT parts
+            parts = tuple(torch.where(keep.reshape(-1, *([1] * (x.dim() - 1))), xn, x) for xn, x in zip(parts_n, parts))
     return u
 
 
-def _residual(P: Problem, u: torch.Tensor) -> torch.Tensor:
-    """Worst relative KKT residual (stationarity with the fitted multiplier, rule value)."""
+def _kkt_parts(P: Problem, u: torch.Tensor):
+    """``(r, G, lam, g)`` at ``u``: ``2 (u - u_t)``, the rule's gradient, the multiplier fitted
+    from stationarity (at least 0) and the rule's value (convexified rule)."""
     r = 2 * (u - P.u_nom)
     G = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
-    Gs = 2 * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs()) + P.p.abs()
     gg = (G * G).sum(-1)
     lam = torch.where(gg > 0, -(r * G).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),
                       torch.zeros_like(gg)).clamp(min=0)
+    return r, G, lam, P.rule(u, convex=True)
+
+
+def _residual(P: Problem, u: torch.Tensor, r, G, lam, g) -> torch.Tensor:
+    """Worst relative KKT residual (stationarity with the fitted multiplier, rule value) at
+    ``u`` from its :func:`_kkt_parts`."""
+    ha = torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())
+    Gs = 2 * ha + P.p.abs()
     stat = (r + lam.unsqueeze(-1) * G).abs().amax(-1) / (r.abs().amax(-1) + lam * Gs.amax(-1) + 1e-300)
-    terms = (u.abs() * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
-    return torch.maximum(stat, P.rule(u, convex=True).abs() / (terms + 1e-300))
+    terms = (u.abs() * ha).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
+    return torch.maximum(stat, g.abs() / (terms + 1e-300))
 
 
 def solve_convex_unbounded(P: Problem, tol: float):
@@ -134,12 +142,50 @@ def _convex_verdicts(P: Problem, u: torch.Tensor, feas: torch.Tensor, found: tor
     return feas, infeas
 
 
-def _rows(P: Problem, mask: torch.Tensor):
-    """``(idx, P.subset(idx))`` of the agents ``mask`` (``P`` itself, ``idx = None``, when it is all of them)."""
-    if bool(mask.all()):
-        return None, P
-    idx = mask.nonzero().squeeze(-1)
-    return idx, P.subset(idx)
+#: from this many agents on, the joint solve's steps for some of them work on those agents
+#: alone (``Problem.subset``); below, on every row with the others masked (fewer calls; each
+#: step works row by row, so the numbers are the same)
+SUBSET_ROWS = 64
+
+
+def _certified(P: Problem, u: torch.Tensor, tol: float, want: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` bool: for the agents ``want`` (the others ``False``), the general KKT
+    certificate's verdicts (``_certify.certificate``) of agents without bounds and rows,
+    computed in closed form where that accepts with room to spare
+    (``_certify.one_row_certificate``: the general one then accepts too) and by the general one
+    for the others."""
+    from ._certify import certificate, one_row_certificate
+
+    if P.N >= SUBSET_ROWS and not bool(want.all()):
+        idx = want.nonzero().squeeze(-1)
+        ok = _certified(P.subset(idx), u[idx], tol, torch.ones_like(idx, dtype=torch.bool))
+        return torch.zeros_like(want).index_put((idx,), ok)
+    ok = one_row_certificate(P, u, tol) & want
+    rest = (want & ~ok).nonzero().squeeze(-1)
+    if rest.numel():
+        ok[rest] = certificate(P.subset(rest), u[rest], tol)[0]
+    return ok
+
+
+def _polished(R: Problem, u: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """:func:`polish` of the agents ``active`` (on those alone from :data:`SUBSET_ROWS` agents on)."""
+    if R.N < SUBSET_ROWS or bool(active.all()):
+        return polish(R, u, active)
+    idx = active.nonzero().squeeze(-1)
+    return u.index_put((idx,), polish(R.subset(idx), u[idx], torch.ones_like(idx, dtype=torch.bool)))
+
+
+def _verified(P: Problem, u: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` bool: the agents ``sel`` whose ``u`` meets ``_gtrs.second_order`` and is finite."""
+    from ._gtrs import second_order
+
+    if P.N < SUBSET_ROWS:
+        return sel & second_order(P, u) & torch.isfinite(u).all(-1)
+    good = torch.zeros_like(sel)
+    if bool(sel.any()):
+        ii = sel.nonzero().squeeze(-1)
+        good[ii] = second_order(P.subset(ii), u[ii]) & torch.isfinite(u[ii]).all(-1)
+    return good
 
 
 def solve_none(P: Problem, original: torch.Tensor, tol: float):
@@ -156,9 +202,7 @@ def solve_none(P: Problem, original: torch.Tensor, tol: float):
     optima of the original rule (``original`` agents), the certified optima and violation
     minimisers of the convexified rule (the others).
     """
-    from ._certify import certificate
     from ._general import CERT_TOL
-    from ._gtrs import second_order
 
     R = relaxed(P)  # Hc = H: the rule as given
     ev, V = torch.linalg.eigh(P.H)
@@ -168,26 +212,17 @@ def solve_none(P: Problem, original: torch.Tensor, tol: float):
     u, _, found, inactive = eigenbasis_answer(P, ind, newton=smallest_feasible_newton, bisect=smallest_feasible,
                                               eig=(ev, V), skip=ok0)
     conv = ~original
-    idx, Pc = _rows(R, conv & found & ~inactive if P.N >= 64 else torch.ones_like(conv))
-    if idx is None:
-        u = polish(R, u, conv & found & ~inactive)
-    else:
-        u = u.index_put((idx,), polish(Pc, u[idx], torch.ones_like(idx, dtype=torch.bool)))
-    idx, Pc = _rows(R, ~ok0)
-    okc = certificate(Pc, u if idx is None else u[idx], CERT_TOL)[0]
-    cert = okc if idx is None else torch.zeros_like(ok0).index_put((idx,), okc)
-    sel = original & ~ok0
-    good = torch.zeros_like(ok0)
-    if bool(sel.any()):
-        ii = sel.nonzero().squeeze(-1)
-        good[ii] = cert[ii] & second_order(P.subset(ii), u[ii]) & torch.isfinite(u[ii]).all(-1)
+    u = _polished(R, u, conv & found & ~inactive)
+    cert = _certified(R, u, CERT_TOL, ~ok0)
+    good = _verified(P, u, original & ~ok0 & cert)
     u = torch.where((original & ~good).unsqueeze(-1), P.u_nom, u)
     feas, infeas = torch.zeros_like(ok0), torch.zeros_like(ok0)
-    if bool(conv.any()):
-        ic, Pd = _rows(P, conv)
-        if ic is None:
-            feas, infeas = _convex_verdicts(Pd, u, found & cert, found, tol)
-        else:
-            fd, nd = _convex_verdicts(Pd, u[ic], (found & cert)[ic], found[ic], tol)
-            feas, infeas = feas.index_put((ic,), fd), infeas.index_put((ic,), nd)
+    if ind is False or (P.N < SUBSET_ROWS and bool(conv.any())):
+        # every row (the original agents' verdicts given as found and feasible, then masked)
+        feas, infeas = _convex_verdicts(P, u, (found & cert) | original, found | original, tol)
+        feas, infeas = feas & conv, infeas & conv
+    elif bool(conv.any()):
+        ic = conv.nonzero().squeeze(-1)
+        fd, nd = _convex_verdicts(P.subset(ic), u[ic], (found & cert)[ic], found[ic], tol)
+        feas, infeas = feas.index_put((ic,), fd), infeas.index_put((ic,), nd)
     return u, ok0 | good, feas, infeas
