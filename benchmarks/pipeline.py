@@ -11,9 +11,12 @@ on that same ``(x, u_prev)``.
 
 Back-ends:
 
-* ``exact``  -- ``HamiltonFilter(solver="exact")``: the vectorised dual bisection;
-* ``qpth``   -- ``HamiltonFilter(solver="qpth")``: one batched qpth call per cutting-plane
+* ``exact``  -- ``HamiltonFilter(solver="exact")``: the exact solver (here ``H = I``: its
+  closed form, KKT-certified);
+* ``qpth``   -- ``HamiltonFilter(solver="qpth")``: the qpth layer, one batched qpth call per SQP
   iteration for all agents, verified answers, fallbacks;
+
+Both with ``bounds_on="input"`` (``|u| <= 1`` on the filtered input, as the cvxpy loop poses it).
 * ``cvxpy``  -- the rows built exactly as ``HamiltonFilter.__call__`` builds them, then a Python
   loop over the agents re-solving ONE parameterised (DPP) cvxpy problem::
 
@@ -82,7 +85,10 @@ def setup(n: int, seed: int = 0):
     net = Network(SingleIntegrator(2), n=n, couplings=[Repulsion(GAMMA, DELTA)],
                   certificate=QuadraticGoal(goals))
     bounds = InputBounds("norm", radius=RADIUS)
-    filters = {s: HamiltonFilter(net, weights=w, dt=DT, bounds=bounds, solver=s) for s in ("exact", "qpth")}
+    # bounds_on="input": |u| <= 1 on the filtered input, the problem the cvxpy loop poses (the
+    # default, "command", bounds u + u_N and poses the QP in the command: another problem)
+    filters = {s: HamiltonFilter(net, weights=w, dt=DT, bounds=bounds, solver=s, bounds_on="input")
+               for s in ("exact", "qpth")}
     return net, x, filters, L
 
 

@@ -130,7 +130,7 @@ def test_wrong_V_shape_rejected():
 
 # ----------------------------------------------------------------------------- added with docs/reliability.md
 def test_qpth_non_convergence_falls_back_and_is_counted():
-    """qpth's cutting planes stopped after one iteration (max_iter=1) have not converged for most
+    """qpth's SQP stopped after one batched call (max_iter=1) has not converged for most
     agents: those fail the certificate and get the exact answer (fallback 2), for H = h I and
     for any other H alike (the exact solver takes every agent); QPResult.counts() reports them."""
     from netalt import qp as Q
