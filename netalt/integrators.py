@@ -96,6 +96,7 @@ def rk4(net: Network, x: torch.Tensor, u: torch.Tensor, dt: float, *,
     for b in torch.nonzero(active.any(-1)).reshape(-1).tolist():
         sl = slice(b, b + 1)
         field = _Field(net, u[sl], active[sl], vel[sl], [edges_into(e, active, b) for e in edges], x0=x[sl])
+        field.start = torch.where(active[sl].unsqueeze(-1), k1[sl], vel[sl])  # field(x[sl]), bit for bit
         try:
             guarded = _guarded_step(field, x[sl], dt)
         except RuntimeError as err:
@@ -146,6 +147,7 @@ class _Field:
         self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
         self.sens = None
         self.local = None if active is None or x0 is None else LocalEdges(net, x0, active)
+        self.start = None  # the field at x0 if the caller has it (rk4: its first stage)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if self.active is None:
@@ -234,7 +236,7 @@ def _with_neighbours(net: Network, bad: torch.Tensor, edges) -> torch.Tensor:
 def _guarded_step(field: "_Field", x: torch.Tensor, dt: float) -> torch.Tensor:
     # The first trial from a probe of the field (the whole step was rejected in every guarded
     # step measured), no growth right after a rejection; what a substep must meet is unchanged.
-    f0 = field(x)
+    f0 = field(x) if getattr(field, "start", None) is None else field.start
     first = first_substep(field, x, dt, f0, 1e-12 + GUARD_RTOL * field.scale(x), GUARD_RTOL)
     x, t = advance(field, x, dt, rtol=GUARD_RTOL, max_substeps=GUARD_SUBSTEPS, stall=True, scale=field.scale,
                    first=first, slope=f0, no_growth_after_reject=True)

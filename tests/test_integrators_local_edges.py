@@ -76,3 +76,24 @@ def _field_without_local(self, net, u, active=None, vel=None, pairs=None, x0=Non
     self.net, self.u, self.active, self.vel, self.pairs = net, u, active, vel, pairs
     self.sens = None
     self.local = None
+
+
+@pytest.mark.parametrize("agent", [SingleIntegrator(), Unicycle(0.1)], ids=["single", "unicycle"])
+def test_guard_starts_from_the_first_stage(agent, monkeypatch):
+    """rk4 hands its first stage to the guard (``field.start``): in a batch of two scenarios
+    with close pairs, it is the guard's own field at the step's start, bit for bit."""
+    net, x, g = _team(agent, 200, 5, [Repulsion(0.1, 0.5)])
+    x = torch.cat([x, x.flip(1)]).clone()
+    x[:, 1, :2] = x[:, 0, :2] + 1e-3  # a close pair in each scenario
+    x[1, 7, :2] = x[1, 6, :2] + 3e-3
+    u = torch.randn(2, 200, net.m, generator=g, dtype=f64)
+    seen = []
+    orig = integrators._guarded_step
+
+    def check(field, x0, dt):
+        seen.append(torch.equal(field.start, field(x0)))
+        return orig(field, x0, dt)
+
+    monkeypatch.setattr(integrators, "_guarded_step", check)
+    rk4(net, x, u, 0.01)
+    assert seen == [True, True]
