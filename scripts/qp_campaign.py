@@ -382,7 +382,7 @@ def collect(args) -> dict:
                   unbounded_answer=0, safe=0, suboptimal_within_rounding=0, worst_rel_sub=0.0,
                   original=0, original_projected=0, original_on_bound=0, original_above_sdp=0, original_below_sdp=0, worst_rel_sub_original=0.0,
                   indefinite_convexified=0, convexified_beaten_by_original=0, batch_dependent_qpth=0,
-                  exact_reference=0, clarabel_infeasible_exact_feasible=0, exact_infeasible_clarabel_feasible=0)
+                  exact_reference=0, clarabel_infeasible_exact_feasible=0, exact_infeasible_clarabel_feasible=0, ill_posed=0)
     rng_ref = np.random.default_rng(args.seed + 1000)
     t_solve = 0.0
     examples = []
@@ -469,13 +469,22 @@ def collect(args) -> dict:
                 cand = [c for c in cand if feasible_rel(H[i], p[i], s[i], c, b, i, Ai, bi)]
                 if not cand:
                     ref_feasible = None  # the reference could not produce a feasible point
-            if kind == "none" and Ai is not None:
-                # no bounds, extra rows: the exact optimum in 50 digits (qp_exact_reference),
-                # a candidate besides Clarabel's and the verdict where Clarabel cannot scale
-                # the problem (optimum 4e6 .. 5e12 from u_t: "infeasible")
+            ill = False
+            if kind == "none" and (Ai is not None or not feas[i] or not ref_feasible):
+                # no bounds: the exact optimum in 50 digits (qp_exact_reference), a candidate
+                # besides Clarabel's and the verdict where Clarabel cannot scale the problem
+                # (optimum 4e6 .. 5e12 from u_t: "infeasible")
                 xe, _ = exact_optimum(H[i], p[i], s[i], u0[i], Ai, bi)
                 counts["exact_reference"] += 1
-                if xe is not None and feasible_rel(H[i], p[i], s[i], np.array(xe), b, i, Ai, bi):
+                if (xe is not None) != bool(feas[i]) or fb[i] == Q.FALLBACK_SAFE:
+                    # ill-posed in float64: the verdict changes when H's eigenvalues within
+                    # m eps |H| of 0 (their size and sign are H's rounding) are set to 0
+                    xz, _ = exact_optimum(H[i], p[i], s[i], u0[i], Ai, bi, zero_rounding=True)
+                    ill = (xz is None) != (xe is None)
+                if ill:
+                    counts["ill_posed"] += 1
+                    record(i, ("ill_posed", bool(feas[i]), int(fb[i]), m, kind, k, i))
+                elif xe is not None and feasible_rel(H[i], p[i], s[i], np.array(xe), b, i, Ai, bi):
                     if not ref_feasible:
                         counts["clarabel_infeasible_exact_feasible"] += 1
                         record(i, ("clarabel_infeasible_exact_feasible", m, kind, k, i), example=False)
@@ -484,6 +493,21 @@ def collect(args) -> dict:
                 elif xe is None and ref_feasible:
                     counts["exact_infeasible_clarabel_feasible"] += 1
                     record(i, ("exact_infeasible_clarabel_feasible", m, kind, k, i), example=False)
+            if ill:
+                # neither verdict is the data's: the answer is judged on what holds for both
+                # (U and rows by construction, the rule where it is labelled feasible, the
+                # trust ball where it is labelled infeasible)
+                counts["feasible" if feas[i] else "infeasible"] += 1
+                if feas[i] and not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9):
+                    counts["false_feasible"] += 1
+                    record(i, ("false_feasible", m, kind, k, i))
+                if not feas[i]:
+                    gy, _ = conv_rule(H[i], p[i], s[i], u0[i])
+                    V, ev, _ = _psd(H[i])
+                    grad = 2 * (V * ev) @ V.T @ u0[i] + p[i]
+                    trust = TRUST_FACTOR * max(np.linalg.norm(u0[i]), gy / max(np.linalg.norm(grad), 1e-300))
+                    counts["unbounded_answer"] += int(np.linalg.norm(u[i] - u0[i]) > trust * (1 + 1e-9))
+                continue
             if feas[i]:
                 counts["feasible"] += 1
                 if not feasible_rel(H[i], p[i], s[i], u[i], b, i, Ai, bi, tol=1e-9):
@@ -536,6 +560,7 @@ def collect(args) -> dict:
                     record(i, ("not_violation_minimiser", go, gv, m, kind, k, i))
                 if trust is not None and np.linalg.norm(u[i] - u0[i]) > trust * (1 + 1e-9):
                     counts["unbounded_answer"] += 1
+                    record(i, ("unbounded_answer", float(np.linalg.norm(u[i] - u0[i]) / trust), m, kind, k, i))
         if args.verbose:
             print(counts, flush=True)
     counts["solve_seconds"] = round(t_solve, 2)

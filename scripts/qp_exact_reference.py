@@ -80,7 +80,8 @@ def _face(D, Qv, q, a, s, Ar, br, S, m):
 
 
 def exact_optimum(H, p, s, ut, A, b, *, zero_rounding=False):
-    """``(u, dist2)`` of the convexified problem (numpy float64 data, ``A (k, m)``, ``b (k,)``):
+    """``(u, dist2)`` of the convexified problem (numpy float64 data, ``A (k, m)``, ``b (k,)``,
+    both ``None`` without rows):
     the optimum ``u`` (float64 list) and its squared distance to ``u_t`` (float), or ``(None,
     None)`` where no face has a KKT point (the problem is infeasible, or its rule meets the rows
     only on their boundary). ``zero_rounding``: eigenvalues ``|E_i| <= m eps max|E|`` set to 0
@@ -93,9 +94,9 @@ def exact_optimum(H, p, s, ut, A, b, *, zero_rounding=False):
         D = [0 if abs(E[i]) <= cut else max(E[i], 0) for i in range(m)]
         q = Qv.T * mp.matrix([float(x) for x in p])
         a = Qv.T * mp.matrix([float(x) for x in ut])
-        k = len(b)
+        k = 0 if b is None else len(b)
         norms = [mp.sqrt(sum(mp.mpf(float(x)) ** 2 for x in A[j])) for j in range(k)]
-        Ar = mp.matrix([[mp.mpf(float(x)) / norms[j] for x in A[j]] for j in range(k)]) * Qv
+        Ar = mp.matrix([[mp.mpf(float(x)) / norms[j] for x in A[j]] for j in range(k)]) * Qv if k else None
         br = [mp.mpf(float(b[j])) / norms[j] for j in range(k)]
         sm = mp.mpf(float(s))
         best = None

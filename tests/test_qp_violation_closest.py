@@ -20,6 +20,11 @@ of rounding (``y_i = -q_i / (2 d_i)`` with ``d_i`` of order ``eps |H|``), and th
 has rounding-size components on that null space along which the bisection finds "feasible"
 points 1e15 away; with bounds (not read, a guess from docs/solvers.md) the closest-point stage is degenerate on the
 minimisers' hyperplane and the first stage's minimiser is returned. Owner: netalt/qp (qpfix).
+
+Without bounds fixed (qpfix, same session): the convexified rule's eigenvalues within ``m eps
+max|d|`` of 0 are 0 on that path too (``_spectral._zeroed``, as ``_rotate`` had it), and ``V^T p``
+at the rounding level of the rotation on their directions is 0 (``_gtrs.scaled_eig(flat=)``,
+``_rotate.eigenbasis``); the box and ball cases are still open (strict xfails).
 """
 from __future__ import annotations
 
@@ -66,7 +71,6 @@ def _check(r, u0, ref, trust=None):
         assert (np.linalg.norm(u - u0, axis=-1) <= trust * (1 + 1e-9)).all()
 
 
-@pytest.mark.xfail(strict=True, reason="gap in netalt/qp (owner qpfix): see the module docstring")
 @pytest.mark.parametrize("m", [2, 3, 6])
 def test_rank_one_infeasible_rule_without_bounds_gives_the_closest_minimiser(m):
     H, p, s, u0, ref = _problems(10 + m, m)

@@ -242,8 +242,8 @@ def solve_general(P: Problem, tol: float):
     u, ok = refine(P, S.to_u(e), CERT_TOL)
     feasible = ok & ~const_bad
     todo = ~ok
-    if P.kind == "none" and 1 <= P.k <= MAX_ROWS and bool(todo.any()):
-        # no bounds, extra rows: the faces of the rows in the rule's eigenbasis (``_row_faces``;
+    if P.kind == "none" and P.k <= MAX_ROWS and bool(todo.any()):
+        # no bounds: the faces of the rows (no rows: R^m) in the rule's eigenbasis (``_row_faces``;
         # the interior point's one unit of length misjudges a far optimum of a rank-deficient H+)
         idx = todo.nonzero().squeeze(-1)
         uf, okf = solve_row_faces(P.subset(idx), tol, CERT_TOL)

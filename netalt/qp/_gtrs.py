@@ -77,16 +77,23 @@ def relaxed(P: Problem) -> Problem:
     return dataclasses.replace(P, Hc=P.H, kind="none", lo=None, hi=None, r=None, A=None, b=None)
 
 
-def scaled_eig(P: Problem, eig=None):
+def scaled_eig(P: Problem, eig=None, flat=None):
     """Eigen-data of every agent's rule in units where every coefficient is at most 1 (powers
     of two: exact): lengths by ``2^es ~ max(|u_t|, |p|/|H|, sqrt(|s|/|H|))``, the rule by
     ``2^ec`` ~ its largest coefficient. ``eig``: ``(d, V)`` to use instead of ``eigh(P.H)``.
-    Returns ``(d, V, a, q, s, es, ec)``."""
+    ``flat`` ((N,) bool): rows whose ``q = V^T p`` is zeroed on ``d == 0`` where it is at the
+    rounding level of the rotation (``m eps max|q|``, as ``_rotate``). Returns ``(d, V, a, q,
+    s, es, ec)``."""
     d, V = torch.linalg.eigh(P.H) if eig is None else eig
     # products summed in a fixed order, not einsum (see _sum)
     Vt = V.transpose(-1, -2)
     a = _sum(Vt * P.u_nom.unsqueeze(-2))
     q = _sum(Vt * P.p.unsqueeze(-2))
+    if flat is not None:
+        # an exactly rank-one rule with p in its range had q ~ eps |p| on its null space and a
+        # certified "feasible" point 1e14 away along it (tests/test_qp_violation_closest.py)
+        tiny = (d == 0) & (q.abs() <= d.shape[-1] * torch.finfo(d.dtype).eps * q.abs().amax(-1, keepdim=True))
+        q = torch.where(tiny & flat.unsqueeze(-1), torch.zeros_like(q), q)
     hmax = d.abs().amax(-1)
     pos = hmax > 0
     hm = torch.where(pos, hmax, torch.ones_like(hmax))
@@ -218,19 +225,20 @@ def _hard_case(y, gy, d, a, q, hard):
     return y
 
 
-def eigenbasis_answer(P: Problem, ind, *, newton, bisect, eig=None, skip=None):
+def eigenbasis_answer(P: Problem, ind, *, newton, bisect, eig=None, skip=None, flat=None):
     """Every agent's answer over ``R^m`` (no ``U``, no rows) in its rule's eigenbasis: rows
     ``ind`` (``True``: all; ``(N,)`` bool) the global minimiser of the original rule with an
     indefinite ``H`` (:func:`solve_unbounded`), the others the minimiser for a PSD rule
     (``eig``: its eigen-data, ``eigh(P.H)`` with the eigenvalues clipped at 0 for
     ``_spectral``'s convexified rule) or, where its value stays positive, the closest minimiser
     of the rule's value. ``newton``, ``bisect``: the searches (:func:`_multiplier`); agents
-    ``skip`` ((N,) bool) are not searched (their answer is the caller's).
+    ``skip`` ((N,) bool) are not searched (their answer is the caller's); ``flat``: see
+    :func:`scaled_eig`.
 
     Returns ``(u (N, m), hard (N,), found (N,), inactive (N,))``: the hard case (completed
     along the eigenvector of the most negative eigenvalue), a root found (or ``u_t`` feasible
     in the eigenbasis: ``inactive``)."""
-    d, V, a, q, s, es, _ = scaled_eig(P, eig)
+    d, V, a, q, s, es, _ = scaled_eig(P, eig, flat)
     inactive = _g(a, d, q, s) <= 0
     # rho = lam |d_0| / (1 - lam |d_0|) in (0, inf) (or lam itself for a PSD rule): its binary
     # exponent bracketed (powers of two, exact), then rho itself within its octave by Newton;

@@ -15,7 +15,8 @@ their gradient is ``V^T p`` itself.
 
 Rounding level: an eigenvalue ``|d_i| <= m eps max|d|`` is what ``eigh`` returns for an
 exactly singular matrix stored in float64 (its backward error is ``~ m eps |H|``), so it is
-set to 0; negative ones are clipped (the convexified rule).
+set to 0; negative ones are clipped (the convexified rule). On the directions of a zero
+eigenvalue, components of ``V^T p`` at its rounding level (``|q_i| <= m eps max|q|``) are 0.
 """
 from __future__ import annotations
 
@@ -43,7 +44,12 @@ def eigenbasis(P: Problem):
     Vt = V.transpose(-1, -2)
     A = None if P.A is None else P.A @ V
     h, is_scalar = scalar_part(Hr)
-    Pr = Problem(H=Hr, Hc=Hr.clone(), p=(Vt @ P.p.unsqueeze(-1)).squeeze(-1), s=P.s,
+    q = (Vt @ P.p.unsqueeze(-1)).squeeze(-1)
+    # the gradient on a zero eigenvalue's direction at the rounding level of V^T p is zero too:
+    # an exactly rank-one rule with p in its range (the rule's least value positive) had
+    # q ~ eps |p| there, and a "feasible" point 1e15 away along it
+    q = torch.where((d == 0) & (q.abs() <= m * eps * q.abs().amax(-1, keepdim=True)), torch.zeros_like(q), q)
+    Pr = Problem(H=Hr, Hc=Hr.clone(), p=q, s=P.s,
                  u_nom=(Vt @ P.u_nom.unsqueeze(-1)).squeeze(-1), kind=P.kind, lo=None, hi=None,
                  r=P.r, A=A, b=P.b, convexified=torch.zeros_like(P.convexified), h_scalar=h,
                  is_scalar=is_scalar)

@@ -82,6 +82,10 @@ def _face(Pr: Problem, S: tuple, tol: float):
     Nb = Nb @ U
     Ut = U.transpose(-1, -2)
     pf = (Ut @ pf.unsqueeze(-1)).squeeze(-1)
+    # as in _rotate: on the face's flat directions a gradient at the rounding level of the
+    # rotation is zero
+    flat = (ev == 0) & (pf.abs() <= m * eps * (2 * d * w0 + Pr.p).abs().amax(-1, keepdim=True))
+    pf = torch.where(flat, torch.zeros_like(pf), pf)
     tf = (Ut @ tf.unsqueeze(-1)).squeeze(-1)
     Hc = torch.diag_embed(ev)
     h, is_scalar = scalar_part(Hc)
@@ -206,6 +210,9 @@ def solve_row_faces(P: Problem, tol: float, cert_tol: float):
     docstring); elsewhere ``u`` is ``u_t`` and the agent is undecided."""
     Pr, V = eigenbasis(P)
     N, m = P.N, P.m
+    if Pr.A is None:  # no rows: the one face R^m
+        Pr.A = torch.zeros(N, 0, m, dtype=Pr.u_nom.dtype, device=Pr.u_nom.device)
+        Pr.b = torch.zeros(N, 0, dtype=Pr.u_nom.dtype, device=Pr.u_nom.device)
     best_w = Pr.u_nom.clone()
     best_f = torch.full((N,), float("inf"), dtype=P.u_nom.dtype, device=P.u_nom.device)
     for r in range(0, min(P.k, m - 1) + 1):

@@ -111,6 +111,9 @@ def violation_row_faces(P: Problem, tol: float, cert_tol: float):
     ``u_t`` within the trust ball (module docstring); elsewhere ``u_t`` and undecided."""
     Pr, V = eigenbasis(P)
     N, m, k = P.N, P.m, P.k
+    if Pr.A is None:  # no rows: the one face R^m
+        Pr.A = torch.zeros(N, 0, m, dtype=Pr.u_nom.dtype, device=Pr.u_nom.device)
+        Pr.b = torch.zeros(N, 0, dtype=Pr.u_nom.dtype, device=Pr.u_nom.device)
     d = torch.diagonal(Pr.Hc, dim1=-2, dim2=-1)
     ws = Pr.u_nom.clone()
     found = torch.zeros(N, dtype=torch.bool, device=d.device)

@@ -99,6 +99,16 @@ def _residual(P: Problem, u: torch.Tensor, r, G, lam, g) -> torch.Tensor:
     return torch.maximum(stat, g.abs() / (terms + 1e-300))
 
 
+def _zeroed(ev: torch.Tensor) -> torch.Tensor:
+    """The convexified rule's eigenvalues ``(N, m)``: clipped at 0, and those within ``m eps
+    max|d|`` of 0 (an exactly singular matrix's, as ``eigh`` returns them) set to 0, as
+    ``_rotate`` does: kept, ``y_i = -q_i / (2 d_i)`` on them put an exactly rank-one rule's
+    violation minimiser up to 5x farther than the closest one (tests/test_qp_violation_closest.py)."""
+    m = ev.shape[-1]
+    cut = m * torch.finfo(ev.dtype).eps * ev.abs().amax(-1, keepdim=True)
+    return torch.where(ev.abs() <= cut, torch.zeros_like(ev), ev).clamp(min=0)
+
+
 def solve_convex_unbounded(P: Problem, tol: float):
     """Answers for agents of ``P`` (``kind='none'``, no rows, any symmetric ``H``; the
     convexified rule). Returns ``(u (N, m), feasible (N,), infeasible (N,))``: ``feasible``
@@ -108,10 +118,11 @@ def solve_convex_unbounded(P: Problem, tol: float):
     from ._general import CERT_TOL
 
     ev, V = torch.linalg.eigh(P.H)
-    # H+ exactly as _common.convexify builds it (tiny eigenvalues kept: at |u| ~ 1e7 an
+    # H+ as _common.convexify builds it, rounding-level eigenvalues at 0 (_zeroed); the
+    # matrix-form polish and certificate below still see the tiny ones (at |u| ~ 1e7 an
     # eigenvalue of 1e-17 moves stationarity by 1e-7)
     u, _, found, inactive = eigenbasis_answer(P, False, newton=smallest_feasible_newton, bisect=smallest_feasible,
-                                              eig=(ev.clamp(min=0), V))
+                                              eig=(_zeroed(ev), V), flat=torch.ones_like(P.s, dtype=torch.bool))
     u = polish(P, u, found & ~inactive)
     feas = found & certificate(P, u, CERT_TOL)[0]
     return u, *_convex_verdicts(P, u, feas, found, tol)
@@ -207,10 +218,10 @@ def solve_none(P: Problem, original: torch.Tensor, tol: float):
     R = relaxed(P)  # Hc = H: the rule as given
     ev, V = torch.linalg.eigh(P.H)
     ok0 = original & (P.rule(P.u_nom, convex=False) <= 0)  # u_t meets the original rule
-    ev = torch.where(original.unsqueeze(-1), ev, ev.clamp(min=0))
+    ev = torch.where(original.unsqueeze(-1), ev, _zeroed(ev))
     ind = True if bool(original.all()) else False if not bool(original.any()) else original
     u, _, found, inactive = eigenbasis_answer(P, ind, newton=smallest_feasible_newton, bisect=smallest_feasible,
-                                              eig=(ev, V), skip=ok0)
+                                              eig=(ev, V), skip=ok0, flat=~original)
     conv = ~original
     u = _polished(R, u, conv & found & ~inactive)
     cert = _certified(R, u, CERT_TOL, ~ok0)
