@@ -1,7 +1,7 @@
 """What the rk4 guard costs: guarded and plain classical RK4 steps from random starts.
 
 Run:  .venv/bin/python benchmarks/guard.py [--kinds single_integrator double_integrator unicycle]
-      [--sizes 512] [--steps 5] [--seed 0] [--threads 1]
+      [--sizes 512] [--steps 5] [--seed 0] [--threads 1] [--reference 2000]
 
 The teams of ``benchmarks/general.py`` (``n`` agents spread uniformly at about three neighbours
 each, ``Repulsion(0.1, 0.5)``, random goals, the paper's rule, no bounds, ``dt = 0.01``): uniform
@@ -12,8 +12,12 @@ step is timed twice on the same state and input: ``rk4`` as the library takes it
 and the classical step alone (four ``xdot`` evaluations, ``classical``), in process CPU time
 (``time.process_time``; the wall clock is unreliable on a shared machine). ``redone`` is the
 number of agents the guard redid, ``field calls`` the evaluations of its field (Dormand-Prince
-stages, implicit substeps' slopes and Jacobians), ``max |dx|`` the largest difference between
-the guarded and the classical result. The header names the commit and the 1-minute load average.
+stages, the first trial's probe, implicit substeps' slopes and Jacobians), ``max |dx|`` the
+largest difference between the guarded and the classical result. With ``--reference N``, each
+guarded step is also compared with ``N`` classical RK4 substeps of the same problem (the redone
+agents follow the field, the others their classical step's velocity; no Dormand-Prince code):
+``ref err / tol`` is the largest difference over the redone agents' entries in units of the
+guard's tolerance ``GUARD_RTOL * min(1 + |x|, gap / |dy/dx|)`` at the step's start. The header names the commit and the 1-minute load average.
 To compare two trees, run this script with ``PYTHONPATH`` pointing at each (it reads
 ``netalt`` from there and the teams from ``benchmarks/general.py`` beside it).
 """
@@ -67,7 +71,35 @@ def classical(net, x, u, dt):
     return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def run(kind: str, n: int, steps: int, seed: int, count: _Count) -> list[dict]:
+def reference_error(net, x, u, dt, xg, substeps: int) -> float:
+    """Largest difference of the guarded step ``xg`` from ``substeps`` classical RK4 substeps of
+    the guard's problem, over the redone agents' entries, in units of the guard's tolerance
+    (NaN when the guard did not act)."""
+    edges = net.edges(x)
+    ks = [net.xdot(x, u, edges)]
+    for c in (0.5, 0.5, 1.0):
+        ks.append(net.xdot(x + c * dt * ks[-1], u))
+    bad = integrators._troubled(net, ks, x, dt, edges)
+    if bad is None:
+        return float("nan")
+    active = integrators._with_neighbours(net, bad, edges)
+    vel = (classical(net, x, u, dt) - x) / dt
+
+    def field(z):
+        return torch.where(active.unsqueeze(-1), net.xdot(z, u), vel)
+
+    h, z = dt / substeps, x
+    for _ in range(substeps):
+        k1 = field(z)
+        k2 = field(z + 0.5 * h * k1)
+        k3 = field(z + 0.5 * h * k2)
+        k4 = field(z + h * k3)
+        z = z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    tol = integrators.GUARD_RTOL * integrators._Field(net, u, active, vel, None).scale(x)
+    return float(((xg - z).abs() / tol)[active].amax())
+
+
+def run(kind: str, n: int, steps: int, seed: int, count: _Count, reference: int = 0) -> list[dict]:
     filt, x0 = team(kind, n, seed=seed)
     net, dt = filt.net, filt.dt
     x = x0.unsqueeze(0).clone()
@@ -83,7 +115,8 @@ def run(kind: str, n: int, steps: int, seed: int, count: _Count) -> list[dict]:
         xg = rk4(net, x, u, dt)
         t_guarded = time.process_time() - c0
         rows.append(dict(step=k, guarded=1e3 * t_guarded, classical=1e3 * t_classical, redone=count.redone,
-                         calls=count.calls, dx=float((xg - xc).abs().max())))
+                         calls=count.calls, dx=float((xg - xc).abs().max()),
+                         ref=reference_error(net, x, u, dt, xg, reference) if reference else float("nan")))
         x = xg
     return rows
 
@@ -104,23 +137,26 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--reference", type=int, default=0, metavar="N",
+                    help="compare each guarded step with N classical RK4 substeps (0: off)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     count = _Count()
     print(f"netalt at {_commit()}, torch {torch.__version__}, {args.threads} threads, "
           f"load average {os.getloadavg()[0]:.1f}; CPU ms per rk4 step")
     print()
-    print("| kind | n | step | guarded CPU ms | classical CPU ms | redone | field calls | max abs(dx) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| kind | n | step | guarded CPU ms | classical CPU ms | redone | field calls | max abs(dx) | ref err / tol |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for kind in args.kinds:
         for n in args.sizes:
-            rows = run(kind, n, args.steps, args.seed, count)
+            rows = run(kind, n, args.steps, args.seed, count, args.reference)
             for r in rows:
                 print(f"| {kind} | {n} | {r['step']} | {r['guarded']:.1f} | {r['classical']:.1f} | {r['redone']} "
-                      f"| {r['calls']} | {r['dx']:.1e} |")
+                      f"| {r['calls']} | {r['dx']:.1e} | {r['ref']:.3g} |")
             tg, tc = sum(r["guarded"] for r in rows), sum(r["classical"] for r in rows)
+            refs = [r["ref"] for r in rows if r["ref"] == r["ref"]]
             print(f"| {kind} | {n} | all {len(rows)} | **{tg:.0f}** | {tc:.0f} | | "
-                  f"{sum(r['calls'] for r in rows)} | |")
+                  f"{sum(r['calls'] for r in rows)} | | {max(refs) if refs else float('nan'):.3g} |")
     print()
     print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
