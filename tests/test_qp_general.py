@@ -105,12 +105,14 @@ def test_scalar_rule_with_huge_p_is_finite_and_right():
 
 
 def test_bounded_campaign_against_clarabel():
-    """A few hundred random problems of every kind (scripts/qp_campaign.py, bounded): no
-    suboptimal answer, no false 'feasible', no batch dependence, no unbounded answer; every
-    false 'infeasible' an answer the solver itself reports as uncertified (fallback 3, safe
-    input), and no certified violation minimiser above the reference minimum (1e-8). Measured
-    at seed 11 (f258501, and already at c2d65e6): 1 such false 'infeasible' (safe), 0 violation
-    minimisers above the minimum (3791d6c had 1 certified, 2.5e-7 above; docs/solvers.md)."""
+    """A few hundred random problems of every kind (scripts/qp_campaign.py, bounded), judged as
+    issue 10's "Done when" asks of the full campaign: no suboptimal answer, no false 'feasible'
+    and no false 'infeasible', every infeasible answer a minimiser of the violation, no batch
+    dependence (qpth's included), no unbounded answer, no indefinite answer off the S-lemma
+    bound, and no safe input (nothing certified). Seed 11: 1 false 'infeasible' (a safe input)
+    at f258501 and c2d65e6, 1 certified violation minimiser 2.5e-7 above the minimum at 3791d6c
+    (docs/solvers.md); all 0 at f7e8a41 (review, which tightened this test from "only where
+    the answer is a safe input" to 0)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     import argparse
 
@@ -118,16 +120,10 @@ def test_bounded_campaign_against_clarabel():
 
     args = argparse.Namespace(problems=300, batch=100, seed=11, solver="auto", verbose=False, dump="")
     counts = qp_campaign.collect(args)
-    for key in ("suboptimal", "false_feasible", "batch_dependent", "unbounded_answer"):
-        assert counts[key] == 0, (key, counts)
-    # a false 'infeasible' only where the solver says it certified nothing (safe input)
-    fi = [ex for ex in counts["examples"] if ex[0] == "false_infeasible"]
-    assert all(ex[-1] == "safe" for ex in fi), fi
-    # a violation minimiser above the minimum only where the solver says it certified nothing
-    nv = [ex for ex in counts["examples"] if ex[0] == "not_violation_minimiser"]
-    assert all(ex[-1] == "safe" for ex in nv), nv
-    assert counts["safe"] <= 5
-    assert counts["feasible"] > 100 and counts["infeasible"] > 10
+    for key in ("suboptimal", "false_feasible", "false_infeasible", "not_violation_minimiser", "batch_dependent",
+                "batch_dependent_qpth", "unbounded_answer", "original_above_sdp", "original_below_sdp", "safe"):
+        assert counts[key] == 0, (key, [ex for ex in counts["examples"] if ex[0] == key], counts)
+    assert counts["feasible"] > 100 and counts["infeasible"] > 10 and counts["original"] > 20
 
 
 def test_twelve_unicycles_without_bounds_stay_bounded():
