@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from ._common import Problem
+from ._common import Problem, mv
 from ._ipm import certify, jacobian, polish, values
 from ._scale import Scaled
 
@@ -308,11 +308,11 @@ def one_row_certificate(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor
     (|r| + z |G|)`` (max norms) and ``z |g| / |u - u_t|^2``. Each must be at most
     ``ONE_ROW_MARGIN * tol``; an agent it does not accept is not rejected: the caller runs
     :func:`certificate` on it."""
-    Hu = torch.einsum("nij,nj->ni", P.Hc, u)
+    Hu = mv(P.Hc, u)
     r = 2 * (u - P.u_nom)
     G = 2 * Hu + P.p
     g = (u * Hu).sum(-1) + (P.p * u).sum(-1) + P.s
-    size = (u.abs() * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
+    size = (u.abs() * mv(P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
     cterm = g.abs() + size + 1e-300
     gg = (G * G).sum(-1)
     use = (g >= -ACTIVE_TOL * cterm) & (gg > 0)

@@ -32,9 +32,9 @@ import dataclasses
 
 import torch
 
-from ._common import Problem
+from ._common import Problem, mv
 from ._scale import binary_exponent as _exp
-from ._search import smallest_feasible, smallest_feasible_newton
+from ._search import HALF, ONE, TWO, smallest_feasible, smallest_feasible_newton
 from ._scale import times_pow2 as _ld
 
 __all__ = ["solve_unbounded", "smallest_feasible", "smallest_feasible_newton", "verify", "exact_indefinite", "original_problem", "relaxed", "scaled_eig",
@@ -118,17 +118,17 @@ def _y_den(rho, d, a, q, ind=True, dn=None, dc=None):
     numbers of a batch of its kind alone (``1 + (t (d - 0)) / 1`` is ``1 + t d`` to the last
     bit)."""
     if ind is False:
-        den = 1 + rho.unsqueeze(-1) * d
-        return (a - 0.5 * rho.unsqueeze(-1) * q) / den, den, torch.full_like(rho, 2.0)
-    t1 = 1 + rho
+        den = rho.unsqueeze(-1) * d + ONE
+        return (a - (rho * HALF).unsqueeze(-1) * q) / den, den, torch.full_like(rho, 2.0)
+    t1 = rho + ONE  # (0-dim constants: see _search.HALF)
     if ind is True:
-        mu, nu = rho / t1, 1 / t1
+        mu, nu = rho / t1, ONE / t1
         dn, dc = -d[..., 0], d - d[..., :1]  # |d_0|, d - d_0
     else:
-        mu, nu, t1 = torch.where(ind, rho / t1, rho), torch.where(ind, 1 / t1, 1.0), torch.where(ind, t1, 1.0)
+        mu, nu, t1 = torch.where(ind, rho / t1, rho), torch.where(ind, ONE / t1, ONE), torch.where(ind, t1, ONE)
     lam = mu / dn
     den = nu.unsqueeze(-1) + mu.unsqueeze(-1) * dc / dn.unsqueeze(-1)  # 1 + lam d_i > 0
-    return (a - 0.5 * lam.unsqueeze(-1) * q) / den, den, 2 * dn * t1 * t1
+    return (a - (lam * HALF).unsqueeze(-1) * q) / den, den, dn * TWO * t1 * t1
 
 
 def _mixed_constants(d, ind):
@@ -158,7 +158,7 @@ def _g_and_slope(rho, d, a, q, s, ind=True, dn=None, dc=None):
     (|d_0| (1 + rho)^2)`` for the indefinite rule), a sum of non-negative terms (no
     cancellation), and the size of g's terms. Each ``(N,)``."""
     y, den, f = _y_den(rho, d, a, q, ind, dn, dc)
-    grad = 2 * d * y + q
+    grad = d * TWO * y + q
     slope = -_sum(grad * grad / den) / f
     dyy, qy = d * y * y, q * y  # the terms of g (|d| y y = |d y y|: a sign is exact)
     return _sum(dyy) + _sum(qy) + s, slope, _sum(dyy.abs()) + _sum(qy.abs()) + s.abs()
@@ -291,7 +291,7 @@ def second_order(P: Problem, u: torch.Tensor) -> torch.Tensor:
     """``(N,)`` bool: the second-order condition of the original rule at ``u``, ``I + lam H >=
     0`` (its least eigenvalue ``1 + lam d_0 >= -1e-9 (1 + lam |d|_max)``), with ``lam`` fitted
     from stationarity ``2 (u - u_t) + lam grad g(u) = 0`` by least squares."""
-    grad = 2 * torch.einsum("nij,nj->ni", P.H, u) + P.p
+    grad = 2 * mv(P.H, u) + P.p
     r = 2 * (u - P.u_nom)
     gg = (grad * grad).sum(-1)
     lam = torch.where(gg > 0, -(r * grad).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),

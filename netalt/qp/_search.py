@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["smallest_feasible", "smallest_feasible_newton", "COMPACT_ROWS"]
+__all__ = ["smallest_feasible", "smallest_feasible_newton", "COMPACT_ROWS", "ZERO", "HALF", "ONE", "TWO"]
 
 _SPACINGS = (128, 16, 1)  # exponent spacings of the bracket's grids (each divides the one before)
 _GRID_ROWS = 2**16  # rows of one grid evaluation (agents times exponents): chunks bound the memory
@@ -20,6 +20,10 @@ _GRID_ROWS = 2**16  # rows of one grid evaluation (agents times exponents): chun
 #: rows are evaluated and half of them are done (at 4096 unicycles 5 of its 40 iterations had
 #: more than 67 of the 2126 agents left: the other 35 evaluated the whole batch for them)
 COMPACT_ROWS = 64
+# constants of the loops as 0-dim tensors: an operation with a Python number costs a tensor
+# made from it (2-4x the operation itself on small batches); the same numbers
+ZERO, HALF, ONE, TWO = (torch.tensor(x, dtype=torch.float64) for x in (0.0, 0.5, 1.0, 2.0))
+_ULP, _EIGHT = torch.tensor(2.0**-52, dtype=torch.float64), torch.tensor(8.0, dtype=torch.float64)
 
 
 def smallest_feasible(g_at, args, *, exp_lo: int, exp_hi, bisections: int) -> torch.Tensor:
@@ -112,25 +116,25 @@ def _adjacent(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     return (mid == lo) | (mid == hi)
 
 
-def _newton_step(it, t, lo, hi, done, steps, f, fp, size, stop, max_steps):
+def _newton_step(it, t, lo, hi, done, steps, f, fp, size, stops, max_steps):
     """One safeguarded Newton step of :func:`smallest_feasible_newton` from ``t`` with ``g``
-    ``f``, its slope ``fp`` and the size of its terms ``size`` there. Returns ``(t, lo, hi,
-    done, steps)``."""
+    ``f``, its slope ``fp`` and the size of its terms ``size`` there; ``stops``: ``(-stop,
+    stop / 4)`` (tensors). Returns ``(t, lo, hi, done, steps)``."""
     feas, live = f <= 0, ~done
     ok, no = feas & live, live & ~feas
     hi, lo = torch.where(ok, t, hi), torch.where(no, t, lo)
-    mid = 0.5 * (lo + hi)
+    mid = (lo + hi) * HALF
     # closed (adjacent doubles: the midpoint rounds to an end), or a feasible point whose
     # value is within the rounding of g of 0 (the root is then within that rounding over
     # the slope of it: bisecting on would be choosing between doubles whose g differ by
     # rounding only)
-    done = done | (mid == lo) | (mid == hi) | ok & (f >= -stop * size)
-    tiny = hi * 2.0**-52
+    done = done | (mid == lo) | (mid == hi) | ok & (f >= stops[0] * size)
+    tiny = hi * _ULP
     # Newton, at least an ulp, and a quarter of the stopping band (g's rounding) over its
     # slope, towards the root: past it once Newton has converged, into the band where g
     # rounds to about 0 (with a push wider than the band, 2^-50 for a band of 2^-52, the
     # steps jumped over it: 9 steps on the benchmark's 512 unicycles instead of 7)
-    push = torch.maximum(tiny, (0.25 * stop) * size / fp.abs())
+    push = torch.maximum(tiny, stops[1] * size / fp.abs())
     push = torch.where(torch.isfinite(push), push, tiny)
     nt = t - f / fp
     nt = torch.where(ok, torch.minimum(nt, t - push), torch.maximum(nt, t + push))
@@ -138,11 +142,11 @@ def _newton_step(it, t, lo, hi, done, steps, f, fp, size, stop, max_steps):
     if it >= max_steps:
         bisect = torch.ones_like(done)
     else:
-        bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | (hi - lo <= 8 * tiny)
+        bisect = ~torch.isfinite(nt) | (nt <= lo) | (nt >= hi) | (hi - lo <= tiny * _EIGHT)
         if it >= 2:  # slow: the step did not halve in two steps
-            bisect = bisect | (step > 0.5 * steps[0])
+            bisect = bisect | (step > steps[0] * HALF)
     t = torch.where(bisect, mid, nt)
-    return t, lo, hi, done, [steps[1], torch.where(bisect, 0.5 * (hi - lo), step)]
+    return t, lo, hi, done, [steps[1], torch.where(bisect, (hi - lo) * HALF, step)]
 
 
 def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi, max_steps: int,
@@ -178,6 +182,7 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi, max_st
     steps = [hi - lo] * 2  # the last two step lengths
     out = rows = None  # every agent's last upper end; rows: the agents still evaluated (None: all)
     per_row_stop = isinstance(stop, torch.Tensor)
+    stops = (-stop, 0.25 * stop) if per_row_stop else tuple(torch.tensor(x, dtype=one.dtype) for x in (-stop, 0.25 * stop))
     for it in range(4 * max_steps):
         if bool(done.all()):
             break
@@ -194,9 +199,9 @@ def smallest_feasible_newton(g_at, g_slope, args, *, exp_lo: int, exp_hi, max_st
             t, lo, hi, done = t[keep], lo[keep], hi[keep], done[keep]
             steps = [s[keep] for s in steps]
             args = tuple(a[keep] for a in args)
-            stop = stop[keep] if per_row_stop else stop
+            stops = tuple(x[keep] for x in stops) if per_row_stop else stops
         f, fp, size = g_slope(t, *args)
-        t, lo, hi, done, steps = _newton_step(it, t, lo, hi, done, steps, f, fp, size, stop, max_steps)
+        t, lo, hi, done, steps = _newton_step(it, t, lo, hi, done, steps, f, fp, size, stops, max_steps)
     if rows is None:
         return hi
     out[rows] = hi

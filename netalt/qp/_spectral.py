@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import torch
 
-from ._common import Problem
+from ._common import Problem, mv
 from ._gtrs import eigenbasis_answer, relaxed, smallest_feasible, smallest_feasible_newton
+from ._search import ONE, TWO, ZERO
 
 __all__ = ["solve_convex_unbounded", "solve_none", "kkt_ok", "SUBSET_ROWS"]
 
@@ -34,10 +35,10 @@ def kkt_ok(P: Problem, u: torch.Tensor, tol: float) -> torch.Tensor:
     ``lam >= 0`` fitted from stationarity, ``|2 (u - u_t) + lam grad g|`` vs ``2 |u - u_t| +
     lam (2 |H+| |u| + |p|)``, ``lam |g|`` vs ``|u - u_t|^2 + lam terms``."""
     r = 2 * (u - P.u_nom)
-    G = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
-    Gs = 2 * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs()) + P.p.abs()
+    G = 2 * mv(P.Hc, u) + P.p
+    Gs = 2 * mv(P.Hc.abs(), u.abs()) + P.p.abs()
     g = P.rule(u, convex=True)
-    terms = (u.abs() * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
+    terms = (u.abs() * mv(P.Hc.abs(), u.abs())).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
     gg = (G * G).sum(-1)
     lam = torch.where(gg > 0, -(r * G).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)), torch.zeros_like(gg))
     lp = lam.clamp(min=0)
@@ -56,12 +57,12 @@ def polish(P: Problem, u: torch.Tensor, active: torch.Tensor, iters: int = 2) ->
     if not bool(active.any()):  # no step is taken where no agent is active
         return u
     m = u.shape[-1]
-    eye = torch.eye(m, dtype=u.dtype, device=u.device)
+    eye2 = 2 * torch.eye(m, dtype=u.dtype, device=u.device)
     parts = _kkt_parts(P, u)
     res = _residual(P, u, *parts)
     for it in range(iters):
         r, G, lam, g = parts
-        K = torch.cat([torch.cat([2 * eye + 2 * lam[:, None, None] * P.Hc, G.unsqueeze(-1)], -1),
+        K = torch.cat([torch.cat([eye2 + (lam * TWO)[:, None, None] * P.Hc, G.unsqueeze(-1)], -1),
                        torch.cat([G.unsqueeze(-2), torch.zeros_like(G[:, :1, None])], -1)], -2)
         F = torch.cat([r + lam.unsqueeze(-1) * G, g.unsqueeze(-1)], -1)
         sol, info = torch.linalg.solve_ex(K, -F.unsqueeze(-1))
@@ -81,19 +82,19 @@ def polish(P: Problem, u: torch.Tensor, active: torch.Tensor, iters: int = 2) ->
 def _kkt_parts(P: Problem, u: torch.Tensor):
     """``(r, G, lam, g)`` at ``u``: ``2 (u - u_t)``, the rule's gradient, the multiplier fitted
     from stationarity (at least 0) and the rule's value (convexified rule)."""
-    r = 2 * (u - P.u_nom)
-    G = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
+    r = (u - P.u_nom) * TWO  # (0-dim constants: see _search.HALF)
+    G = mv(P.Hc, u) * TWO + P.p
     gg = (G * G).sum(-1)
-    lam = torch.where(gg > 0, -(r * G).sum(-1) / torch.where(gg > 0, gg, torch.ones_like(gg)),
-                      torch.zeros_like(gg)).clamp(min=0)
+    pos = gg > 0
+    lam = torch.where(pos, -(r * G).sum(-1) / torch.where(pos, gg, ONE), ZERO).clamp(min=0)
     return r, G, lam, P.rule(u, convex=True)
 
 
 def _residual(P: Problem, u: torch.Tensor, r, G, lam, g) -> torch.Tensor:
     """Worst relative KKT residual (stationarity with the fitted multiplier, rule value) at
     ``u`` from its :func:`_kkt_parts`."""
-    ha = torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs())
-    Gs = 2 * ha + P.p.abs()
+    ha = mv(P.Hc.abs(), u.abs())
+    Gs = ha * TWO + P.p.abs()
     stat = (r + lam.unsqueeze(-1) * G).abs().amax(-1) / (r.abs().amax(-1) + lam * Gs.amax(-1) + 1e-300)
     terms = (u.abs() * ha).sum(-1) + (P.p * u).abs().sum(-1) + P.s.abs()
     return torch.maximum(stat, g.abs() / (terms + 1e-300))
@@ -145,8 +146,8 @@ def _convex_verdicts(P: Problem, u: torch.Tensor, feas: torch.Tensor, found: tor
     if bool(found.all()):  # the infeasible verdict below needs ~found
         return feas, torch.zeros_like(feas)
     gv = P.rule(u, convex=True)
-    grad = 2 * torch.einsum("nij,nj->ni", P.Hc, u) + P.p
-    gsz = 2 * torch.einsum("nij,nj->ni", P.Hc.abs(), u.abs()) + P.p.abs()
+    grad = 2 * mv(P.Hc, u) + P.p
+    gsz = 2 * mv(P.Hc.abs(), u.abs()) + P.p.abs()
     flat = (grad.abs() <= 1e-10 * gsz.amax(-1, keepdim=True)).all(-1)
     near = (u - P.u_nom).norm(dim=-1) <= Scaled(P).trust_radius()
     infeas = ~found & flat & near & (gv > tol) & ~primal_ok(P, u, CERT_TOL) & torch.isfinite(u).all(-1)
