@@ -125,19 +125,19 @@ def exact_answers(P: Problem, tol: float):
     return _answers(P, tol, "convexify")[:4]
 
 
-def _unbounded_answers(P: Problem, tol: float, nonconvex: str):
+def _unbounded_answers(P: Problem, tol: float, nonconvex: str, scalar: torch.Tensor):
     """Without bounds and rows: the agents with an indefinite H (``nonconvex='exact'``) on the
     original rule and those with a PSD H that the scalar closed form does not take, in one
     batch (``_spectral.solve_none``). Returns ``(u, original, feasible, fallback, todo,
     decided)``: ``todo`` the agents left, ``decided`` those the convexified rule's eigenbasis
-    solve has answered or left undecided (no second pass)."""
+    solve has answered or left undecided (no second pass). ``scalar``: :func:`_scalar_ok`."""
     dev, N = P.u_nom.device, P.N
     u = torch.zeros(P.N, P.m, dtype=torch.float64, device=dev)
     orig = torch.zeros(N, dtype=torch.bool, device=dev)
     feas, todo, decided = orig.clone(), ~orig, orig.clone()
     fb = torch.zeros(N, dtype=torch.int8, device=dev)
     original = P.convexified & (nonconvex == "exact")
-    joint = original | (~P.convexified & ~_scalar_ok(P))
+    joint = original | (~P.convexified & ~scalar)
     if bool(joint.any()):
         idx = joint.nonzero().squeeze(-1)
         Q = P if idx.numel() == N else P.subset(idx)
@@ -158,13 +158,14 @@ def _answers(P: Problem, tol: float, nonconvex: str):
     """
     dev = P.u_nom.device
     N = P.N
+    scalar = _scalar_ok(P)
     if P.kind == "none" and P.k == 0:
-        u, orig, feas, fb, todo, decided = _unbounded_answers(P, tol, nonconvex)
+        u, orig, feas, fb, todo, decided = _unbounded_answers(P, tol, nonconvex, scalar)
     else:
         u, orig = _indefinite_exact(P, nonconvex)
         feas, todo, decided = orig.clone(), ~orig, torch.zeros_like(orig)
         fb = torch.zeros(N, dtype=torch.int8, device=dev)
-    sc = _scalar_ok(P) & todo
+    sc = scalar & todo
     if bool(sc.any()):
         idx = sc.nonzero().squeeze(-1)
         Q = P if idx.numel() == N else P.subset(idx)
