@@ -9,22 +9,23 @@ everywhere), attained on the hyperplane ``w.u = -c / (2h)``, and the minimiser c
 is ``u_t + (-c/(2h) - w.u_t) w / |w|^2``. ``H = h w w^T`` and ``p = c w`` are computed exactly, so
 ``p`` lies in the range of ``H`` exactly and no far point meets the rule.
 
-Audit (review, 2026-12-15, main at deb013c; ``pytest --runxfail`` prints the misses): without
-bounds 5, 16 and 24 of 24 agents missed at m = 2, 3, 6, with certified *feasible* answers where
-the rule's exact value is positive (up to 3e14 times the reference's distance away),
-safe inputs (fallback 3) and other violation minimisers (up to 5x farther from ``u_t``); in a
-box or ball 10x larger than every answer, 24 of 24 got a violation minimiser that is not the
-closest (0.05-12x its distance). Cause, as far as read:
-``_spectral`` decides the null space of ``H+`` by ``d > 0`` on eigenvalues that carry ``eps |H|``
-of rounding (``y_i = -q_i / (2 d_i)`` with ``d_i`` of order ``eps |H|``), and the eigenbasis ``q = V^T p``
-has rounding-size components on that null space along which the bisection finds "feasible"
-points 1e15 away; with bounds (not read, a guess from docs/solvers.md) the closest-point stage is degenerate on the
-minimisers' hyperplane and the first stage's minimiser is returned. Owner: netalt/qp (qpfix).
+Audit (review, 2026-12-15, main at deb013c): without bounds 5, 16 and 24 of 24 agents missed at
+m = 2, 3, 6, with certified *feasible* answers where the rule's exact value is positive (up to
+3e14 times the reference's distance away), safe inputs (fallback 3) and other violation
+minimisers (up to 5x farther from ``u_t``); in a box or ball 10x larger than every answer,
+24 of 24 got a violation minimiser that is not the closest (0.05-12x its distance).
 
-Without bounds fixed (qpfix, same session): the convexified rule's eigenvalues within ``m eps
-max|d|`` of 0 are 0 on that path too (``_spectral._zeroed``, as ``_rotate`` had it), and ``V^T p``
-at the rounding level of the rotation on their directions is 0 (``_gtrs.scaled_eig(flat=)``,
-``_rotate.eigenbasis``); the box and ball cases are still open (strict xfails).
+Causes and fixes (rankone): without bounds, ``_spectral``'s eigenbasis took ``eigh``'s
+rounding at face value: eigenvalues of order ``eps |H|`` and components of ``q = V^T p`` of
+order ``eps |p|`` on ``H``'s null space, along which the multiplier search found "feasible"
+points 1e14 away and the closed form ``-q_i / (2 d_i)`` a ratio of two rounding errors; now
+both count as zero (``netalt/qp/_minimisers.rounding_null``). With bounds, stage 2 of the
+general solver (the closest point with ``rule <= f* + 1e-12 terms``) answers within a slab
+``sqrt(1e-12)`` wide and is rejected for violating the rule more than stage 1's minimiser,
+which is returned; now the closest one is projected onto the minimisers' set
+(``_minimisers.closest_minimiser``, ``free_minimiser``). Found on the way (the rounded cases
+below): ``_common.scalar_part`` took every ``H`` of ~1e-13 for ``h I`` (an absolute tolerance),
+and the scalar closed form certified "feasible" answers where the rule's value was positive.
 """
 from __future__ import annotations
 
@@ -81,7 +82,6 @@ def test_rank_one_infeasible_rule_without_bounds_gives_the_closest_minimiser(m):
     _check(r, u0, ref, trust)
 
 
-@pytest.mark.xfail(strict=True, reason="gap in netalt/qp (owner qpfix): see the module docstring")
 @pytest.mark.parametrize("kind", ["box", "norm"])
 def test_rank_one_infeasible_rule_in_a_large_set_gives_the_closest_minimiser(kind):
     """The same rules inside a box / ball 10x larger than every answer and target: U does not
@@ -94,3 +94,122 @@ def test_rank_one_infeasible_rule_in_a_large_set_gives_the_closest_minimiser(kin
         b = InputBounds("norm", radius=torch.tensor(big))
     r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0), bounds=b)
     _check(r, u0, ref)
+
+
+# --- rounded data: random non-integer w, rank two, scales 1e-6 .. 1e6, feasible agents mixed in ---
+#
+# ``H = sum_j h_j w_j w_j^T`` computed in float64 is singular only up to its rounding (``eps
+# |H|``) and ``p = sum_j c_j w_j`` lies in its range only up to rounding: docs/solvers.md's
+# policy counts those rounding-level parts as zero, so the reference is still the projection
+# of ``u_t`` onto ``{W^T u = -c / (2h)}`` (the rule's least value ``s - sum c_j^2 / (4 h_j)``,
+# positive by at least 1e-2 of its terms, is far above that rounding).
+
+
+def _rank_k(rng, m: int, k: int, feasible: bool, lscale: float, rscale: float):
+    """One rule ``h (W^T u)^2 + c.(W^T u) + s`` of rank ``k`` in ``R^m`` with its closest
+    violation minimiser (infeasible) or, for ``k = 1``, its optimum (feasible: a slab),
+    in lengths of ``lscale`` and rule units of ``rscale``."""
+    while True:
+        W = rng.normal(size=(m, k))
+        if k == 1 or np.linalg.cond(W) < 10:
+            break
+    h = 2.0 ** rng.uniform(-6, 6, size=k)
+    c = rng.normal(size=k) * 2.0 ** rng.uniform(-4, 4, size=k)
+    cc = float((c * c / (4 * h)).sum())
+    gap = 10 ** rng.uniform(-2, 0.5) * (1 + cc)
+    s = cc - gap if feasible else cc + gap
+    u0 = rng.normal(size=m) * 10 ** rng.uniform(-1, 2)
+    b = -c / (2 * h)
+    if feasible:  # |w.u - b| <= sqrt(gap / h): project onto the slab
+        w, t = W[:, 0], W[:, 0] @ u0
+        half = np.sqrt(gap / h[0])
+        ref = u0 + (np.clip(t, b[0] - half, b[0] + half) - t) * w / (w @ w)
+    else:
+        ref = u0 + W @ np.linalg.solve(W.T @ W, b - W.T @ u0)
+    H = (W * h) @ W.T
+    H = 0.5 * (H + H.T)
+    p = W @ c
+    # u = lscale v, rule times rscale
+    return H * rscale / lscale**2, p * rscale / lscale, s * rscale, u0 * lscale, ref * lscale
+
+
+def _mixed(seed: int, n: int = 30):
+    """A batch of rank-one and rank-two infeasible rules (m = 2..6 and 3..6) and rank-one
+    feasible ones, in random order, at scales 1e-6 .. 1e6: ``(H, p, s, u0, ref, infeasible)``."""
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(3, 7))
+    rows = []
+    for i in range(n):
+        kind = i % 3
+        rows.append(_rank_k(rng, m, 2 if kind == 1 else 1, kind == 2, 10 ** rng.uniform(-6, 6),
+                            10 ** rng.uniform(-6, 6)) + (kind != 2,))
+    order = rng.permutation(n)
+    return [np.array([rows[i][j] for i in order]) for j in range(6)]
+
+
+def _solve(H, p, s, u0, kind, big):
+    bounds = {}
+    if kind == "box":
+        bounds = {"bounds": InputBounds("box", lower=torch.tensor(-big[:, None].repeat(H.shape[-1], 1)),
+                                        upper=torch.tensor(big[:, None].repeat(H.shape[-1], 1)))}
+    elif kind == "norm":
+        bounds = {"bounds": InputBounds("norm", radius=torch.tensor(big))}
+    return Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0), **bounds)
+
+
+def _misses(r, u0, ref, infeasible):
+    u = r.u.numpy()
+    gap = np.linalg.norm(u - ref, axis=-1)
+    size = np.linalg.norm(ref - u0, axis=-1) + 1e-12 * np.linalg.norm(u0, axis=-1)
+    fb = r.fallback.numpy()
+    want = np.where(infeasible, Q.FALLBACK_INFEASIBLE, 0)
+    return [(i, bool(r.feasible[i]), int(fb[i]), float(gap[i] / size[i])) for i in range(len(u0))
+            if bool(r.feasible[i]) == bool(infeasible[i]) or fb[i] != want[i] or gap[i] > 1e-8 * size[i]]
+
+
+@pytest.mark.parametrize("kind", ["none", "box", "norm"])
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_rounded_rank_one_and_two_rules_mixed_with_feasible_agents(seed, kind):
+    """Rounded rank-one and rank-two rules, infeasible (the closest violation minimiser, never
+    "feasible") and feasible slabs (the optimum), in one batch at scales 1e-6 .. 1e6 (a box /
+    ball 10x larger than every answer and target: not binding); without bounds, every answer
+    within the trust ball."""
+    H, p, s, u0, ref, infeasible = _mixed(100 * seed + len(kind))
+    big = 10 * np.maximum(np.abs(ref).max(-1), np.abs(u0).max(-1))
+    r = _solve(H, p, s, u0, kind, big)
+    beyond = np.zeros(len(u0), dtype=bool)
+    if kind == "none":
+        # the violation minimiser without bounds is sought within the trust ball: where a
+        # rank-two rule's closest one lies beyond it (g(u_t)/|grad g(u_t)| bounds the distance
+        # to a rank-one rule's minimisers, not to a rank-two one's), the answer is the least
+        # violation within the ball: infeasible, in the ball, not the reference
+        g0 = np.einsum("ni,nij,nj->n", u0, H, u0) + (p * u0).sum(-1) + s
+        grad = np.linalg.norm(2 * np.einsum("nij,nj->ni", H, u0) + p, axis=-1)
+        trust = TRUST_FACTOR * np.maximum(np.linalg.norm(u0, axis=-1), g0 / np.maximum(grad, 1e-300))
+        far = np.linalg.norm(r.u.numpy() - u0, axis=-1) > trust * (1 + 1e-9)
+        assert not far[infeasible].any()
+        beyond = infeasible & (np.linalg.norm(ref - u0, axis=-1) > trust * (1 - 1e-9))
+        assert beyond.sum() <= 3 and not r.feasible[torch.tensor(beyond)].any()
+        assert (r.fallback.numpy()[beyond] == Q.FALLBACK_INFEASIBLE).all()
+    wrong = [w for w in _misses(r, u0, ref, infeasible) if not beyond[w[0]]]
+    assert not wrong, f"{len(wrong)} of {len(u0)} (agent, feasible, fallback, gap): {wrong[:6]}"
+
+
+@pytest.mark.parametrize("kind", ["none", "box", "norm"])
+def test_rank_deficient_answers_do_not_depend_on_the_batch(kind):
+    """Every agent of a mixed batch (the rules above and the exact rank-one ones) gets the
+    same answer, bit for bit, and the same verdicts alone as in its batch."""
+    H, p, s, u0, ref, _ = _mixed(7 + len(kind), n=18)
+    m = H.shape[-1]
+    He, pe, se, ue, refe = _problems(40 + m, m)
+    H, p, s = np.concatenate([H, He[:9]]), np.concatenate([p, pe[:9]]), np.concatenate([s, se[:9]])
+    u0, ref = np.concatenate([u0, ue[:9]]), np.concatenate([ref, refe[:9]])
+    big = 10 * np.maximum(np.abs(ref).max(-1), np.abs(u0).max(-1))
+    r = _solve(H, p, s, u0, kind, big)
+    differ = []
+    for i in range(len(u0)):
+        a = _solve(H[i:i + 1], p[i:i + 1], s[i:i + 1], u0[i:i + 1], kind, big[i:i + 1])
+        if not (torch.equal(a.u[0], r.u[i]) and bool(a.feasible[0]) == bool(r.feasible[i])
+                and int(a.fallback[0]) == int(r.fallback[i])):
+            differ.append(i)
+    assert not differ, f"agents {differ} differ alone and in their batch"

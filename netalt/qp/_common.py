@@ -185,12 +185,16 @@ def convexify(H: torch.Tensor):
 
 
 def scalar_part(Hc: torch.Tensor):
-    """(h, is_scalar): Hc ≈ h I with h >= 0, checked as |Hc - h I| <= 1e-12 (1 + |h|)."""
+    """(h, is_scalar): Hc ≈ h I with h >= 0, checked as |Hc - h I| <= 1e-12 |Hc| (entries'
+    largest magnitude). Relative, not ``1e-12 (1 + |h|)``: with that, every H of ~1e-13 passed
+    for ``h I`` (a rank-one rule at a rule scale of 1e-6 and lengths of 1e4 got the closed form
+    of ``trace(H)/m I``: a certified "feasible" answer where the rule's value was 6.7e-4 > 0)."""
     N, m, _ = Hc.shape
     h = torch.diagonal(Hc, dim1=-2, dim2=-1).mean(-1)
     eye = torch.eye(m, dtype=Hc.dtype, device=Hc.device)
     dev = (Hc - h[:, None, None] * eye).abs().flatten(1).amax(-1) if N else h
-    ok = (dev <= 1e-12 * (1.0 + h.abs())) & (h >= -1e-12 * (1.0 + h.abs()))
+    top = Hc.abs().flatten(1).amax(-1) if N else h
+    ok = (dev <= 1e-12 * top) & (h >= -1e-12 * top)
     return h.clamp(min=0), ok
 
 
