@@ -67,7 +67,8 @@ def _check(r, u0, ref, trust=None):
     wrong = [(i, bool(r.feasible[i]), int(r.fallback[i]), float(gap[i] / size[i]))
              for i in range(N) if bool(r.feasible[i]) or int(r.fallback[i]) != Q.FALLBACK_INFEASIBLE
              or gap[i] > 1e-8 * size[i]]
-    assert not wrong, f"{len(wrong)} of {N} not the closest violation minimiser (agent, feasible, fallback, gap): {wrong[:6]}"
+    assert not wrong, (f"{len(wrong)} of {N} not the closest violation minimiser, {sum(w[1] for w in wrong)} "
+                       f"certified feasible (agent, feasible, fallback, gap): {wrong[:6]}")
     if trust is not None:
         assert (np.linalg.norm(u - u0, axis=-1) <= trust * (1 + 1e-9)).all()
 
@@ -192,7 +193,8 @@ def test_rounded_rank_one_and_two_rules_mixed_with_feasible_agents(seed, kind):
         assert beyond.sum() <= 3 and not r.feasible[torch.tensor(beyond)].any()
         assert (r.fallback.numpy()[beyond] == Q.FALLBACK_INFEASIBLE).all()
     wrong = [w for w in _misses(r, u0, ref, infeasible) if not beyond[w[0]]]
-    assert not wrong, f"{len(wrong)} of {len(u0)} (agent, feasible, fallback, gap): {wrong[:6]}"
+    ff = sum(1 for w in wrong if w[1] and infeasible[w[0]])
+    assert not wrong, f"{len(wrong)} of {len(u0)} missed, {ff} infeasible certified feasible (agent, feasible, fallback, gap): {wrong[:6]}"
 
 
 @pytest.mark.parametrize("kind", ["none", "box", "norm"])

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from ._common import Problem
-from ._minimisers import closest_minimiser, free_minimiser
+from ._minimisers import closest_answers
 from ._certify import primal_ok, refine, restore, term_sizes
 from ._rotate import ROTATABLE, eigenbasis, to_original, zeroed_rule
 from ._row_faces import MAX_ROWS, solve_row_faces
@@ -182,8 +182,7 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     inf_ok = okv & (infeas | undecided) & (s2 | primal_ok(Pi, uvs, CERT_TOL, skip_rule=True))
     u_inf = torch.where(s2[:, None], u2s, uvs)
     # the minimisers form a set (a rank-deficient H+): the one closest to u_t (_minimisers)
-    uc, okc = closest_minimiser(Pi, uvs, inf_ok)
-    u_inf = torch.where(okc[:, None], uc, u_inf)
+    u_inf, inf_ok = closest_answers(Pi, uvs, u_inf, inf_ok, ~feas_ok & ~inf_ok & ~far_met, tol)
     # Proj_U(u_t) minimises the distance over U, so where it also meets the rule and the rows it
     # is the answer, whatever the stages certified (a box with lower = upper in one coordinate
     # and a target of 1e-100 left both stages uncertified: "infeasible" with the right point).
@@ -201,10 +200,6 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
         feas_ok[rest[okk]] = True
     ui = torch.where(feas_ok[:, None], torch.where(proj_ok[:, None], proj, u_feas),
                      torch.where(inf_ok[:, None], u_inf, proj))
-    left = ~feas_ok & ~inf_ok
-    if bool(left.any()):  # the rule's least value over R^m, attained in U: infeasible (_minimisers)
-        uf, okf = free_minimiser(Pi, left, tol)
-        ui, inf_ok = torch.where(okf[:, None], uf, ui), inf_ok | okf
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rotate and Pi.kind in ROTATABLE and rest.numel():
         _in_eigenbasis(Pi.subset(rest), tol, rest, ui, feas_ok, inf_ok)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["rounding_null", "closest_minimiser", "free_minimiser", "NULL_ROUNDING"]
+__all__ = ["rounding_null", "closest_minimiser", "free_minimiser", "closest_answers", "NULL_ROUNDING"]
 
 #: the factor of the rounding bound of ``q``'s null-space components (module docstring)
 NULL_ROUNDING = 8.0
@@ -172,3 +172,17 @@ def free_minimiser(P, mask: torch.Tensor, tol: float):
         & ~(Pi.rule(uf, convex=True) <= tol) & ~primal_ok(Pi, uf, CERT_TOL)
     u[idx], ok[idx] = torch.where(good.unsqueeze(-1), uf, Pi.u_nom), good
     return u, ok
+
+
+def closest_answers(P, uv: torch.Tensor, u_inf: torch.Tensor, inf_ok: torch.Tensor, left: torch.Tensor, tol: float):
+    """``(u_inf, inf_ok)`` of the general solver's violation stage for agents ``P``: the
+    infeasible answers ``u_inf (N, m)`` of the agents ``inf_ok`` (certified stage-1 minimiser
+    ``uv (N, m)``) replaced by :func:`closest_minimiser`'s where it finds one, and the agents
+    ``left`` ((N,) bool: neither verdict certified) that :func:`free_minimiser` shows
+    infeasible added with its answer."""
+    uc, okc = closest_minimiser(P, uv, inf_ok)
+    u_inf = torch.where(okc.unsqueeze(-1), uc, u_inf)
+    if bool(left.any()):
+        uf, okf = free_minimiser(P, left, tol)
+        u_inf, inf_ok = torch.where(okf.unsqueeze(-1), uf, u_inf), inf_ok | okf
+    return u_inf, inf_ok
