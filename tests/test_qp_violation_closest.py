@@ -187,14 +187,15 @@ def test_rounded_rank_one_and_two_rules_mixed_with_feasible_agents(seed, kind):
         g0 = np.einsum("ni,nij,nj->n", u0, H, u0) + (p * u0).sum(-1) + s
         grad = np.linalg.norm(2 * np.einsum("nij,nj->ni", H, u0) + p, axis=-1)
         trust = TRUST_FACTOR * np.maximum(np.linalg.norm(u0, axis=-1), g0 / np.maximum(grad, 1e-300))
-        far = np.linalg.norm(r.u.numpy() - u0, axis=-1) > trust * (1 + 1e-9)
-        assert not far[infeasible].any()
         beyond = infeasible & (np.linalg.norm(ref - u0, axis=-1) > trust * (1 - 1e-9))
-        assert beyond.sum() <= 3 and not r.feasible[torch.tensor(beyond)].any()
-        assert (r.fallback.numpy()[beyond] == Q.FALLBACK_INFEASIBLE).all()
     wrong = [w for w in _misses(r, u0, ref, infeasible) if not beyond[w[0]]]
     ff = sum(1 for w in wrong if w[1] and infeasible[w[0]])
     assert not wrong, f"{len(wrong)} of {len(u0)} missed, {ff} infeasible certified feasible (agent, feasible, fallback, gap): {wrong[:6]}"
+    if kind == "none":
+        far = np.linalg.norm(r.u.numpy() - u0, axis=-1) > trust * (1 + 1e-9)
+        assert not far[infeasible].any()
+        assert beyond.sum() <= 3 and not r.feasible[torch.tensor(beyond)].any()
+        assert (r.fallback.numpy()[beyond] == Q.FALLBACK_INFEASIBLE).all()
 
 
 @pytest.mark.parametrize("kind", ["none", "box", "norm"])
