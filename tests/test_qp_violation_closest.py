@@ -15,17 +15,20 @@ m = 2, 3, 6, with certified *feasible* answers where the rule's exact value is p
 minimisers (up to 5x farther from ``u_t``); in a box or ball 10x larger than every answer,
 24 of 24 got a violation minimiser that is not the closest (0.05-12x its distance).
 
-Causes and fixes (rankone): without bounds, ``_spectral``'s eigenbasis took ``eigh``'s
+Causes and fixes. Without bounds (qpfix, f7e8a41): ``_spectral``'s eigenbasis took ``eigh``'s
 rounding at face value: eigenvalues of order ``eps |H|`` and components of ``q = V^T p`` of
 order ``eps |p|`` on ``H``'s null space, along which the multiplier search found "feasible"
-points 1e14 away and the closed form ``-q_i / (2 d_i)`` a ratio of two rounding errors; now
-both count as zero (``netalt/qp/_minimisers.rounding_null``). With bounds, stage 2 of the
-general solver (the closest point with ``rule <= f* + 1e-12 terms``) answers within a slab
-``sqrt(1e-12)`` wide and is rejected for violating the rule more than stage 1's minimiser,
-which is returned; now the closest one is projected onto the minimisers' set
-(``_minimisers.closest_minimiser``, ``free_minimiser``). Found on the way (the rounded cases
-below): ``_common.scalar_part`` took every ``H`` of ~1e-13 for ``h I`` (an absolute tolerance),
-and the scalar closed form certified "feasible" answers where the rule's value was positive.
+points 1e14 away and the closed form ``-q_i / (2 d_i)`` a ratio of two rounding errors; both now
+count as zero (``_spectral._zeroed``, ``_gtrs.scaled_eig(flat=)``), with the bound on ``q``
+widened by the eigenvectors' rounding (``netalt/qp/_minimisers.rounding_null``, rankone: the
+rounded cases below had certified "feasible" answers 3e10 .. 8e14 times the reference's distance
+away with ``m eps max|q|`` alone). With bounds (rankone): stage 2 of the general solver (the
+closest point with ``rule <= f* + 1e-12 terms``) answers within a slab ``sqrt(1e-12)`` wide and
+is rejected for violating the rule more than stage 1's minimiser, which is returned; now the
+closest one is projected onto the minimisers' set (``_minimisers.closest_answers``). Found on
+the way (rankone, the rounded cases below): ``_common.scalar_part`` took every ``H`` of ~1e-13
+for ``h I`` (an absolute tolerance), and the scalar closed form certified "feasible" answers
+where the rule's value was positive.
 """
 from __future__ import annotations
 

@@ -33,6 +33,7 @@ import dataclasses
 import torch
 
 from ._common import Problem, mv
+from ._minimisers import rounding_null
 from ._scale import binary_exponent as _exp
 from ._search import HALF, ONE, TWO, smallest_feasible, smallest_feasible_newton
 from ._scale import times_pow2 as _ld
@@ -81,8 +82,8 @@ def scaled_eig(P: Problem, eig=None, flat=None):
     """Eigen-data of every agent's rule in units where every coefficient is at most 1 (powers
     of two: exact): lengths by ``2^es ~ max(|u_t|, |p|/|H|, sqrt(|s|/|H|))``, the rule by
     ``2^ec`` ~ its largest coefficient. ``eig``: ``(d, V)`` to use instead of ``eigh(P.H)``.
-    ``flat`` ((N,) bool): rows whose ``q = V^T p`` is zeroed on ``d == 0`` where it is at the
-    rounding level of the rotation (``m eps max|q|``, as ``_rotate``). Returns ``(d, V, a, q,
+    ``flat`` ((N,) bool): rows whose ``q = V^T p`` is zeroed on rounding-level eigenvalues where
+    it is at the rounding level of the rotation (``_minimisers.rounding_null``). Returns ``(d, V, a, q,
     s, es, ec)``."""
     d, V = torch.linalg.eigh(P.H) if eig is None else eig
     # products summed in a fixed order, not einsum (see _sum)
@@ -91,9 +92,12 @@ def scaled_eig(P: Problem, eig=None, flat=None):
     q = _sum(Vt * P.p.unsqueeze(-2))
     if flat is not None:
         # an exactly rank-one rule with p in its range had q ~ eps |p| on its null space and a
-        # certified "feasible" point 1e14 away along it (tests/test_qp_violation_closest.py)
-        tiny = (d == 0) & (q.abs() <= d.shape[-1] * torch.finfo(d.dtype).eps * q.abs().amax(-1, keepdim=True))
-        q = torch.where(tiny & flat.unsqueeze(-1), torch.zeros_like(q), q)
+        # certified "feasible" point 1e14 away along it (tests/test_qp_violation_closest.py); the
+        # bound includes the eigenvectors' rounding towards the other eigenvalues (eps |H| / d_k:
+        # with m eps max|q| alone, rounded rank-one/two rules at scales 1e-6 .. 1e6 had certified
+        # "feasible" answers 3e10 .. 8e14 times the closest minimiser's distance away), see
+        # _minimisers.rounding_null
+        q = rounding_null(d, q, flat)[0]
     hmax = d.abs().amax(-1)
     pos = hmax > 0
     hm = torch.where(pos, hmax, torch.ones_like(hmax))
