@@ -219,3 +219,45 @@ def test_rank_deficient_answers_do_not_depend_on_the_batch(kind):
                 and int(a.fallback[0]) == int(r.fallback[i])):
             differ.append(i)
     assert not differ, f"agents {differ} differ alone and in their batch"
+
+
+@pytest.mark.xfail(strict=True, reason="open (rankone, 2026-12-15): where U binds, the closest point of "
+                   "the minimisers' set within U is a projection onto (uv + N) ∩ U, not computed; see below")
+def test_rank_one_infeasible_rule_in_a_binding_box_gives_the_closest_minimiser():
+    """Exact rank-one infeasible rules whose minimisers' hyperplane crosses a box that ``u_t``
+    lies outside of: the closest violation minimiser is the projection of ``u_t`` onto the
+    hyperplane within the box (Clarabel on that projection). ``_minimisers.closest_minimiser``
+    only takes the unbounded projection where it lies in U, so the answer is a violation
+    minimiser but not the closest (22 of 24 at 0.08-1.2x the reference's distance, on
+    c134829). Fix: solve ``min |u - u_t|^2`` over ``uv + B z`` (``B`` a basis of ``N``) within
+    U and the rows, a QP in ``z`` with rows only."""
+    cp = pytest.importorskip("cvxpy")
+    rng = np.random.default_rng(5)
+    m = 3
+    H, p, s, u0, lo, hi, ref = [], [], [], [], [], [], []
+    for _ in range(N):
+        w = rng.integers(-3, 4, size=m).astype(float)
+        if not w.any():
+            w[0] = 1.0
+        h = 2.0 ** int(rng.integers(-3, 3))
+        c = float(rng.integers(-8, 9)) * 0.25
+        b = -c / (2 * h)
+        x = rng.normal(size=m)
+        x = x + (b - w @ x) * w / (w @ w)  # a point of the hyperplane, the box around it
+        half = rng.uniform(0.5, 2, size=m)
+        ut = x + rng.normal(size=m) * 5
+        v = cp.Variable(m)
+        cp.Problem(cp.Minimize(cp.sum_squares(v - ut)), [w @ v == b, v >= x - half, v <= x + half]).solve(solver=cp.CLARABEL)
+        H.append(h * np.outer(w, w))
+        p.append(c * w)
+        s.append(c * c / (4 * h) + 0.25)
+        u0.append(ut)
+        lo.append(x - half)
+        hi.append(x + half)
+        ref.append(v.value)
+    H, p, s, u0, lo, hi, ref = (np.array(a) for a in (H, p, s, u0, lo, hi, ref))
+    r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0),
+                bounds=InputBounds("box", lower=torch.tensor(lo), upper=torch.tensor(hi)))
+    gap = np.linalg.norm(r.u.numpy() - ref, axis=-1) / np.linalg.norm(ref - u0, axis=-1)
+    assert not bool(r.feasible.any()) and (r.fallback.numpy() == Q.FALLBACK_INFEASIBLE).all()
+    assert (gap <= 1e-6).all(), f"{int((gap > 1e-6).sum())} of {N} not the closest (worst {gap.max():.3g})"
