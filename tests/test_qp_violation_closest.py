@@ -261,3 +261,37 @@ def test_rank_one_infeasible_rule_in_a_binding_box_gives_the_closest_minimiser()
     gap = np.linalg.norm(r.u.numpy() - ref, axis=-1) / np.linalg.norm(ref - u0, axis=-1)
     assert not bool(r.feasible.any()) and (r.fallback.numpy() == Q.FALLBACK_INFEASIBLE).all()
     assert (gap <= 1e-6).all(), f"{int((gap > 1e-6).sum())} of {N} not the closest (worst {gap.max():.3g})"
+
+
+@pytest.mark.xfail(strict=True, reason="open (review, 2026-12-15): where a ball binds, the closest point of "
+                   "the minimisers' set within U is not computed either; see the binding-box test above")
+def test_rank_one_infeasible_rule_in_a_binding_ball_gives_the_closest_minimiser():
+    """The ball's version of the binding-box case: the exact rank-one rules of ``_problems``
+    inside a ball centred at 0 whose radius is 1.05-3 times the distance from 0 to the
+    minimisers' hyperplane, so the hyperplane crosses the ball and the ball cuts off the
+    unbounded projection of ``u_t`` for most agents. Reference: Clarabel's projection of ``u_t``
+    onto hyperplane ∩ ball. Measured on ed8e47c: 7 of 24 answers are violation minimisers but
+    up to 2.5x the reference's distance from ``u_t`` (no safe input, no false verdict)."""
+    cp = pytest.importorskip("cvxpy")
+    m = 2
+    H, p, s, u0, ref = _problems(300, m)
+    rng = np.random.default_rng(300)
+    radius, plane = np.zeros(N), []
+    for i in range(N):
+        k = int(np.argmax(np.abs(H[i]).diagonal()))
+        w = H[i][k] / np.sqrt(abs(H[i][k, k]))  # sqrt(h) w, up to its sign
+        t = float(w @ ref[i])  # the hyperplane w.u = t of the least violation
+        radius[i] = abs(t) / np.linalg.norm(w) * rng.uniform(1.05, 3.0)
+        plane.append((w, t))
+    r = Q.solve(torch.tensor(H), torch.tensor(p), torch.tensor(s), torch.tensor(u0),
+                bounds=InputBounds("norm", radius=torch.tensor(radius)))
+    assert not bool(r.feasible.any()) and (r.fallback.numpy() == Q.FALLBACK_INFEASIBLE).all()
+    far = []
+    for i, (w, t) in enumerate(plane):
+        v = cp.Variable(m)
+        cp.Problem(cp.Minimize(cp.sum_squares(v - u0[i])), [w @ v == t, cp.norm(v, 2) <= radius[i]]).solve(
+            solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        d, dref = np.linalg.norm(r.u[i].numpy() - u0[i]), np.linalg.norm(np.asarray(v.value) - u0[i])
+        if d > dref * (1 + 1e-6):
+            far.append((i, round(d / dref - 1, 4)))
+    assert not far, f"{len(far)} of {N} farther than the closest violation minimiser (agent, extra): {far}"
