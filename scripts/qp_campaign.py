@@ -207,6 +207,23 @@ def toward_feasible(Hi, pi, si, cands):
     return out
 
 
+def trust_radius(Hi, pi, si, ui, Ai=None, bi=None):
+    """The trust ball of an infeasible agent without bounds, as ``netalt/qp/_scale.py`` documents
+    it: ``TRUST_FACTOR * max(|u_t|, d)``, ``d`` the largest first-order distance from ``u_t`` to a
+    violated constraint: the rule (``g / |grad g|``) and every extra row (its violation over
+    its norm). The rows count: where ``u_t`` violates a row by 0.5 and ``|u_t| = 0.05``, a ball
+    of ten times the rule's distance alone held almost no point of the rows, and the solver's
+    violation minimisers 1.3 .. 11.5 of those radii away (seed 1, three agents) were counted
+    "unbounded" against a ball the solver does not use."""
+    gy, _ = conv_rule(Hi, pi, si, ui)
+    V, ev, _ = _psd(Hi)
+    grad = 2 * (V * ev) @ V.T @ ui + pi
+    d = max(gy / max(np.linalg.norm(grad), 1e-300), 0.0)
+    if Ai is not None:
+        d = max(d, float(((Ai @ ui - bi) / np.linalg.norm(Ai, axis=1)).max()))
+    return TRUST_FACTOR * max(np.linalg.norm(ui), d)
+
+
 def rounding_floor(Hi, pi, si, ui, x, fr, original=False):
     """Relative change of the optimal distance that the rounding of the rule as given allows:
     the rule is evaluated to ``m eps`` times its matrix-form terms, and the optimum moves by
@@ -502,10 +519,7 @@ def collect(args) -> dict:
                     counts["false_feasible"] += 1
                     record(i, ("false_feasible", m, kind, k, i))
                 if not feas[i]:
-                    gy, _ = conv_rule(H[i], p[i], s[i], u0[i])
-                    V, ev, _ = _psd(H[i])
-                    grad = 2 * (V * ev) @ V.T @ u0[i] + p[i]
-                    trust = TRUST_FACTOR * max(np.linalg.norm(u0[i]), gy / max(np.linalg.norm(grad), 1e-300))
+                    trust = trust_radius(H[i], p[i], s[i], u0[i], Ai, bi)
                     counts["unbounded_answer"] += int(np.linalg.norm(u[i] - u0[i]) > trust * (1 + 1e-9))
                 continue
             if feas[i]:
@@ -545,10 +559,7 @@ def collect(args) -> dict:
                     continue
                 trust = None
                 if kind == "none":
-                    gy, _ = conv_rule(H[i], p[i], s[i], u0[i])
-                    V, ev, _ = _psd(H[i])
-                    grad = 2 * (V * ev) @ V.T @ u0[i] + p[i]
-                    trust = TRUST_FACTOR * max(np.linalg.norm(u0[i]), gy / max(np.linalg.norm(grad), 1e-300))
+                    trust = trust_radius(H[i], p[i], s[i], u0[i], Ai, bi)
                 xv, stv = reference(H[i], p[i], s[i], u0[i], b, i, Ai, bi, objective="violation", trust=trust)
                 if xv is None:
                     counts["reference_failed"] += 1
