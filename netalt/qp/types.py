@@ -37,7 +37,7 @@ class Fallback(IntEnum):
     NONE = 0  #: the certified optimum
     INFEASIBLE = 1  #: rule ∩ U ∩ rows empty: the certified violation minimiser closest to u_t
     EXACT = 2  #: the qpth answer failed its certificate and was replaced by the exact answer
-    SAFE = 3  #: nothing could be certified: Proj_U(u_t), labelled infeasible
+    SAFE = 3  #: nothing could be certified: Proj_U(u_t) (or a known point meeting rule and rows), labelled infeasible
 
 
 SOLVER_EXACT = int(Solver.EXACT)
