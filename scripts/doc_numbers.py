@@ -90,6 +90,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="run folder (default: a temporary one)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="netalt-doc-numbers-")
+    from netalt.threads import use_threads
+
+    use_threads(8)  # the demo's 8 agents: one thread unless NETALT_THREADS says otherwise, as the CLI picks
     run_demo(out)
     return 1 if check(out) else 0
 
