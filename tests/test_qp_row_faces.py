@@ -99,3 +99,35 @@ def test_far_optima_do_not_depend_on_their_batch():
         for u, fb in answers[1:]:
             assert fb == answers[0][1]
             assert np.linalg.norm(u - answers[0][0]) <= 1e-12 * (1 + np.linalg.norm(answers[0][0]))
+
+
+def test_uncertified_answer_with_rows_meets_the_rows():
+    """Campaign seed 31 (81c5200), batch agent 222: no bounds, 3 rows, rank-one H, |p| = 5e-6,
+    s = 12.9; the rule cannot be met within the rows (the exact reference finds no point). Nothing
+    is certified, and the safe answer was Proj_U(u_t) = u_t, which broke a row by 76 and the rule
+    by 3e4. The safe answer must meet the rows and violate the rule no more than the least
+    violation, which cvxpy + Clarabel computes independently, allows (to 1e-5 relative: the rule
+    varies by |p| |u| ~ 1e-5 across the rows' region, which the answer is not certified on)."""
+    cp = pytest.importorskip("cvxpy")
+    H = np.array([[0.6126552327312148, 1.247090943234757], [1.247090943234757, 2.5385171587695745]])
+    p = np.array([-3.5520282309226215e-06, 3.54715538047448e-06])
+    s = 12.891792348208691
+    u0 = np.array([55.33701479287502, 84.58842182232934])
+    A = np.array([[-1.1817045591839515, -0.5244978507967004], [0.6230685349148687, -0.7757426152448783],
+                  [1.20692314313724, 0.11453271058048341]])
+    bb = np.array([1.1416086920323045, 1.0222671177725289, 0.33659138637179953])
+    assert exact_optimum(H, p, s, u0, A, bb)[0] is None  # infeasible in 50 digits
+    r = Q.solve(torch.tensor(H)[None], torch.tensor(p)[None], torch.tensor([s], dtype=D), torch.tensor(u0)[None],
+                A=torch.tensor(A)[None], b=torch.tensor(bb)[None])
+    u = r.u[0].numpy()
+    assert not bool(r.feasible[0])
+    assert (A @ u - bb <= 1e-9 * (np.abs(bb) + np.abs(A) @ np.abs(u))).all()
+    w, V = np.linalg.eigh(H)
+    x = cp.Variable(2)
+    # rule over the rows: within a ball of 1e3 (the rows' region is unbounded along H's null direction, where p.u is tiny)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(np.diag(np.sqrt(np.clip(w, 0, None))) @ V.T @ x) + p @ x + s),
+                      [A @ x <= bb, cp.norm(x) <= 1e3])
+    prob.solve(solver=cp.CLARABEL)
+    least = prob.value
+    g = float(u @ H @ u + p @ u + s)
+    assert g <= least * (1 + 1e-5), (g, least)

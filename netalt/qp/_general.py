@@ -203,14 +203,24 @@ def _lexicographic(Pi: Problem, tol: float, rotate: bool = True):
     rest = (~feas_ok & ~inf_ok).nonzero().squeeze(-1)
     if rotate and Pi.kind in ROTATABLE and rest.numel():
         _in_eigenbasis(Pi.subset(rest), tol, rest, ui, feas_ok, inf_ok)
-    # nothing certified although the far search found a point meeting the rule and the rows:
-    # that point (checked again here), not Proj_U(u_t), which breaks the rule; still the safe
-    # answer (fallback 3, not certified optimal)
-    met = ~feas_ok & ~inf_ok & far_met
-    met = met & (Pi.rule(far_c, convex=True) <= 0) & (zeroed_rule(Pi, far_c) <= 0) \
+    ui = _safe_answer(Pi, ui, ~feas_ok & ~inf_ok, far_met, far_c, uvs)
+    return ui, feas_ok, inf_ok, n_it
+
+
+def _safe_answer(Pi: Problem, ui: torch.Tensor, left: torch.Tensor, far_met: torch.Tensor,
+                 far_c: torch.Tensor, uvs: torch.Tensor) -> torch.Tensor:
+    """The safe answer (fallback 3, not certified) of the agents ``left``: ``Proj_U(u_t)``
+    (``ui``, (N, m)) except where a known point is checked to be better: the far search's point
+    where it meets the rule and the rows (``Proj_U(u_t)`` breaks the rule), and, where
+    ``Proj_U(u_t)`` breaks an extra row, the stage-1 violation minimiser ``uvs`` where it meets
+    ``U`` and the rows (``Proj_U(u_t)`` ignores the rows: with no bounds it is ``u_t``, which
+    broke a row by 76 and the rule by 3e4 against a least violation of 13, campaign seed 31)."""
+    met = left & far_met & (Pi.rule(far_c, convex=True) <= 0) & (zeroed_rule(Pi, far_c) <= 0) \
         & primal_ok(Pi, far_c, CERT_TOL, skip_rule=True)
     ui = torch.where(met[:, None], far_c, ui)
-    return ui, feas_ok, inf_ok, n_it
+    rows_met = primal_ok(Pi, uvs, CERT_TOL, skip_rule=True) & torch.isfinite(uvs).all(-1)
+    better = left & ~met & rows_met & ~primal_ok(Pi, ui, CERT_TOL, skip_rule=True)
+    return torch.where(better[:, None], uvs, ui)
 
 
 def _in_eigenbasis(P: Problem, tol: float, idx, u, feas_ok, inf_ok) -> None:
