@@ -50,7 +50,9 @@ def first_substep(field, x: torch.Tensor, dt: float, f0: torch.Tensor, tol: torc
             return dt
         hp = min(dt, 0.1 / speed)
         a = (field(x + hp * f0).detach() - f0.detach()).abs() / hp
-        om = a / (f0d + a * hp)
+        # an entry whose slope is 0 and stays 0 does not turn (0/0 would make the trial dt); a
+        # non-finite probe stays NaN and gives dt below
+        om = torch.where(a == 0, torch.zeros_like(a), a / (f0d + a * hp))
         h = (tol / (FIRST_SUBSTEP_CONSTANT * f0d * om ** 4)) ** 0.2  # inf where the slope does not turn
         h = float(h.amin())
     return min(dt, h) if h > 0 else dt  # False for NaN: the old first trial
