@@ -148,6 +148,15 @@ def mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return torch.bmm(A, x.unsqueeze(-1)).squeeze(-1)
 
 
+def fixed_sum(x: torch.Tensor) -> torch.Tensor:
+    """Sum over the last axis in a fixed order (an agent's answer must not depend on its batch:
+    torch's reductions may group the terms differently for another batch size)."""
+    acc = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        acc = acc + x[..., i]
+    return acc
+
+
 def convexify(H: torch.Tensor):
     """PSD part of symmetric H: eigenvalues clipped at 0.
 

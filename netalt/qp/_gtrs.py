@@ -32,7 +32,7 @@ import dataclasses
 
 import torch
 
-from ._common import Problem, mv
+from ._common import Problem, fixed_sum, mv
 from ._minimisers import rounding_null
 from ._scale import binary_exponent as _exp
 from ._search import HALF, ONE, TWO, smallest_feasible, smallest_feasible_newton
@@ -56,16 +56,7 @@ _PSD_STOP = 2.0**-48  # and Newton's stopping band there
 _PD = 2.0**-20  # a PSD rule whose scaled eigenvalues are all at least this takes Newton
 
 
-def _sum(x: torch.Tensor) -> torch.Tensor:
-    """Sum over the last axis in a fixed order (an agent's answer must not depend on its batch:
-    torch's reductions may group the terms differently for another batch size)."""
-    acc = x[..., 0]
-    for i in range(1, x.shape[-1]):
-        acc = acc + x[..., i]
-    return acc
-
-
-fixed_sum = _sum
+_sum = fixed_sum
 
 
 def original_problem(P: Problem) -> Problem:

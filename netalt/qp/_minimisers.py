@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import torch
 
+from ._common import fixed_sum
+
 __all__ = ["rounding_null", "closest_minimiser", "free_minimiser", "closest_answers", "NULL_ROUNDING"]
 
 #: the factor of the rounding bound of ``q``'s null-space components (module docstring)
@@ -52,14 +54,6 @@ def rounding_null(d: torch.Tensor, q: torch.Tensor, rows):
     return q0, null
 
 
-def _fixed_sum(x: torch.Tensor) -> torch.Tensor:
-    """Sum over the last axis in a fixed order (torch's reductions may group the terms
-    differently for another batch size)."""
-    acc = x[..., 0]
-    for i in range(1, x.shape[-1]):
-        acc = acc + x[..., i]
-    return acc
-
 
 def _candidates(P, uv: torch.Tensor):
     """``(u_free (N, m), free (N,), u_proj (N, m))`` of the convexified rule of agents ``P``
@@ -78,11 +72,11 @@ def _candidates(P, uv: torch.Tensor):
     y_free = torch.where(pos, -q / torch.where(pos, 2 * d, torch.ones_like(d)), a)
     # uv in the same units (a power of two: exact), then V^T uv
     Vt = V.transpose(-1, -2)
-    w = _fixed_sum(Vt * times_pow2(uv, -es).unsqueeze(-2))
+    w = fixed_sum(Vt * times_pow2(uv, -es).unsqueeze(-2))
     z = torch.where(null, a - w, torch.zeros_like(w))
     qn = torch.where(null, q, torch.zeros_like(q))  # p's part on the null space: N is orthogonal to it
-    qq = _fixed_sum(qn * qn)
-    c = _fixed_sum(qn * z) / torch.where(qq > 0, qq, torch.ones_like(qq))
+    qq = fixed_sum(qn * qn)
+    c = fixed_sum(qn * z) / torch.where(qq > 0, qq, torch.ones_like(qq))
     z = z - c.unsqueeze(-1) * qn
     y_proj = w + z
     return _to_u(V, y_free, es), free, _to_u(V, y_proj, es)
@@ -92,7 +86,7 @@ def _to_u(V: torch.Tensor, y: torch.Tensor, es: torch.Tensor) -> torch.Tensor:
     """``u = 2^es V y`` ``(N, m)``, summed in a fixed order."""
     from ._scale import times_pow2
 
-    return times_pow2(_fixed_sum(V * y.unsqueeze(-2)), es)
+    return times_pow2(fixed_sum(V * y.unsqueeze(-2)), es)
 
 
 def _flat(P, u: torch.Tensor) -> torch.Tensor:
